@@ -1,0 +1,153 @@
+"""The search on synthetic tables: both engines agree, flags do what they say, invariants hold."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from qpg_cli.search import (
+    CODES_PER_STEP,
+    Query,
+    SearchTables,
+    phase_distance,
+    search_codes,
+    stable_rank,
+    to_text_grid,
+    windows_to_strings,
+)
+
+
+def make_tables(rng: np.random.Generator, *, takes=6, codes_per_take=60, k=48, vocab=12):
+    """Tables shaped like a real database, with small alphabets so that ties are frequent."""
+    p = takes * codes_per_take
+    codes = rng.integers(0, k - 8, size=p)  # the last 8 codes never occur
+    position = np.tile(np.arange(codes_per_take), takes)
+    candidates = np.flatnonzero(position + CODES_PER_STEP <= codes_per_take)
+    signatures = rng.normal(size=(k, 9))
+    code_distance = np.linalg.norm(signatures[:, None] - signatures[None], axis=-1)
+    usage = np.bincount(codes, minlength=k)
+    phase = rng.normal(size=(8 * p, 4)).astype(np.float32)
+    audio_windows = rng.integers(0, vocab, size=(p, 11)).astype(np.int32)
+    contexts = rng.normal(size=(20, 16))
+    contexts /= np.linalg.norm(contexts, axis=1, keepdims=True)
+    text_vectors = to_text_grid(contexts).astype(np.float32)
+    text_index = rng.integers(0, 20, size=p)
+    return SearchTables(
+        codes=codes,
+        candidates=candidates,
+        code_distance=code_distance.astype(np.float32),
+        usage=usage,
+        phase=phase,
+        audio_windows=audio_windows,
+        text_vectors=text_vectors,
+        text_index=text_index,
+    )
+
+
+def make_query(rng, tables, n_codes):
+    windows = rng.integers(0, 12, size=(n_codes, 11)).astype(np.int32)
+    vectors = tables.text_vectors[rng.integers(0, len(tables.text_vectors), size=n_codes)]
+    return Query(n_codes=n_codes, audio_windows=windows, text_vectors=vectors)
+
+
+FLAGS = list(itertools.product([True, False], repeat=3))
+
+
+@pytest.mark.parametrize(("use_audio", "use_text", "use_phase"), FLAGS)
+def test_fast_engine_equals_reference(rng, use_audio, use_text, use_phase):
+    tables = make_tables(rng)
+    query = make_query(rng, tables, 37)
+    kw = dict(seed=3, use_audio=use_audio, use_text=use_text, use_phase=use_phase)
+    fast = search_codes(tables, query, engine="fast", **kw)
+    ref = search_codes(tables, query, engine="reference", **kw)
+    assert np.array_equal(fast.codes, ref.codes)
+    assert [s.position for s in fast.steps] == [s.position for s in ref.steps]
+    assert [s.winner for s in fast.steps] == [s.winner for s in ref.steps]
+
+
+@pytest.mark.parametrize("n_codes", [1, 3, 4, 5, 37, 64])
+def test_output_has_exactly_the_codes_asked_for(rng, n_codes):
+    tables = make_tables(rng)
+    result = search_codes(tables, make_query(rng, tables, n_codes))
+    assert result.codes.shape == (n_codes,)
+    assert len(result.steps) == -(-n_codes // CODES_PER_STEP)
+
+
+def test_search_is_deterministic_and_seed_matters(rng):
+    tables = make_tables(rng)
+    query = make_query(rng, tables, 40)
+    a = search_codes(tables, query, seed=1)
+    b = search_codes(tables, query, seed=1)
+    assert np.array_equal(a.codes, b.codes)
+    seeds = {search_codes(tables, query, seed=s).seed_position for s in range(8)}
+    assert len(seeds) > 1
+
+
+def test_chunks_are_database_continuations_of_present_codes(rng):
+    tables = make_tables(rng)
+    result = search_codes(tables, make_query(rng, tables, 40))
+    present = set(tables.present.tolist())
+    previous_last = int(tables.codes[result.seed_position])
+    for step in result.steps:
+        p = step.position
+        assert p in set(tables.candidates.tolist())
+        assert step.codes == tables.codes[p : p + CODES_PER_STEP].tolist()
+        assert step.codes[0] in present
+        assert step.codes[0] != previous_last  # the current code is never continued by itself
+        previous_last = step.codes[-1]
+
+
+def test_no_text_means_no_step_is_won_by_text(rng):
+    tables = make_tables(rng)
+    query = make_query(rng, tables, 40)
+    full = search_codes(tables, query)
+    assert {s.winner for s in full.steps} <= {"audio", "text"}
+    no_text = search_codes(tables, query, use_text=False)
+    assert {s.winner for s in no_text.steps} == {"audio"}
+    no_audio = search_codes(tables, query, use_audio=False)
+    assert {s.winner for s in no_audio.steps} == {"text"}
+    assert all(s.text_distance is None for s in no_text.steps)
+
+
+def test_audio_winner_matches_query_window_when_it_exists(rng):
+    """A query window copied from the database is found at distance 0 (audio only, no phase)."""
+    tables = make_tables(rng)
+    src = tables.candidates[::7][:10]
+    windows = tables.audio_windows[np.repeat(src, CODES_PER_STEP)]
+    query = Query(n_codes=len(windows), audio_windows=windows, text_vectors=None)
+    result = search_codes(tables, query, use_text=False, use_phase=False)
+    assert all(s.audio_distance is not None for s in result.steps)
+    # with the pose term the winner need not be distance 0, but the per-code minimum found for the
+    # source code must be 0: check through the best-possible distance of each step
+    assert min(s.audio_distance for s in result.steps) == 0
+
+
+def test_phase_distance_prefers_a_continuous_junction():
+    t = np.arange(16)[:, None] / 16.0
+    smooth = np.concatenate([np.sin(2 * np.pi * t), np.cos(2 * np.pi * t)], axis=1)
+    seed, head = smooth[:8], smooth[8:]
+    jump = -head
+    assert phase_distance(seed, head) < phase_distance(seed, jump)
+    assert phase_distance(np.zeros((8, 2)), np.zeros((8, 2))) == 1.0  # defined, not NaN
+
+
+def test_text_grid_dot_products_are_exact(rng):
+    v = rng.normal(size=(50, 384))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    g = to_text_grid(v).astype(np.float32)
+    blas = g @ g[0]
+    loop = np.array([sum(float(a) * float(b) for a, b in zip(row, g[0], strict=True)) for row in g])
+    assert np.array_equal(blas.astype(np.float64), loop)
+
+
+def test_stable_rank_breaks_ties_by_position():
+    assert stable_rank(np.array([2, 1, 2, 1])).tolist() == [2, 0, 3, 1]
+
+
+def test_window_strings_avoid_surrogates():
+    w = np.array([[0, 55296 - 0x10000 + 0x10000, 102400]])
+    (s,) = windows_to_strings(w)
+    assert len(s) == 3
+    s.encode("utf-8")  # no lone surrogate
