@@ -10,6 +10,7 @@ channel order (``Xrotation Yrotation Zrotation`` means R = Rx · Ry · Rz).
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -223,6 +224,10 @@ def parse_hierarchy(lines: list[str], *, source: str) -> Skeleton:
             raise BvhError(
                 f"line {n_line}: channel count {n_tok!r} is not an integer", path=path
             ) from None
+        if not 0 <= n <= 6:
+            raise BvhError(
+                f"line {n_line}: joint {name!r} declares {n} channels; BVH allows 0 to 6", path=path
+            )
         channels = []
         for _ in range(n):
             ch, ch_line = toks.next("a channel name")
@@ -274,7 +279,7 @@ def read_bvh(path: str | os.PathLike[str]) -> BvhMotion:
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8", errors="strict")
+        text = path.read_text(encoding="utf-8-sig", errors="strict")
     except UnicodeDecodeError:
         raise BvhError("is not a text file, so not a BVH file", path=path) from None
     except OSError as exc:
@@ -304,8 +309,8 @@ def read_bvh(path: str | os.PathLike[str]) -> BvhMotion:
         raise BvhError(
             f"line {motion_at + 2}: Frames or Frame Time is not a number", path=path
         ) from None
-    if not frame_time > 0:
-        raise BvhError(f"Frame Time must be positive, found {frame_time}", path=path)
+    if not (math.isfinite(frame_time) and frame_time > 0):
+        raise BvhError(f"Frame Time must be positive and finite, found {frame_time}", path=path)
 
     n_ch = skeleton.num_channels
     body = lines[pos:]
@@ -321,15 +326,15 @@ def read_bvh(path: str | os.PathLike[str]) -> BvhMotion:
                 path=path,
             )
         try:
-            values[i] = np.array(parts, dtype=np.float64)
+            row = np.array(parts, dtype=np.float64)
         except ValueError:
             bad = next(p for p in parts if not _is_float(p))
             raise BvhError(
                 f"motion line {pos + i + 1}: {bad!r} is not a number", path=path
             ) from None
-    if not np.all(np.isfinite(values)):
-        row = int(np.nonzero(~np.isfinite(values).all(axis=1))[0][0])
-        raise BvhError(f"motion line {pos + row + 1} holds a non-finite value", path=path)
+        if not np.all(np.abs(row) < 3.0e38):  # also catches inf and nan
+            raise BvhError(f"motion line {pos + i + 1} holds a non-finite value", path=path)
+        values[i] = row
     return BvhMotion(skeleton, frame_time, values, header_frames, header["frame time"])
 
 
