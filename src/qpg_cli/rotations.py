@@ -160,3 +160,22 @@ def rotation_project(matrices: np.ndarray) -> np.ndarray:
     u = u.copy()
     u[..., :, 2] *= d[..., None]
     return u @ vt
+
+
+def rotation_angle(a: np.ndarray, b: np.ndarray, *, degrees: bool = True) -> np.ndarray:
+    """Angle of the relative rotation between two stacks of rotation matrices.
+
+    Parameters
+    ----------
+    a, b : np.ndarray, shape (..., 3, 3)
+
+    Returns
+    -------
+    np.ndarray, shape (...)
+        ``arccos((tr(aᵀ b) − 1) / 2)``, in degrees by default.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    cos = (np.einsum("...ij,...ij->...", a, b) - 1.0) / 2.0
+    angle = np.arccos(np.clip(cos, -1.0, 1.0))
+    return np.degrees(angle) if degrees else angle

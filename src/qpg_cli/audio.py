@@ -1,0 +1,181 @@
+"""Speech audio: decode by content, downmix to mono, resample to 16 kHz.
+
+BEAT ships 16 kHz mono WAV, but copies in the wild are PCM16, PCM24, IEEE float32 or even MP3 data
+under a ``.wav`` name, so the file extension is never trusted: :mod:`soundfile` (libsndfile)
+recognises the container from the file's first bytes. Resampling uses :mod:`soxr` at its "HQ"
+quality, which is what ``librosa.resample`` does by default (``res_type="soxr_hq"``); soxr is a
+dependency of librosa, so nothing extra is installed.
+
+Only one file is decoded per call, so a corpus can be streamed take by take.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import AudioError
+
+SAMPLE_RATE = 16000
+"""The sample rate every feature of qpg is computed at (BEAT's native rate)."""
+
+_FORMATS_HINT = "give a WAV, FLAC, OGG or MP3 file"
+
+
+@dataclass(frozen=True)
+class AudioInfo:
+    """What an audio file holds, read from its header without decoding the samples.
+
+    Attributes
+    ----------
+    format : str
+        Container as recognised from the content, e.g. ``"WAV"`` or ``"MP3"`` (soundfile's names).
+    subtype : str
+        Sample encoding, e.g. ``"PCM_16"``, ``"PCM_24"``, ``"FLOAT"``, ``"MPEG_LAYER_III"``.
+    sample_rate : int
+        Samples per second per channel.
+    channels : int
+    frames : int
+        Samples per channel.
+    duration : float
+        ``frames / sample_rate``, in seconds.
+    """
+
+    format: str
+    subtype: str
+    sample_rate: int
+    channels: int
+    frames: int
+    duration: float
+
+
+def _check_file(path: Path) -> None:
+    if not path.exists():
+        raise AudioError("does not exist", path=path, hint="check the audio file name")
+    if path.is_dir():
+        raise AudioError("is a folder, expected an audio file", path=path)
+    if not os.access(path, os.R_OK):
+        raise AudioError("cannot be read: permission denied", path=path)
+
+
+def _open_error(path: Path, exc: Exception) -> AudioError:
+    # libsndfile says "Format not recognised" for text, images, truncated headers and so on.
+    reason = str(exc).rsplit(":", 1)[-1].strip() or type(exc).__name__
+    return AudioError(
+        f"cannot be decoded as audio (libsndfile: {reason})", path=path, hint=_FORMATS_HINT
+    )
+
+
+def audio_info(path: str | os.PathLike[str]) -> AudioInfo:
+    """Describe an audio file by its content (an MP3 named ``.wav`` is reported as MP3).
+
+    Parameters
+    ----------
+    path : str or PathLike
+
+    Returns
+    -------
+    AudioInfo
+
+    Raises
+    ------
+    AudioError
+        When the file is missing, unreadable or not audio.
+    """
+    import soundfile as sf
+
+    path = Path(path)
+    _check_file(path)
+    try:
+        info = sf.info(str(path))
+    except (sf.SoundFileError, RuntimeError) as exc:
+        raise _open_error(path, exc) from None
+    frames = int(info.frames)
+    rate = int(info.samplerate)
+    return AudioInfo(
+        format=str(info.format),
+        subtype=str(info.subtype),
+        sample_rate=rate,
+        channels=int(info.channels),
+        frames=frames,
+        duration=frames / rate if rate > 0 else 0.0,
+    )
+
+
+def resample_audio(y: np.ndarray, *, orig_sr: int, sr: int = SAMPLE_RATE) -> np.ndarray:
+    """Resample a mono signal with soxr ("HQ", librosa's default quality).
+
+    Parameters
+    ----------
+    y : np.ndarray, shape (N,)
+        Mono signal.
+    orig_sr, sr : int
+        Source and target sample rates (Hz).
+
+    Returns
+    -------
+    np.ndarray, shape (round(N * sr / orig_sr),), float32
+    """
+    if orig_sr <= 0 or sr <= 0:
+        raise ValueError(f"sample rates must be positive, got {orig_sr} and {sr}")
+    y = np.asarray(y, dtype=np.float32)
+    if orig_sr == sr:
+        return y
+    import soxr
+
+    return np.asarray(soxr.resample(y, orig_sr, sr, quality="HQ"), dtype=np.float32)
+
+
+def load_audio(path: str | os.PathLike[str], *, sr: int = SAMPLE_RATE) -> np.ndarray:
+    """Decode an audio file to mono float32 at ``sr`` Hz.
+
+    The container is recognised from the content, never from the extension. Channels are
+    averaged; other sample rates are resampled with soxr "HQ" (see :func:`resample_audio`).
+    Values beyond full scale (float files, resampling overshoot on full-scale speech) are clipped,
+    so the result always lies in [-1, 1].
+
+    Parameters
+    ----------
+    path : str or PathLike
+    sr : int
+        Target sample rate in Hz (default 16000).
+
+    Returns
+    -------
+    np.ndarray, shape (N,), float32
+        N ≈ duration · sr samples in [-1, 1].
+
+    Raises
+    ------
+    AudioError
+        When the file is missing, unreadable, not audio, holds no samples, or holds non-finite
+        samples (NaN or infinity in a float file).
+    """
+    import soundfile as sf
+
+    if int(sr) != sr or sr <= 0:
+        raise ValueError(f"sr must be a positive integer, got {sr!r}")
+    path = Path(path)
+    _check_file(path)
+    try:
+        data, orig_sr = sf.read(str(path), dtype="float32", always_2d=True)
+    except (sf.SoundFileError, RuntimeError) as exc:
+        raise _open_error(path, exc) from None
+    if data.shape[0] == 0:
+        raise AudioError(
+            "holds no audio samples (0 frames)", path=path, hint="re-export the recording"
+        )
+    if not np.all(np.isfinite(data)):
+        first = int(np.nonzero(~np.isfinite(data).all(axis=1))[0][0])
+        raise AudioError(
+            f"holds a non-finite sample (NaN or infinity) at {first / orig_sr:.3f} s",
+            path=path,
+            hint="re-export the recording as PCM16 WAV",
+        )
+    # Averaging keeps the level of a duplicated-mono stereo file unchanged.
+    y = data[:, 0] if data.shape[1] == 1 else data.mean(axis=1, dtype=np.float32)
+    y = resample_audio(y, orig_sr=int(orig_sr), sr=int(sr))
+    return np.clip(y, -1.0, 1.0, out=np.ascontiguousarray(y, dtype=np.float32))
