@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
 	# torch first: the CPU build on disk; the project's torch range then pulls nothing more.
 	$(VENV)/bin/pip install -q torch==2.13.0
-	$(VENV)/bin/pip install -q -e '.[dev,render]'
+	$(VENV)/bin/pip install -q -e '.[dev,render,align]'
 	touch $@
 
 install: $(STAMP)

@@ -22,3 +22,23 @@ def samples() -> Path:
     if not SAMPLES.is_dir():
         pytest.skip(f"sample files not found at {SAMPLES}")
     return SAMPLES
+
+
+@pytest.fixture(scope="session")
+def demo_corpus(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small demo corpus: one speaker, 10 takes of 40 s (8 train, 1 val, 1 test)."""
+    from qpg_cli.demo_corpus import write_demo_corpus
+
+    root = tmp_path_factory.mktemp("demo") / "demo"
+    write_demo_corpus(root, speakers=1, takes=10, seconds=40.0, seed=0)
+    return root
+
+
+@pytest.fixture(scope="session")
+def demo_db(demo_corpus: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A database built from :func:`demo_corpus` with the ``tiny`` preset (built once)."""
+    from qpg_cli.build import build_database
+
+    out = tmp_path_factory.mktemp("db") / "demo.h5"
+    build_database(demo_corpus, out=out, preset="tiny", seed=0, progress=False)
+    return out

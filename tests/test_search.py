@@ -15,7 +15,6 @@ from qpg_cli.search import (
     search_codes,
     stable_rank,
     to_text_grid,
-    windows_to_strings,
 )
 
 
@@ -144,10 +143,3 @@ def test_text_grid_dot_products_are_exact(rng):
 
 def test_stable_rank_breaks_ties_by_position():
     assert stable_rank(np.array([2, 1, 2, 1])).tolist() == [2, 0, 3, 1]
-
-
-def test_window_strings_avoid_surrogates():
-    w = np.array([[0, 55296 - 0x10000 + 0x10000, 102400]])
-    (s,) = windows_to_strings(w)
-    assert len(s) == 3
-    s.encode("utf-8")  # no lone surrogate

@@ -1,13 +1,304 @@
-"""Command line: a thin layer over the Python API (filled in as stages land)."""
+"""Command line: a thin layer over the Python API.
+
+Every user error is a :class:`qpg_cli.errors.QpgError`, printed as one line ``error: ...`` with
+exit code 2; ``--debug`` shows the traceback instead.
+"""
 
 from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
 
 import click
 
 from . import __version__
+from .errors import QpgError
+
+log = logging.getLogger("qpg")
 
 
-@click.group()
+class _Formatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        msg = record.getMessage()
+        if record.levelno >= logging.WARNING:
+            return f"warning: {msg}"
+        return msg
+
+
+def _setup_logging(verbose: int) -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_Formatter())
+    log.handlers[:] = [handler]
+    log.setLevel(logging.DEBUG if verbose > 1 else logging.INFO if verbose else logging.WARNING)
+    log.propagate = False
+
+
+class _Group(click.Group):
+    """Turns user errors into one line and exit code 2 (tracebacks only with --debug)."""
+
+    def invoke(self, ctx: click.Context):  # type: ignore[override]
+        try:
+            return super().invoke(ctx)
+        except QpgError as exc:
+            if ctx.obj and ctx.obj.get("debug"):
+                raise
+            click.echo(f"error: {exc}", err=True)
+            ctx.exit(exc.exit_code)
+        except KeyboardInterrupt:
+            click.echo("interrupted", err=True)
+            ctx.exit(130)
+
+
+def _int_list(value: str | None) -> list[int] | None:
+    if value is None:
+        return None
+    try:
+        return [int(v) for v in value.split(",") if v.strip()]
+    except ValueError:
+        raise click.BadParameter(f"expected numbers separated by commas, got {value!r}") from None
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="qpg")
-def main() -> None:
-    """qpg: speech-driven gestures by quantized, phase-guided motion matching."""
+@click.option("-v", "--verbose", count=True, help="Say more (-vv for debug messages).")
+@click.option("--debug", is_flag=True, help="Show tracebacks instead of one-line errors.")
+@click.pass_context
+def main(ctx: click.Context, verbose: int, debug: bool) -> None:
+    """qpg: speech-driven gestures by quantized, phase-guided motion matching.
+
+    \b
+    Typical use:
+      qpg demo-corpus data/demo            # or use a BEAT folder
+      qpg build-db data/demo               # -> db/demo.h5
+      qpg match speech.wav words.TextGrid -o out.bvh
+    """
+    ctx.obj = {"debug": debug}
+    _setup_logging(verbose)
+
+
+@main.command()
+@click.argument("paths", nargs=-1, required=True, type=click.Path(path_type=Path))
+def inspect(paths: tuple[Path, ...]) -> None:
+    """Report what is in BVH, audio and transcript files or corpus folders."""
+    from .inspect import inspect_paths
+
+    for line in inspect_paths(list(paths), warn=lambda m: log.warning(m)):
+        click.echo(line)
+
+
+@main.command("demo-corpus")
+@click.argument("root", type=click.Path(path_type=Path))
+@click.option("--speakers", default=2, show_default=True, help="Number of synthetic speakers.")
+@click.option("--takes", default=10, show_default=True, help="Takes per speaker.")
+@click.option("--seconds", default=60.0, show_default=True, help="Length of each take.")
+@click.option("--seed", default=0, show_default=True, help="Random seed (same seed, same files).")
+def demo_corpus(root: Path, speakers: int, takes: int, seconds: float, seed: int) -> None:
+    """Write the synthetic BEAT-layout demo corpus to ROOT."""
+    from .demo_corpus import write_demo_corpus
+    from .errors import InputError
+
+    if speakers < 1 or takes < 1 or seconds <= 0:
+        raise InputError("--speakers and --takes must be at least 1 and --seconds positive")
+    stems = write_demo_corpus(root, speakers=speakers, takes=takes, seconds=seconds, seed=seed)
+    click.echo(f"wrote {len(stems)} takes ({len(stems) * seconds / 60:.1f} min) to {root}")
+
+
+@main.command("build-db")
+@click.argument("corpus", type=click.Path(path_type=Path))
+@click.option(
+    "-o", "--out", type=click.Path(path_type=Path), help="Database file [db/<corpus>.h5]."
+)
+@click.option("--speakers", help="Only these speaker ids, e.g. 2,4.")
+@click.option("--types", default="0", show_default=True, help="BEAT take types (0 = speech).")
+@click.option(
+    "--split", default="beat", show_default=True, help="beat, qpgesture, or a split file."
+)
+@click.option(
+    "--preset",
+    type=click.Choice(["tiny", "cpu", "paper"]),
+    default="cpu",
+    show_default=True,
+    help="Model sizes and training length.",
+)
+@click.option("--epochs", type=int, help="Override the preset's VQ-VAE epochs.")
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@click.option("--seed", default=0, show_default=True)
+@click.option("--resume", is_flag=True, help="Reuse the finished stages of an interrupted build.")
+@click.option(
+    "--qpgesture-compat-euler",
+    "compat_euler",
+    is_flag=True,
+    help="Read rotation columns as the reference did (ZXY on file order).",
+)
+def build_db(
+    corpus: Path,
+    out: Path | None,
+    speakers: str | None,
+    types: str,
+    split: str,
+    preset: str,
+    epochs: int | None,
+    device: str,
+    seed: int,
+    resume: bool,
+    compat_euler: bool,
+) -> None:
+    """Quantize a corpus into a gesture database (one HDF5 file)."""
+    from .build import build_database
+
+    if log.level > logging.INFO:
+        log.setLevel(logging.INFO)  # one line per stage is part of the output
+    report = build_database(
+        corpus,
+        out=out,
+        speakers=_int_list(speakers),
+        types=tuple(_int_list(types) or [0]),
+        split=split,
+        preset=preset,
+        epochs=epochs,
+        device=device,
+        seed=seed,
+        resume=resume,
+        compat_euler=compat_euler,
+        progress=sys.stderr.isatty(),
+    )
+    total = sum(report.stage_seconds.values())
+    takes = ", ".join(f"{k} {v}" for k, v in report.takes.items())
+    click.echo(f"wrote {report.path} ({takes} takes) in {total:.0f} s")
+
+
+@main.command()
+@click.argument("db", type=click.Path(path_type=Path))
+def info(db: Path) -> None:
+    """Describe a gesture database."""
+    from .database import describe_database, open_database
+
+    with open_database(db) as database:
+        for line in describe_database(database):
+            click.echo(line)
+
+
+@main.command()
+@click.argument("speech", type=click.Path(path_type=Path))
+@click.argument("transcript", required=False, type=click.Path(path_type=Path))
+@click.option("-o", "--out", required=True, type=click.Path(path_type=Path), help="BVH to write.")
+@click.option("--db", type=click.Path(path_type=Path), help="Database [$QPG_DB or db/*.h5].")
+@click.option("--seed", default=0, show_default=True, help="Initial database position.")
+@click.option("--no-audio", is_flag=True, help="Ablation: no audio matching.")
+@click.option("--no-text", is_flag=True, help="Ablation: no text matching.")
+@click.option("--no-phase", is_flag=True, help="Ablation: no phase guidance.")
+@click.option(
+    "--engine", type=click.Choice(["fast", "reference"]), default="fast", show_default=True
+)
+@click.option("--fps", default=60.0, show_default=True, help="Output frame rate.")
+@click.option("--trace", type=click.Path(path_type=Path), help="JSON saying why each step won.")
+@click.option("--render", "render_to", type=click.Path(path_type=Path), help="Also render a video.")
+def match(
+    speech: Path,
+    transcript: Path | None,
+    out: Path,
+    db: Path | None,
+    seed: int,
+    no_audio: bool,
+    no_text: bool,
+    no_phase: bool,
+    engine: str,
+    fps: float,
+    trace: Path | None,
+    render_to: Path | None,
+) -> None:
+    """Generate gestures for SPEECH (and its TRANSCRIPT) as a BVH file."""
+    from .errors import InputError
+    from .match import match_speech
+
+    if fps <= 0:
+        raise InputError(f"--fps must be positive, not {fps}")
+    if render_to is not None:
+        from .atomic import check_writable
+
+        check_writable(render_to)
+    report = match_speech(
+        speech,
+        transcript,
+        out=out,
+        db=db,
+        seed=seed,
+        use_audio=not no_audio,
+        use_text=not no_text,
+        use_phase=not no_phase,
+        engine=engine,
+        fps=fps,
+        trace=trace,
+    )
+    won = [s.winner for s in report.result.steps]
+    counts = ", ".join(f"{m} {won.count(m)}" for m in sorted(set(won)))
+    click.echo(
+        f"wrote {report.out}: {report.n_frames} frames at {report.fps:g} fps "
+        f"({report.duration:.2f} s; steps won by {counts}) in {report.seconds['total']:.2f} s"
+    )
+    if render_to is not None:
+        from .render import render_video
+
+        timed = _words(transcript) if transcript is not None and not no_text else None
+        video = render_video([out], render_to, audio=speech, words=timed, log=lambda m: log.info(m))
+        click.echo(f"wrote {video.path}: {video.frames} frames, {video.duration:.2f} s")
+
+
+def _words(path: Path | None):
+    if path is None:
+        return None
+    from .transcript import read_transcript
+
+    transcript = read_transcript(path)
+    return transcript if transcript.timed else None
+
+
+@main.command()
+@click.argument("motion", type=click.Path(path_type=Path))
+@click.option("-o", "--out", type=click.Path(path_type=Path), help="Video (.mp4) or GIF to write.")
+@click.option("--audio", type=click.Path(path_type=Path), help="Speech to mux into the video.")
+@click.option(
+    "--words", type=click.Path(path_type=Path), help="Timed transcript for the time line."
+)
+@click.option(
+    "--compare", multiple=True, type=click.Path(path_type=Path), help="More BVH panels, in sync."
+)
+@click.option("--fps", default=30.0, show_default=True, help="Video frame rate.")
+@click.option("--size", default="960x540", show_default=True, help="Video size WxH.")
+@click.option("--gif", is_flag=True, help="Write an animated GIF (no audio).")
+@click.option("--sheet", type=click.Path(path_type=Path), help="Also write a contact sheet PNG.")
+def render(
+    motion: Path,
+    out: Path | None,
+    audio: Path | None,
+    words: Path | None,
+    compare: tuple[Path, ...],
+    fps: float,
+    size: str,
+    gif: bool,
+    sheet: Path | None,
+) -> None:
+    """Render MOTION (a BVH) as a stick-figure video with its speech, or a contact sheet."""
+    from .errors import InputError
+    from .render import parse_size, render_sheet, render_video
+
+    if out is None and sheet is None:
+        raise InputError("nothing to write", hint="give -o OUT.mp4 and/or --sheet OUT.png")
+    dims = parse_size(size)
+    timed = _words(words)
+    if out is not None:
+        report = render_video(
+            [motion, *compare],
+            out,
+            audio=audio,
+            words=timed,
+            fps=fps,
+            size=dims,
+            gif=gif,
+            log=lambda m: log.info(m),
+        )
+        click.echo(f"wrote {report.path}: {report.frames} frames, {report.duration:.2f} s")
+    if sheet is not None:
+        path = render_sheet(motion, sheet, words=timed, log=lambda m: log.info(m))
+        click.echo(f"wrote {path}")

@@ -266,3 +266,61 @@ def open_database(
         h5.close()
         raise
     return GestureDatabase(path, h5)
+
+
+def _perplexity(counts: np.ndarray) -> float:
+    p = counts[counts > 0] / max(counts.sum(), 1)
+    return float(np.exp(-(p * np.log(p)).sum())) if p.size else 0.0
+
+
+def describe_database(db: GestureDatabase) -> list[str]:
+    """The report of ``qpg info``: takes, hours, codebook, model quality, audio and text tables."""
+    fps = float(db.config.get("feature_fps", 60))
+    lines = [
+        f"database  {db.path}",
+        f"schema    {db.schema_version} (written by qpg {db.qpg_version})",
+    ]
+    lines.append(f"corpus    fingerprint {db.fingerprint}, preset {db.config.get('preset', '?')}")
+    by: dict[tuple[str, int], list[int]] = {}
+    for t in db.takes:
+        by.setdefault((t.split, t.speaker), []).append(t.n_frames)
+    for split in ("train", "val", "test"):
+        rows = [(spk, f) for (s, spk), f in sorted(by.items()) if s == split]
+        if not rows:
+            lines.append(f"{split:<9} 0 takes")
+            continue
+        total = sum(sum(f) for _, f in rows)
+        per = ", ".join(f"speaker {spk}: {len(f)}" for spk, f in rows)
+        lines.append(
+            f"{split:<9} {sum(len(f) for _, f in rows)} takes, {total / fps / 3600:.2f} h ({per})"
+        )
+    usage = db.usage
+    used = int((usage > 0).sum())
+    lines.append(
+        f"codes     {len(db.codes)} searchable ({len(db.candidates)} continuation starts); "
+        f"codebook {used}/{len(usage)} used, perplexity {_perplexity(usage):.1f}"
+    )
+    vq = db.h5["models/vqvae"].attrs
+    if "val_error_deg" in vq:
+        split = vq.get("error_split", "val")
+        baseline = float(vq["baseline_error_deg"])
+        lines.append(
+            f"vq-vae    reconstruction error {float(vq['val_error_deg']):.2f}° per joint "
+            f"({split} takes; mean-pose baseline {baseline:.2f}°), "
+            f"{float(vq['val_error_norm']):.4f} in normalised units"
+        )
+    pae = db.h5["models/pae"].attrs
+    if "final_loss" in pae:
+        lines.append(
+            f"phase     PAE loss {float(pae['final_loss']):.4f}, window {pae.get('window', '?')}"
+        )
+    windows = db.audio_windows
+    tok = db.h5["audio/tokenizer"].attrs.get("name", "?")
+    distinct = len(np.unique(windows))
+    lines.append(f"audio     tokenizer {tok}, {distinct} distinct window symbols")
+    share = float(db.code_has_text.mean()) if len(db.code_has_text) else 0.0
+    lines.append(
+        f"text      {len(db.text_vectors)} distinct contexts, "
+        f"{share:.0%} of codes from takes with text"
+    )
+    return lines

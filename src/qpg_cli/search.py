@@ -38,6 +38,8 @@ import numpy as np
 from rapidfuzz.distance import Levenshtein
 from rapidfuzz.process import cdist
 
+from .models.audio_tokens import windows_to_strings
+
 CODES_PER_STEP = 4
 FREQ_WEIGHT_DEN = 20  # frequency weight 0.05 = 1 / 20
 PHASE_WINDOW = 8  # N_phase
@@ -56,19 +58,6 @@ def to_text_grid(vectors: np.ndarray) -> np.ndarray:
     return (np.round(np.asarray(vectors, dtype=np.float64) * TEXT_GRID) / TEXT_GRID).astype(
         np.float16
     )
-
-
-def windows_to_strings(windows: np.ndarray) -> list[str]:
-    """Symbol windows (N, W) as strings for rapidfuzz, one character per symbol.
-
-    Symbols are shifted by 0x10000 so that no symbol falls into the UTF-16 surrogate range.
-    """
-    windows = np.ascontiguousarray(windows, dtype=np.int64)
-    n, w = windows.shape
-    if n == 0:
-        return []
-    text = (windows + 0x10000).astype("<u4").tobytes().decode("utf-32-le")
-    return [text[i : i + w] for i in range(0, n * w, w)]
 
 
 @dataclass

@@ -1,0 +1,786 @@
+"""``qpg build-db``: learn the quantizers on a corpus and write one self-contained database.
+
+Stages (algorithm.md §1–§5, §6.1), each resumable after an interruption:
+
+1. ``features`` — every take's BVH to 60 fps rotation features (parallel over takes), cropped to
+   the shorter of motion and audio; normalisation statistics from the training takes.
+2. ``vqvae`` — the gesture VQ-VAE (validation-selected), every take encoded to codes; code
+   signatures, the code-distance matrix and code usage.
+3. ``phase`` — the periodic autoencoder; per-frame phase and amplitude of every training frame.
+4. ``audio`` — the audio tokenizer learnt from the training audio; per-code token windows.
+5. ``text`` — per-code word contexts from the transcripts, embedded once per distinct string.
+
+Only training takes become searchable; validation takes select models; test takes are recorded
+in ``/takes`` (with their codes, for evaluation) but never searchable.
+
+The build works in ``<db>.partial`` (an HDF5 scratch file that also holds the per-take features,
+so memory stays bounded by one take) and writes the final file under a temporary name that is
+renamed at the very end: an interrupted build never touches an earlier database.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from . import __version__
+from .atomic import atomic_path, check_writable
+from .audio import SAMPLE_RATE, load_audio
+from .bvh import format_hierarchy, read_bvh
+from .corpus import Take, discover_takes, split_takes
+from .database import FRAMES_PER_CODE, SCHEMA_VERSION, open_database
+from .errors import CorpusError, InputError, OutputError, QpgError
+from .features import FEATURE_FPS, mirror_features, motion_features, normalization_stats
+from .models import pae, vqvae
+from .models.audio_tokens import KMeansAudioTokenizer, audio_windows
+from .models.weights import save_module
+from .rotations import rotation_angle, rotation_project
+from .search import to_text_grid
+from .text import MODEL_NAME, SentenceEmbedder, code_contexts, embed_unique
+from .transcript import read_transcript
+
+log = logging.getLogger("qpg")
+
+STAGES = ("features", "vqvae", "phase", "audio", "text")
+SPLITS = ("train", "val", "test")
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Hyper-parameters of one build preset (see :data:`PRESETS`)."""
+
+    vq_width: int
+    vq_depth: int
+    codebook_size: int
+    vq_batch: int
+    vq_epochs: int
+    vq_lr: float
+    vq_betas: tuple[float, float]
+    vq_beta: float
+    vq_stride: int
+    pae_window: int
+    pae_batch: int
+    pae_epochs: int
+    pae_stride: int
+    pae_lr: float = 1e-4
+    pae_weight_decay: float = 1e-4
+    audio_entries: int = 320
+    audio_max_frames: int = 200_000
+    mirror: bool = True
+
+
+PRESETS: dict[str, Preset] = {
+    # Seconds on a small demo corpus: for tests and quick looks.
+    "tiny": Preset(
+        vq_width=32,
+        vq_depth=2,
+        codebook_size=128,
+        vq_batch=32,
+        vq_epochs=20,
+        vq_lr=5e-3,
+        vq_betas=(0.9, 0.99),
+        vq_beta=0.1,
+        vq_stride=32,
+        pae_window=61,
+        pae_batch=64,
+        pae_epochs=3,
+        pae_stride=8,
+        pae_lr=1e-3,
+        audio_max_frames=40_000,
+        mirror=False,
+    ),
+    # The default: the demo corpus at its defaults builds in a few minutes on 2 cores.
+    "cpu": Preset(
+        vq_width=128,
+        vq_depth=3,
+        codebook_size=512,
+        vq_batch=64,
+        vq_epochs=12,
+        vq_lr=3e-4,
+        vq_betas=(0.9, 0.99),
+        vq_beta=0.1,
+        vq_stride=32,
+        pae_window=121,
+        pae_batch=128,
+        pae_epochs=6,
+        pae_stride=6,
+        pae_lr=1e-3,
+    ),
+    # The paper's hyper-parameters (algorithm.md §2.4, §5.3): a GPU job.
+    "paper": Preset(
+        vq_width=512,
+        vq_depth=3,
+        codebook_size=512,
+        vq_batch=128,
+        vq_epochs=200,
+        vq_lr=1e-4,
+        vq_betas=(0.5, 0.98),
+        vq_beta=0.1,
+        vq_stride=32,
+        pae_window=240,
+        pae_batch=128,
+        pae_epochs=100,
+        pae_stride=1,
+    ),
+}
+
+
+@dataclass
+class BuildReport:
+    """What a build did, for the final summary."""
+
+    path: Path
+    takes: dict[str, int] = field(default_factory=dict)
+    hours: dict[str, float] = field(default_factory=dict)
+    stage_seconds: dict[str, float] = field(default_factory=dict)
+    summaries: dict[str, str] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+
+def default_output(corpus: str | os.PathLike[str]) -> Path:
+    """``db/<corpus folder name>.h5``."""
+    return Path("db") / f"{Path(corpus).resolve().name}.h5"
+
+
+def corpus_fingerprint(takes: list[Take]) -> str:
+    """SHA-256 over every used file's name, size and first megabyte (cheap, content-based)."""
+    h = hashlib.sha256()
+    for take in takes:
+        for path in (take.bvh, take.wav, take.transcript):
+            if path is None:
+                continue
+            h.update(path.name.encode())
+            h.update(str(path.stat().st_size).encode())
+            with open(path, "rb") as fh:
+                h.update(fh.read(1 << 20))
+        h.update(repr(take.span).encode())
+    return h.hexdigest()[:16]
+
+
+def _take_features(args: tuple[Take, bool]) -> tuple[np.ndarray, float]:
+    """Features of one take cropped to its audio (and span). Runs in a worker process."""
+    take, compat_euler = args
+    torch.set_num_threads(1)
+    motion = read_bvh(take.bvh)
+    feats = motion_features(motion, fps=FEATURE_FPS, compat_euler=compat_euler, path=take.bvh)
+    wav = load_audio(take.wav, sr=SAMPLE_RATE)
+    audio_seconds = len(wav) / SAMPLE_RATE
+    n = min(len(feats), int(audio_seconds * FEATURE_FPS))
+    start = 0
+    if take.span is not None:
+        start = int(round(take.span[0] * FEATURE_FPS))
+        if math.isfinite(take.span[1]):  # (start, inf) means "to the end of the take"
+            n = min(n, int(round(take.span[1] * FEATURE_FPS)))
+    return feats[start:n], audio_seconds
+
+
+def _take_audio(take: Take, n_frames: int) -> np.ndarray:
+    """The take's audio aligned with its cropped motion (same start, same length)."""
+    wav = load_audio(take.wav, sr=SAMPLE_RATE)
+    start = 0 if take.span is None else int(round(take.span[0] * SAMPLE_RATE))
+    n = int(round(n_frames * SAMPLE_RATE / FEATURE_FPS))
+    seg = wav[start : start + n]
+    if len(seg) < n:
+        seg = np.pad(seg, (0, n - len(seg)))
+    return seg
+
+
+def _take_words(take: Take, n_frames: int) -> list | None:
+    """Timed words of the take in the cropped time frame, or None without a transcript."""
+    if take.transcript is None:
+        return None
+    transcript = read_transcript(take.transcript)
+    if not transcript.timed:
+        return None
+    offset = 0.0 if take.span is None else take.span[0]
+    duration = n_frames / FEATURE_FPS
+    words = []
+    for w in transcript.words:
+        s, e = w.start - offset, w.end - offset
+        if e <= 0 or s >= duration:
+            continue
+        words.append(replace(w, start=max(s, 0.0), end=min(e, duration)))
+    return words
+
+
+class _Scratch:
+    """The ``<db>.partial`` scratch file: finished stages, per-take features, tables so far."""
+
+    def __init__(self, path: Path, config: dict, *, resume: bool) -> None:
+        self.path = path
+        if path.exists() and resume:
+            self.h5 = h5py.File(path, "a")
+            if self.h5.attrs.get("config", "") != json.dumps(config, sort_keys=True):
+                self.h5.close()
+                raise QpgError(
+                    "cannot resume: the unfinished build used other settings or corpus files",
+                    path=path,
+                    hint="run again without --resume to start over",
+                )
+        else:
+            if path.exists():
+                path.unlink()
+            self.h5 = h5py.File(path, "w")
+            self.h5.attrs["config"] = json.dumps(config, sort_keys=True)
+
+    def done(self, stage: str) -> bool:
+        return bool(self.h5.attrs.get(f"done:{stage}", False))
+
+    def mark(self, stage: str) -> None:
+        self.h5.attrs[f"done:{stage}"] = True
+        self.h5.flush()
+
+    def close(self) -> None:
+        self.h5.close()
+
+
+def _progress(total: int, desc: str, enabled: bool) -> tqdm:
+    return tqdm(
+        total=total, desc=desc, unit="it", disable=not enabled, leave=False, dynamic_ncols=True
+    )
+
+
+class _TrainingBar:
+    """One tqdm bar over all steps of all epochs, fed by ``progress(epoch, step, n)``."""
+
+    def __init__(self, desc: str, epochs: int, enabled: bool) -> None:
+        self.epochs = epochs
+        self.bar = tqdm(desc=desc, unit="step", disable=not enabled, leave=False)
+
+    def __call__(self, epoch: int, step: int, n_steps: int) -> None:
+        if self.bar.total is None:
+            self.bar.total = self.epochs * n_steps
+        self.bar.update()
+        self.bar.set_postfix_str(f"epoch {epoch}", refresh=False)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def build_database(
+    corpus: str | os.PathLike[str],
+    *,
+    out: str | os.PathLike[str] | None = None,
+    speakers: list[int] | None = None,
+    types: tuple[int, ...] = (0,),
+    split: str = "beat",
+    preset: str = "cpu",
+    epochs: int | None = None,
+    device: str = "cpu",
+    seed: int = 0,
+    resume: bool = False,
+    compat_euler: bool = False,
+    workers: int | None = None,
+    progress: bool = True,
+    warn: Callable[[str], None] | None = None,
+) -> BuildReport:
+    """Build a gesture database from a corpus folder.
+
+    Parameters
+    ----------
+    corpus : path
+        A folder of takes in BEAT layout (BVH + wav, TextGrid optional).
+    out : path, optional
+        Database file; default ``db/<corpus folder name>.h5``. Checked for writability first.
+    speakers, types : filters on the BEAT names (default: every speaker, type 0 = speech).
+    split : {"beat", "qpgesture"} or a split-file path
+    preset : {"tiny", "cpu", "paper"}
+    epochs : int, optional
+        Overrides the preset's VQ-VAE epochs (the PAE gets half as many, at least 1).
+    device : {"cpu", "cuda"}
+    seed : int
+        Seeds every random choice of the build.
+    resume : bool
+        Reuse the finished stages of an interrupted build with the same settings.
+    compat_euler : bool
+        Read rotation channels the way the reference did (file columns as ZXY).
+
+    Returns
+    -------
+    BuildReport
+    """
+    warn = warn or (lambda msg: log.warning(msg))
+    if preset not in PRESETS:
+        raise InputError(f"unknown preset {preset!r}", hint=f"choose one of {', '.join(PRESETS)}")
+    cfg = PRESETS[preset]
+    if epochs is not None:
+        if epochs < 1:
+            raise InputError(f"--epochs must be at least 1, not {epochs}")
+        cfg = replace(cfg, vq_epochs=epochs, pae_epochs=max(1, epochs // 2))
+    if device == "cuda" and not torch.cuda.is_available():
+        raise InputError("--device cuda was asked for but no CUDA device is available")
+    if device not in ("cpu", "cuda"):
+        raise InputError(f"unknown device {device!r}", hint="use cpu or cuda")
+    out_path = check_writable(out if out is not None else default_output(corpus))
+    scratch_path = out_path.with_name(out_path.name + ".partial")
+    try:
+        check_writable(scratch_path)
+    except OutputError:
+        raise
+    corpus = Path(corpus)
+    if not corpus.is_dir():
+        raise CorpusError("is not a folder", path=corpus, hint="give the corpus root folder")
+
+    takes = discover_takes(corpus, speakers=speakers, types=types, warn=warn)
+    splits = split_takes(takes, rule=split, warn=warn)
+    if not splits.get("train"):
+        raise CorpusError(
+            f"no training takes after the {split!r} split "
+            f"(speakers {speakers or 'all'}, types {list(types)})",
+            path=corpus,
+            hint="check the names and the --split rule, or give a split file",
+        )
+    ordered: list[tuple[str, Take]] = [(s, t) for s in SPLITS for t in splits.get(s, [])]
+    config = {
+        "preset": preset,
+        "hyper_parameters": asdict(cfg),
+        "seed": seed,
+        "split": str(split),
+        "speakers": speakers,
+        "types": list(types),
+        "compat_euler": compat_euler,
+        "feature_fps": FEATURE_FPS,
+        "frames_per_code": FRAMES_PER_CODE,
+        "text_model": MODEL_NAME,
+        "fingerprint": corpus_fingerprint([t for _, t in ordered]),
+        "takes": {s: len(splits.get(s, [])) for s in SPLITS},
+    }
+    report = BuildReport(path=out_path)
+    report.takes = dict(config["takes"])
+    torch.manual_seed(seed)
+    # Flush-to-zero is a per-thread CPU flag and PyTorch sets it on the calling thread only: its
+    # worker threads would grind through the denormal gradients of near-constant channels (one
+    # epoch 30x slower, measured). Small models train faster on one thread anyway.
+    threads = torch.get_num_threads()
+    torch.set_flush_denormal(True)
+    if device == "cpu":
+        torch.set_num_threads(1)
+    scratch = _Scratch(scratch_path, config, resume=resume)
+    try:
+        _run_stages(scratch, ordered, cfg, config, report, device, seed, workers, progress, warn)
+        _write_final(scratch, out_path, ordered, config)
+    except BaseException:
+        scratch.close()
+        raise
+    finally:
+        torch.set_num_threads(threads)
+    scratch.close()
+    scratch_path.unlink()
+    return report
+
+
+def _timed(report: BuildReport, stage: str, fn: Callable[[], str]) -> None:
+    t0 = time.perf_counter()
+    summary = fn()
+    seconds = time.perf_counter() - t0
+    report.stage_seconds[stage] = seconds
+    report.summaries[stage] = summary
+    log.info("%-8s %6.1f s  %s", stage, seconds, summary)
+
+
+def _reconstruction_quality(
+    model: vqvae.GestureVQVAE, takes: list[np.ndarray], mean: np.ndarray, std: np.ndarray
+) -> dict[str, float]:
+    """Reconstruction error of whole takes through the VQ-VAE, against the mean-pose baseline.
+
+    Errors are the mean geodesic angle per joint and frame (degrees, after projecting decoded
+    matrices to rotations), and the mean 9-D matrix error in normalised units.
+    """
+    errs, base, norm_errs = [], [], []
+    mean_pose = rotation_project(mean.reshape(15, 3, 3).astype(np.float64))
+    for x in takes:
+        codes = vqvae.encode_sequence(model, ((x - mean) / std).astype(np.float32))
+        y = vqvae.decode_codes(model, codes)[: len(x)]
+        norm_errs.append(
+            np.linalg.norm((y - (x - mean) / std).reshape(len(x), 15, 9), axis=-1).mean()
+        )
+        rec = rotation_project((y * std + mean).reshape(-1, 15, 3, 3).astype(np.float64))
+        true = x.reshape(-1, 15, 3, 3)
+        errs.append(rotation_angle(rec, true).mean())
+        base.append(rotation_angle(np.broadcast_to(mean_pose, true.shape), true).mean())
+    return {
+        "val_error_deg": float(np.mean(errs)),
+        "baseline_error_deg": float(np.mean(base)),
+        "val_error_norm": float(np.mean(norm_errs)),
+    }
+
+
+def _run_stages(
+    scratch: _Scratch,
+    ordered: list[tuple[str, Take]],
+    cfg: Preset,
+    config: dict,
+    report: BuildReport,
+    device: str,
+    seed: int,
+    workers: int | None,
+    progress: bool,
+    warn: Callable[[str], None],
+) -> None:
+    h5 = scratch.h5
+    train_ids = [i for i, (s, _) in enumerate(ordered) if s == "train"]
+    val_ids = [i for i, (s, _) in enumerate(ordered) if s == "val"]
+
+    def feats(i: int) -> np.ndarray:
+        return h5[f"work/features/{i}"][()]
+
+    def norm(i: int) -> np.ndarray:
+        return ((feats(i) - h5["gesture/norm_mean"][()]) / h5["gesture/norm_std"][()]).astype(
+            np.float32
+        )
+
+    # 1. features --------------------------------------------------------------------------
+    def stage_features() -> str:
+        g = h5.require_group("work/features")
+        todo = [i for i in range(len(ordered)) if str(i) not in g]
+        n_workers = workers or min(2, os.cpu_count() or 1)
+        bar = _progress(len(todo), "features", progress)
+        jobs = [(ordered[i][1], bool(config["compat_euler"])) for i in todo]
+        if n_workers > 1 and len(todo) > 1:
+            with ProcessPoolExecutor(max_workers=n_workers) as pool:
+                results: Iterator = pool.map(_take_features, jobs)
+                for i, (f, _) in zip(todo, results, strict=True):
+                    g.create_dataset(str(i), data=f)
+                    bar.update()
+        else:
+            for i, job in zip(todo, jobs, strict=True):
+                g.create_dataset(str(i), data=_take_features(job)[0])
+                bar.update()
+        bar.close()
+        short = [ordered[i][1].stem for i in range(len(ordered)) if len(g[str(i)]) < 8 * 5]
+        if short:
+            raise CorpusError(
+                f"takes shorter than 0.7 s after cropping to their audio: {', '.join(short)}",
+                hint="remove them or check that BVH and wav belong together",
+            )
+        mean, std = normalization_stats((g[str(i)][()] for i in train_ids), min_std=0.01)
+        gg = h5.require_group("gesture")
+        for name, arr in (("norm_mean", mean), ("norm_std", std)):
+            if name in gg:
+                del gg[name]
+            gg.create_dataset(name, data=arr.astype(np.float32))
+        frames = {s: 0 for s in SPLITS}
+        for i, (s, _) in enumerate(ordered):
+            frames[s] += len(g[str(i)])
+        report.hours = {s: frames[s] / FEATURE_FPS / 3600 for s in SPLITS}
+        return ", ".join(f"{s} {report.hours[s] * 60:.1f} min" for s in SPLITS)
+
+    # 2. VQ-VAE ----------------------------------------------------------------------------
+    def stage_vqvae() -> str:
+        train_seq = [norm(i) for i in train_ids]
+        if cfg.mirror:
+            mean, std = h5["gesture/norm_mean"][()], h5["gesture/norm_std"][()]
+            train_seq += [
+                (
+                    (mirror_features(feats(i), compat_euler=bool(config["compat_euler"])) - mean)
+                    / std
+                ).astype(np.float32)
+                for i in train_ids
+            ]
+        val_seq = [norm(i) for i in val_ids]
+        train_w = vqvae.make_windows(train_seq, length=240, stride=cfg.vq_stride)
+        val_w = vqvae.make_windows(val_seq, length=240, stride=240) if val_seq else None
+        if len(train_w) == 0:
+            raise CorpusError("no training take is 4 s long or more; the VQ-VAE needs 240 frames")
+        del train_seq
+        bar = _TrainingBar("vq-vae", cfg.vq_epochs, progress)
+        model, history = vqvae.train_vqvae(
+            train_w,
+            val_w,
+            width=cfg.vq_width,
+            depth=cfg.vq_depth,
+            codebook_size=cfg.codebook_size,
+            beta=cfg.vq_beta,
+            lr=cfg.vq_lr,
+            betas=cfg.vq_betas,
+            batch_size=cfg.vq_batch,
+            epochs=cfg.vq_epochs,
+            seed=seed,
+            device=device,
+            progress=bar,
+            log=log.debug,
+        )
+        bar.close()
+        model = model.to("cpu").eval()
+        mg = h5.require_group("models")
+        if "vqvae" in mg:
+            del mg["vqvae"]
+        save_module(mg.create_group("vqvae"), model, config=model.config)
+        mg["vqvae"].attrs["history"] = json.dumps(history)
+        # Encode every take (all splits) in one pass each; searchable tables from training takes.
+        all_codes, n_codes = [], []
+        for i, (s, _) in enumerate(ordered):
+            c = vqvae.encode_sequence(model, norm(i))
+            if s == "train":  # whole codes only: code p covers frames 8p..8p+7
+                c = c[: len(feats(i)) // FRAMES_PER_CODE]
+            all_codes.append(c)
+            n_codes.append(len(c))
+        tg = h5.require_group("work/codes")
+        for i, c in enumerate(all_codes):
+            if str(i) in tg:
+                del tg[str(i)]
+            tg.create_dataset(str(i), data=c.astype(np.int16))
+        train_codes = np.concatenate([all_codes[i] for i in train_ids])
+        k = cfg.codebook_size
+        usage = np.bincount(train_codes, minlength=k)
+        sig = vqvae.code_signatures(model, codebook_size=k)
+        dist = np.linalg.norm(sig[:, None, :] - sig[None, :, :], axis=-1).astype(np.float32)
+        gg = h5.require_group("gesture")
+        for name, arr in (("signatures", sig.astype(np.float32)), ("code_distance", dist)):
+            if name in gg:
+                del gg[name]
+            gg.create_dataset(name, data=arr)
+        if "usage" in gg:
+            del gg["usage"]
+        gg.create_dataset("usage", data=usage.astype(np.int64))
+        quality = _reconstruction_quality(
+            model,
+            [feats(i) for i in (val_ids or train_ids)],
+            h5["gesture/norm_mean"][()],
+            h5["gesture/norm_std"][()],
+        )
+        mg["vqvae"].attrs.update(quality)
+        mg["vqvae"].attrs["error_split"] = "val" if val_ids else "train"
+        used = int((usage > 0).sum())
+        return (
+            f"{len(train_w)} windows, {used}/{k} codes used, reconstruction error "
+            f"{quality['val_error_deg']:.2f}° (mean pose {quality['baseline_error_deg']:.2f}°)"
+        )
+
+    # 3. phase -----------------------------------------------------------------------------
+    def stage_phase() -> str:
+        train_seq = [norm(i) for i in train_ids]
+        val_seq = [norm(i) for i in val_ids]
+        bar = _TrainingBar("phase", cfg.pae_epochs, progress)
+        model, history = pae.train_pae(
+            train_seq,
+            val_seq or None,
+            window=cfg.pae_window,
+            phases=8,
+            lr=cfg.pae_lr,
+            weight_decay=cfg.pae_weight_decay,
+            batch_size=cfg.pae_batch,
+            epochs=cfg.pae_epochs,
+            stride=cfg.pae_stride,
+            seed=seed,
+            device=device,
+            progress=bar,
+            log=log.debug,
+        )
+        bar.close()
+        model = model.to("cpu").eval()
+        mg = h5.require_group("models")
+        if "pae" in mg:
+            del mg["pae"]
+        save_module(mg.create_group("pae"), model, config=model.config)
+        mg["pae"].attrs["history"] = json.dumps(history)
+        rows = []
+        bar = _progress(len(train_ids), "phase", progress)
+        for i in train_ids:
+            n = len(h5[f"work/codes/{i}"]) * FRAMES_PER_CODE
+            ph = pae.compute_phase(model, norm(i)[:n])
+            rows.append(np.concatenate([ph["phase"], ph["amplitude"]], axis=1).astype(np.float32))
+            bar.update()
+        bar.close()
+        pg = h5.require_group("phase")
+        if "features" in pg:
+            del pg["features"]
+        pg.create_dataset("features", data=np.concatenate(rows))
+        last = history[-1] if history else {}
+        return (
+            f"window {cfg.pae_window}, loss {last.get('val_loss', last.get('train_loss', 0)):.4f}"
+        )
+
+    # 4. audio -----------------------------------------------------------------------------
+    def stage_audio() -> str:
+        def n_frames(i: int) -> int:
+            return len(h5[f"work/codes/{i}"]) * FRAMES_PER_CODE
+
+        def train_audio() -> Iterator[np.ndarray]:
+            for i in train_ids:
+                yield _take_audio(ordered[i][1], n_frames(i))
+
+        tokenizer = KMeansAudioTokenizer.fit(
+            train_audio(), entries=cfg.audio_entries, seed=seed, max_frames=cfg.audio_max_frames
+        )
+        ag = h5.require_group("audio")
+        for name in ("tokenizer", "windows"):
+            if name in ag:
+                del ag[name]
+        tk = ag.create_group("tokenizer")
+        tk.attrs["name"] = tokenizer.name
+        for name, arr in tokenizer.to_arrays().items():
+            tk.create_dataset(name, data=arr)
+        windows, used = [], np.zeros((2, cfg.audio_entries), dtype=bool)
+        bar = _progress(len(train_ids), "audio", progress)
+        for i in train_ids:
+            tokens = tokenizer.tokenize(_take_audio(ordered[i][1], n_frames(i)))
+            for g in range(2):
+                used[g, tokens[:, g]] = True
+            windows.append(
+                audio_windows(tokens, n_codes=len(h5[f"work/codes/{i}"]), entries=tokenizer.entries)
+            )
+            bar.update()
+        bar.close()
+        ag.create_dataset(
+            "windows",
+            data=np.concatenate(windows).astype(np.int32),
+            compression="gzip",
+            shuffle=True,
+        )
+        return f"tokens used per group {used[0].sum()}/{cfg.audio_entries}, {used[1].sum()}"
+
+    # 5. text ------------------------------------------------------------------------------
+    def stage_text() -> str:
+        contexts: list[str] = []
+        has_text: list[np.ndarray] = []
+        missing = 0
+        for i in train_ids:
+            take = ordered[i][1]
+            n = len(h5[f"work/codes/{i}"])
+            words = _take_words(take, n * FRAMES_PER_CODE)
+            if words is None:
+                missing += 1
+                contexts += [""] * n
+                has_text.append(np.zeros(n, dtype=bool))
+            else:
+                contexts += code_contexts(words, n_codes=n)
+                has_text.append(np.ones(n, dtype=bool))
+        if missing:
+            warn(f"{missing} training take(s) without a timed transcript: built with empty text")
+            report.warnings.append(f"{missing} takes without text")
+        vectors, index = embed_unique(contexts, SentenceEmbedder())
+        tg = h5.require_group("text")
+        for name in ("vectors", "index", "has_text"):
+            if name in tg:
+                del tg[name]
+        tg.create_dataset("vectors", data=to_text_grid(vectors.astype(np.float32)))
+        tg.create_dataset("index", data=index.astype(np.int32))
+        tg.create_dataset("has_text", data=np.concatenate(has_text))
+        tg.attrs["model"] = MODEL_NAME
+        share = float(np.mean([c != "" for c in contexts])) if contexts else 0.0
+        return f"{len(vectors)} distinct contexts, {share:.0%} of codes have words"
+
+    for stage, fn in zip(
+        STAGES, (stage_features, stage_vqvae, stage_phase, stage_audio, stage_text), strict=True
+    ):
+        if scratch.done(stage):
+            log.info("%-8s reused from the unfinished build", stage)
+            continue
+        _timed(report, stage, fn)
+        scratch.mark(stage)
+
+
+def _write_final(
+    scratch: _Scratch, out_path: Path, ordered: list[tuple[str, Take]], config: dict
+) -> None:
+    """Assemble the final database from the scratch file; atomic rename at the end."""
+    h5 = scratch.h5
+    n = len(ordered)
+    codes = [h5[f"work/codes/{i}"][()].astype(np.int16) for i in range(n)]
+    n_codes = np.array([len(c) for c in codes], dtype=np.int64)
+    n_frames = np.array([len(h5[f"work/features/{i}"]) for i in range(n)], dtype=np.int64)
+    code_start = np.concatenate([[0], np.cumsum(n_codes)[:-1]]).astype(np.int64)
+    is_train = np.array([s == "train" for s, _ in ordered])
+    db_start = np.full(n, -1, dtype=np.int64)
+    running = 0
+    take_of_code, position = [], []
+    for i in range(n):
+        if is_train[i]:
+            db_start[i] = running
+            running += n_codes[i]
+            take_of_code.append(np.full(n_codes[i], i, dtype=np.int32))
+            position.append(np.arange(n_codes[i], dtype=np.int32))
+    take_of_code = np.concatenate(take_of_code)
+    position = np.concatenate(position)
+    lengths = n_codes[take_of_code]
+    candidates = np.flatnonzero(position + 4 <= lengths).astype(np.int64)
+    train_codes = np.concatenate([codes[i] for i in range(n) if is_train[i]])
+
+    first_train = next(t for s, t in ordered if s == "train")
+    template = read_bvh(first_train.bvh)
+
+    with atomic_path(out_path) as tmp:
+        with h5py.File(tmp, "w") as out:
+            _write_tables(
+                out,
+                h5,
+                ordered,
+                config,
+                template,
+                first_train.stem,
+                codes,
+                n_codes,
+                n_frames,
+                code_start,
+                db_start,
+                train_codes,
+                take_of_code,
+                position,
+                candidates,
+            )
+        # Validate before the rename: a database that does not open is never left behind.
+        with open_database(tmp):
+            pass
+
+
+def _write_tables(
+    out: h5py.File,
+    h5: h5py.File,
+    ordered: list[tuple[str, Take]],
+    config: dict,
+    template,
+    source: str,
+    codes: list[np.ndarray],
+    n_codes: np.ndarray,
+    n_frames: np.ndarray,
+    code_start: np.ndarray,
+    db_start: np.ndarray,
+    train_codes: np.ndarray,
+    take_of_code: np.ndarray,
+    position: np.ndarray,
+    candidates: np.ndarray,
+) -> None:
+    """Write every group of the final database (layout: docs/db-format.md)."""
+    out.attrs["schema_version"] = SCHEMA_VERSION
+    out.attrs["qpg_version"] = __version__
+    out.attrs["config"] = json.dumps(config, sort_keys=True)
+    tg = out.create_group("takes")
+    tg.create_dataset(
+        "stem", data=np.array([t.stem for _, t in ordered], dtype=h5py.string_dtype())
+    )
+    tg.create_dataset("split", data=np.array([s for s, _ in ordered], dtype=h5py.string_dtype()))
+    speakers = [t.name.speaker if t.name is not None else -1 for _, t in ordered]
+    tg.create_dataset("speaker", data=np.array(speakers, dtype=np.int64))
+    tg.create_dataset("n_frames", data=n_frames)
+    tg.create_dataset("n_codes", data=n_codes)
+    tg.create_dataset("code_start", data=code_start)
+    tg.create_dataset("db_start", data=db_start)
+    tg.create_dataset("codes", data=np.concatenate(codes), compression="gzip", shuffle=True)
+    gg = out.create_group("gesture")
+    for name in ("norm_mean", "norm_std", "signatures", "code_distance", "usage"):
+        h5.copy(h5[f"gesture/{name}"], gg, name)
+    gg.create_dataset("codes", data=train_codes, compression="gzip", shuffle=True)
+    gg.create_dataset("take", data=take_of_code, compression="gzip", shuffle=True)
+    gg.create_dataset("position", data=position, compression="gzip", shuffle=True)
+    gg.create_dataset("candidates", data=candidates, compression="gzip", shuffle=True)
+    for group in ("phase", "audio", "text", "models"):
+        h5.copy(h5[group], out, group)
+    sk = out.create_group("skeleton")
+    sk.create_dataset("hierarchy", data="\n".join(format_hierarchy(template.skeleton)))
+    sk.create_dataset("rest", data=template.values[0].astype(np.float32))
+    sk.attrs["frame_time"] = 1.0 / FEATURE_FPS
+    sk.attrs["source"] = source

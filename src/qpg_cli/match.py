@@ -1,0 +1,246 @@
+"""``qpg match``: from a speech recording (and its transcript) to gestures, as BVH.
+
+The input's own audio and text drive the search (the reference's "own audio" path ignored the
+audio, algorithm.md §6.7): the audio goes through the database's own tokenizer, the transcript
+through the same sentence model and context rule as the database. Any length in gives exactly that
+length out: the search runs continuously over the whole utterance, the last partial step is padded
+and the output trimmed to ``round(duration · fps)`` frames.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .align import align_transcript
+from .atomic import atomic_text, check_writable
+from .audio import SAMPLE_RATE, load_audio
+from .bvh import write_bvh
+from .database import FRAMES_PER_CODE, GestureDatabase, locate_database, open_database
+from .decode import decode_motion
+from .features import FEATURE_FPS
+from .models.audio_tokens import audio_windows, tokenizer_from_arrays
+from .search import ENGINES, Query, SearchResult, SearchTables, search_codes, to_text_grid
+from .text import SentenceEmbedder, code_contexts, embed_unique
+from .transcript import Transcript, read_transcript
+
+log = logging.getLogger("qpg")
+
+CODE_SECONDS = FRAMES_PER_CODE / FEATURE_FPS
+
+
+@dataclass
+class MatchReport:
+    """What ``match_speech`` did: sizes, choices and timings."""
+
+    out: Path
+    duration: float
+    fps: float
+    n_frames: int
+    n_codes: int
+    aligner: str | None
+    result: SearchResult
+    seconds: dict[str, float] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+
+def load_search_tables(db: GestureDatabase) -> SearchTables:
+    """The path-independent search tables of a database."""
+    return SearchTables(
+        codes=db.codes,
+        candidates=db.candidates,
+        code_distance=db.code_distance,
+        usage=db.usage,
+        phase=db.phase,
+        audio_windows=db.audio_windows,
+        text_vectors=db.text_vectors.astype(np.float32),
+        text_index=db.text_index,
+    )
+
+
+def load_tokenizer(db: GestureDatabase):
+    """The database's audio tokenizer."""
+    g = db.h5["audio/tokenizer"]
+    return tokenizer_from_arrays(str(g.attrs["name"]), {k: g[k][()] for k in g})
+
+
+def speech_query(
+    db: GestureDatabase,
+    wav: np.ndarray,
+    transcript: Transcript | None,
+    *,
+    embedder: SentenceEmbedder | None = None,
+) -> Query:
+    """Per-code query features of an utterance: audio windows and text context vectors."""
+    duration = len(wav) / SAMPLE_RATE
+    n_codes = max(1, -(-max(1, int(round(duration * FEATURE_FPS))) // FRAMES_PER_CODE))
+    tokenizer = load_tokenizer(db)
+    windows = audio_windows(tokenizer.tokenize(wav), n_codes=n_codes, entries=tokenizer.entries)
+    vectors = None
+    if transcript is not None:
+        contexts = code_contexts(list(transcript.words), n_codes=n_codes)
+        unique, index = embed_unique(contexts, embedder or SentenceEmbedder())
+        vectors = to_text_grid(unique.astype(np.float32)).astype(np.float32)[index]
+    return Query(n_codes=n_codes, audio_windows=windows, text_vectors=vectors)
+
+
+def _trace(
+    report: MatchReport, db: GestureDatabase, seed: int, flags: dict[str, bool], engine: str
+) -> dict:
+    takes = db.takes
+    steps = []
+    for st in report.result.steps:
+        take = takes[int(db.code_take[st.position])]
+        q = int(db.code_position[st.position])
+        steps.append(
+            {
+                "step": st.index,
+                "start": round(st.query_code * CODE_SECONDS, 4),
+                "end": round(min((st.query_code + 4) * CODE_SECONDS, report.duration), 4),
+                "winner": st.winner,
+                "take": take.stem,
+                "take_time": round(q * CODE_SECONDS, 4),
+                "codes": st.codes,
+                "audio_distance": st.audio_distance,
+                "text_distance": None if st.text_distance is None else round(st.text_distance, 6),
+                "phase_distance": None
+                if st.phase_distances is None
+                else {k: round(v, 6) for k, v in st.phase_distances.items()},
+            }
+        )
+    return {
+        "qpg_version": __version__,
+        "database": str(db.path),
+        "database_fingerprint": db.fingerprint,
+        "audio_duration": round(report.duration, 6),
+        "fps": report.fps,
+        "frames": report.n_frames,
+        "codes": report.n_codes,
+        "seed": seed,
+        "engine": engine,
+        "aligner": report.aligner,
+        **{f"use_{k}": v for k, v in flags.items()},
+        "steps": steps,
+    }
+
+
+def match_speech(
+    speech: str | os.PathLike[str],
+    transcript: str | os.PathLike[str] | None = None,
+    *,
+    out: str | os.PathLike[str],
+    db: str | os.PathLike[str] | None = None,
+    seed: int = 0,
+    use_audio: bool = True,
+    use_text: bool = True,
+    use_phase: bool = True,
+    engine: str = "fast",
+    fps: float = FEATURE_FPS,
+    trace: str | os.PathLike[str] | None = None,
+    warn: Callable[[str], None] | None = None,
+) -> MatchReport:
+    """Generate gestures for a speech recording and write them as BVH.
+
+    Parameters
+    ----------
+    speech : path
+        Audio in any format soundfile decodes (resampled to 16 kHz mono).
+    transcript : path, optional
+        TextGrid, TSV or gentle JSON with word times, or plain text (aligned to the speech).
+        Without it the text branch is off.
+    out : path
+        The BVH to write (atomically; checked for writability before any work).
+    db : path, optional
+        The database; else ``$QPG_DB``, else the only ``*.h5`` in ``./db/``.
+    seed : int
+        Fixes the initial database position; same inputs and seed give a byte-identical BVH.
+    use_audio, use_text, use_phase : bool
+        Ablations (``--no-audio``, ``--no-text``, ``--no-phase``).
+    engine : {"fast", "reference"}
+    fps : float
+        Output frame rate.
+    trace : path, optional
+        A JSON file saying, per step, what was chosen and why.
+
+    Returns
+    -------
+    MatchReport
+    """
+    warn = warn or (lambda msg: log.warning(msg))
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {ENGINES}")
+    if not fps > 0:
+        raise ValueError("fps must be positive")
+    out = check_writable(out)
+    if trace is not None:
+        trace = check_writable(trace)
+    t0 = time.perf_counter()
+    seconds: dict[str, float] = {}
+    database = open_database(locate_database(db))
+    with database:
+        wav = load_audio(speech, sr=SAMPLE_RATE)
+        duration = len(wav) / SAMPLE_RATE
+        seconds["load"] = time.perf_counter() - t0
+        warnings: list[str] = []
+        aligner = None
+        words = None
+        if transcript is not None and use_text:
+            t1 = time.perf_counter()
+            words = read_transcript(transcript)
+            words, aligner = align_transcript(words, wav, sr=SAMPLE_RATE)
+            words, dropped = words.clip(duration)
+            if dropped:
+                msg = f"{dropped} transcript word(s) lie past the end of the audio and were clipped"
+                warn(msg)
+                warnings.append(msg)
+            log.info("transcript: %d words, timing by %s", len(words.words), aligner)
+            seconds["align"] = time.perf_counter() - t1
+        elif use_text:
+            log.info("no transcript: text branch off, phase chooses between audio candidates")
+        t1 = time.perf_counter()
+        query = speech_query(database, wav, words)
+        seconds["features"] = time.perf_counter() - t1
+        t1 = time.perf_counter()
+        tables = load_search_tables(database)
+        seconds["tables"] = time.perf_counter() - t1
+        t1 = time.perf_counter()
+        result = search_codes(
+            tables,
+            query,
+            seed=seed,
+            use_audio=use_audio,
+            use_text=use_text,
+            use_phase=use_phase,
+            engine=engine,
+        )
+        seconds["search"] = time.perf_counter() - t1
+        t1 = time.perf_counter()
+        motion = decode_motion(database, result.codes, duration=duration, fps=fps)
+        write_bvh(out, motion)
+        seconds["decode"] = time.perf_counter() - t1
+        report = MatchReport(
+            out=Path(out),
+            duration=duration,
+            fps=fps,
+            n_frames=motion.num_frames,
+            n_codes=query.n_codes,
+            aligner=aligner,
+            result=result,
+            seconds=seconds,
+            warnings=warnings,
+        )
+        if trace is not None:
+            flags = {"audio": use_audio, "text": words is not None, "phase": use_phase}
+            with atomic_text(trace) as fh:
+                json.dump(_trace(report, database, seed, flags, engine), fh, indent=1)
+                fh.write("\n")
+    seconds["total"] = time.perf_counter() - t0
+    return report

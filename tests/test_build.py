@@ -1,0 +1,198 @@
+"""``qpg build-db``: the database a user gets, its quality, and every refusal."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from rapidfuzz.distance import Levenshtein
+
+from qpg_cli import build as build_module
+from qpg_cli.build import build_database
+from qpg_cli.cli import main
+from qpg_cli.database import GROUPS, SCHEMA_VERSION, open_database
+from qpg_cli.demo_corpus import write_demo_corpus
+from qpg_cli.errors import CorpusError, DatabaseError, OutputError
+from qpg_cli.match import load_tokenizer
+from qpg_cli.transcript import read_transcript
+
+
+@pytest.fixture(scope="module")
+def small_corpus(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Three 8-s takes (train, val, test): enough for quick builds of the refusal tests."""
+    root = tmp_path_factory.mktemp("small") / "small"
+    write_demo_corpus(root, speakers=1, takes=3, seconds=8.0, seed=3)
+    return root
+
+
+def test_database_has_every_table_and_only_training_takes_are_searchable(demo_db):
+    with open_database(demo_db) as db:
+        assert all(g in db.h5 for g in GROUPS)
+        splits = [t.split for t in db.takes]
+        assert splits.count("train") == 8 and splits.count("val") == 1 and splits.count("test") == 1
+        searchable = {db.takes[i].split for i in np.unique(db.code_take)}
+        assert searchable == {"train"}
+        assert all(t.db_start == -1 for t in db.takes if t.split != "train")
+        # test takes keep their codes, for evaluation
+        test = next(i for i, t in enumerate(db.takes) if t.split == "test")
+        assert len(db.take_codes(test)) == db.takes[test].n_codes > 0
+        p = len(db.codes)
+        assert db.phase.shape == (8 * p, 16)
+        assert db.audio_windows.shape == (p, 11)
+        assert db.text_index.shape == (p,)
+        assert db.text_index.max() < len(db.text_vectors)
+        config = db.config
+        assert config["preset"] == "tiny" and config["seed"] == 0
+        assert len(config["fingerprint"]) == 16
+
+
+def test_vqvae_beats_the_mean_pose_and_uses_many_codes(demo_db):
+    with open_database(demo_db) as db:
+        attrs = db.h5["models/vqvae"].attrs
+        assert attrs["error_split"] == "val"
+        assert attrs["val_error_deg"] < 0.8 * attrs["baseline_error_deg"]
+        assert int((db.usage > 0).sum()) > 10
+
+
+def test_reopening_gives_identical_tables(demo_db):
+    with open_database(demo_db) as a, open_database(demo_db) as b:
+        for name in ("codes", "candidates", "code_distance", "phase", "audio_windows"):
+            assert np.array_equal(getattr(a, name), getattr(b, name))
+        assert a.template.skeleton == b.template.skeleton
+
+
+def test_tokenizer_hears_the_same_word_as_closer_than_different_words(demo_db, demo_corpus):
+    with open_database(demo_db) as db:
+        tokenizer = load_tokenizer(db)
+    takes = sorted(demo_corpus.glob("*/*.wav"))[:3]
+    occurrences: dict[str, list[list[int]]] = {}
+    from qpg_cli.audio import load_audio
+
+    for wav_path in takes:
+        wav = load_audio(wav_path)
+        tokens = tokenizer.tokenize(wav)
+        symbols = (tokens[:, 0].astype(int) * 320 + tokens[:, 1]).tolist()
+        for w in read_transcript(wav_path.with_suffix(".TextGrid")).words:
+            seq = symbols[int(w.start * 100) : int(w.end * 100)]
+            if len(seq) >= 8:
+                occurrences.setdefault(w.text, []).append(seq)
+    words = [w for w, occ in occurrences.items() if len(occ) >= 2][:12]
+    assert len(words) >= 4
+    same = [Levenshtein.normalized_distance(*occurrences[w][:2]) for w in words]
+    different = [
+        Levenshtein.normalized_distance(occurrences[a][0], occurrences[b][0])
+        for i, a in enumerate(words)
+        for b in words[i + 1 :]
+    ]
+    assert np.mean(same) < np.mean(different) - 0.05
+
+
+def test_info_describes_the_database(demo_db):
+    result = CliRunner().invoke(main, ["info", str(demo_db)])
+    assert result.exit_code == 0, result.output
+    out = result.output
+    for needle in ("train", "test", "codebook", "perplexity", "reconstruction error", "°", "text"):
+        assert needle in out
+    assert f"schema    {SCHEMA_VERSION}" in out
+
+
+def test_no_usable_takes_names_the_folder_and_filters(tmp_path, small_corpus):
+    with pytest.raises(CorpusError) as info:
+        build_database(small_corpus, out=tmp_path / "x.h5", speakers=[99], preset="tiny")
+    message = str(info.value)
+    assert str(small_corpus) in message and "99" in message
+    result = CliRunner().invoke(
+        main, ["build-db", str(small_corpus), "-o", str(tmp_path / "x.h5"), "--speakers", "99"]
+    )
+    assert result.exit_code == 2
+    assert result.output.startswith("error: ") and result.output.count("\n") == 1
+    assert not (tmp_path / "x.h5").exists()
+
+
+def test_unwritable_output_is_refused_before_any_work(tmp_path, small_corpus, monkeypatch):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    monkeypatch.setattr(build_module, "discover_takes", lambda *a, **k: pytest.fail("worked"))
+    with pytest.raises(OutputError):
+        build_database(small_corpus, out=blocker / "db.h5", preset="tiny")
+
+
+def test_takes_without_transcript_build_with_empty_text_and_a_warning(tmp_path, small_corpus):
+    corpus = tmp_path / "corpus"
+    shutil.copytree(small_corpus, corpus)
+    for grid in corpus.glob("*/*.TextGrid"):
+        grid.unlink()
+    warnings: list[str] = []
+    out = tmp_path / "db.h5"
+    report = build_database(
+        corpus, out=out, preset="tiny", epochs=1, progress=False, warn=warnings.append
+    )
+    assert any("without a timed transcript" in w for w in warnings)
+    assert report.path == out
+    with open_database(out) as db:
+        assert not db.code_has_text.any()
+        assert len(db.text_vectors) == 1  # the empty context, embedded once
+
+
+def test_interrupted_build_keeps_the_old_database_and_resumes(tmp_path, small_corpus, monkeypatch):
+    out = tmp_path / "db.h5"
+    out.write_bytes(b"old database")
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(build_module.pae, "train_pae", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        build_database(small_corpus, out=out, preset="tiny", epochs=1, progress=False)
+    assert out.read_bytes() == b"old database"
+    partial = out.with_name(out.name + ".partial")
+    assert partial.exists()
+    monkeypatch.undo()
+    calls = []
+    original = build_module.vqvae.train_vqvae
+    monkeypatch.setattr(
+        build_module.vqvae,
+        "train_vqvae",
+        lambda *a, **k: calls.append(1) or original(*a, **k),
+    )
+    build_database(small_corpus, out=out, preset="tiny", epochs=1, progress=False, resume=True)
+    assert calls == []  # the finished VQ-VAE stage was reused
+    assert not partial.exists()
+    with open_database(out) as db:
+        assert len(db.codes) > 0
+
+
+def test_truncated_foreign_and_other_schema_databases_are_refused(tmp_path, demo_db):
+    truncated = tmp_path / "truncated.h5"
+    truncated.write_bytes(demo_db.read_bytes()[:4096])
+    with pytest.raises(DatabaseError, match="truncated"):
+        open_database(truncated)
+    foreign = tmp_path / "foreign.h5"
+    with h5py.File(foreign, "w") as f:
+        f["x"] = np.arange(3)
+    with pytest.raises(DatabaseError, match="not a qpg database"):
+        open_database(foreign)
+    text = tmp_path / "text.h5"
+    text.write_text("hello")
+    with pytest.raises(DatabaseError, match="not an HDF5 file"):
+        open_database(text)
+    other = tmp_path / "other.h5"
+    shutil.copy(demo_db, other)
+    with h5py.File(other, "a") as f:
+        f.attrs["schema_version"] = SCHEMA_VERSION + 1
+    with pytest.raises(DatabaseError) as info:
+        open_database(other)
+    assert str(SCHEMA_VERSION + 1) in str(info.value) and str(SCHEMA_VERSION) in str(info.value)
+
+
+def test_config_records_every_setting(demo_db):
+    with h5py.File(demo_db) as f:
+        config = json.loads(f.attrs["config"])
+    for key in ("preset", "hyper_parameters", "seed", "split", "fingerprint", "text_model"):
+        assert key in config
+    assert config["hyper_parameters"]["codebook_size"] > 0
