@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 QPG := $(VENV)/bin/qpg
 
-.PHONY: install lint format test bench demo clean
+.PHONY: install lint format test claims bench demo clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
@@ -26,6 +26,34 @@ format: install
 
 test: lint
 	$(VENV)/bin/pytest -q
+
+# The method's claims as statistical tests on held-out demo takes (minutes; see tests/test_claims.py).
+claims: install
+	QPG_RUN_CLAIMS=1 $(VENV)/bin/pytest -q tests/test_claims.py
+
+# --- demo: synthetic corpus -> database -> gestures for a held-out take, with a video ----------
+DEMO_CORPUS := data/demo
+DEMO_DB := db/demo.h5
+DEMO_TAKE := $(DEMO_CORPUS)/1/1_alba_0_1_1
+
+$(DEMO_CORPUS)/.complete: | $(STAMP)
+	$(QPG) demo-corpus $(DEMO_CORPUS)
+	touch $@
+
+$(DEMO_DB): $(DEMO_CORPUS)/.complete
+	$(QPG) build-db $(DEMO_CORPUS) -o $@
+
+out/demo.bvh: $(DEMO_DB)
+	$(QPG) -v match $(DEMO_TAKE).wav $(DEMO_TAKE).TextGrid --db $(DEMO_DB) -o $@ \
+		--trace out/demo.json --render out/demo.mp4
+
+demo: install out/demo.bvh
+	@echo "demo: out/demo.bvh (open it in Blender), out/demo.json (why each step), out/demo.mp4"
+
+bench: install
+	$(PY) bench/bench_match.py
+	$(PY) bench/bench_build.py
+	$(PY) bench/bench_render.py
 
 clean:
 	rm -rf out build .pytest_cache .ruff_cache
