@@ -10,6 +10,19 @@ import pytest
 SAMPLES = Path(__file__).resolve().parents[1].parent / "shared" / "samples"
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _one_torch_thread():
+    """The test models are tiny: one torch thread (with flush-to-zero) is faster, also when the
+    machine is busy, and FTZ only reaches the calling thread (see build.py)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     """A fixed-seed random generator, so every test is reproducible."""
