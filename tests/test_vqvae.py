@@ -297,3 +297,20 @@ def test_code_signatures_are_mean_decoded_poses(rng):
         central[3], decode_codes(model, np.full(30, 3))[60:180].mean(0), rtol=1e-4, atol=1e-5
     )
     assert code_signatures(model, codebook_size=4).shape == (4, 135)
+
+
+def test_lazy_windows_equal_the_array_and_train_identically(rng):
+    from qpg_cli.models.vqvae import make_windows, train_vqvae
+
+    seqs = [rng.normal(size=(n, 135)).astype(np.float32) for n in (300, 250, 50)]
+    with pytest.warns(UserWarning, match="shorter than 64"):
+        eager = make_windows(seqs, length=64, stride=16)
+        lazy = make_windows(seqs, length=64, stride=16, lazy=True)
+    assert lazy.shape == eager.shape and len(lazy) == len(eager)
+    rows = np.array([0, 5, len(eager) - 1])
+    assert np.array_equal(lazy[rows], eager[rows])
+    kw = dict(width=16, depth=1, codebook_size=16, batch_size=8, epochs=1, seed=0, lr=1e-3)
+    a, _ = train_vqvae(eager, None, **kw)
+    b, _ = train_vqvae(lazy, None, **kw)
+    for (ka, va), (_, vb) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
+        assert torch.equal(va, vb), ka

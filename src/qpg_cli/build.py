@@ -491,7 +491,7 @@ def _run_stages(
                 for i in train_ids
             ]
         val_seq = [norm(i) for i in val_ids]
-        train_w = vqvae.make_windows(train_seq, length=240, stride=cfg.vq_stride)
+        train_w = vqvae.make_windows(train_seq, length=240, stride=cfg.vq_stride, lazy=True)
         val_w = vqvae.make_windows(val_seq, length=240, stride=240) if val_seq else None
         if len(train_w) == 0:
             raise CorpusError("no training take is 4 s long or more; the VQ-VAE needs 240 frames")

@@ -457,9 +457,41 @@ class GestureVQVAE(nn.Module):
 # data
 
 
+class WindowSet:
+    """Training windows as views into whole takes, cut on demand.
+
+    Memory holds each take once instead of every (overlapping) window: with the reference's
+    240-frame windows at stride 32 that is 7.5 times less. Indexing with an integer array or a
+    slice gives a stacked (n, length, D) float32 array; ``len`` and ``shape`` behave like the
+    array :func:`make_windows` would return.
+    """
+
+    def __init__(self, sequences: Sequence[np.ndarray], *, length: int, stride: int) -> None:
+        self.length = length
+        self.sequences = [np.ascontiguousarray(s, dtype=np.float32) for s in sequences]
+        starts = [
+            (i, t)
+            for i, seq in enumerate(self.sequences)
+            for t in range(0, len(seq) - length + 1, stride)
+        ]
+        self.index = np.array(starts, dtype=np.int64).reshape(-1, 2)
+        dim = self.sequences[0].shape[1] if self.sequences else 0
+        self.shape = (len(self.index), length, dim)
+        self.ndim = 3
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, rows: np.ndarray | slice) -> np.ndarray:
+        picked = self.index[rows]
+        if len(picked) == 0:
+            return np.zeros((0, *self.shape[1:]), dtype=np.float32)
+        return np.stack([self.sequences[i][t : t + self.length] for i, t in picked])
+
+
 def make_windows(
-    sequences: Sequence[np.ndarray], *, length: int = 240, stride: int = 32
-) -> np.ndarray:
+    sequences: Sequence[np.ndarray], *, length: int = 240, stride: int = 32, lazy: bool = False
+) -> np.ndarray | WindowSet:
     """Cut training windows from whole takes.
 
     Windows start at frames ``0, stride, 2·stride, …`` while they fit, i.e.
@@ -473,9 +505,12 @@ def make_windows(
     length, stride : int
         Window length and hop, in frames.
 
+    lazy : bool
+        Return a :class:`WindowSet` (windows cut on demand) instead of an array.
+
     Returns
     -------
-    np.ndarray, shape (N, length, D), float32
+    np.ndarray or WindowSet, shape (N, length, D), float32
         ``N = 0`` when no take is long enough.
     """
     if length < 1 or stride < 1:
@@ -500,6 +535,8 @@ def make_windows(
             UserWarning,
             stacklevel=2,
         )
+    if lazy:
+        return WindowSet([s for s in sequences if len(s) >= length], length=length, stride=stride)
     if not windows:
         return np.zeros((0, length, dim), dtype=np.float32)
     return np.ascontiguousarray(np.concatenate(windows), dtype=np.float32)
@@ -573,7 +610,7 @@ def _perplexity(usage: torch.Tensor) -> float:
 
 
 def train_vqvae(
-    train_windows: np.ndarray,
+    train_windows: np.ndarray | WindowSet,
     val_windows: np.ndarray | None = None,
     *,
     width: int = 512,
@@ -647,7 +684,8 @@ def train_vqvae(
         ``val_codes_used`` (None without validation), ``lr``, ``seconds``, ``best`` (whether this
         epoch is the one returned) and ``selection`` (how the returned epoch was chosen).
     """
-    train_windows = np.asarray(train_windows, dtype=np.float32)
+    if not isinstance(train_windows, WindowSet):
+        train_windows = np.asarray(train_windows, dtype=np.float32)
     if train_windows.ndim != 3:
         raise ValueError(f"expected (N, T, D) windows, got shape {train_windows.shape}")
     if epochs < 1 or batch_size < 1:
@@ -678,8 +716,7 @@ def train_vqvae(
         optimiser, milestones=list(milestones), gamma=gamma
     )
     generator = torch.Generator().manual_seed(seed)
-    data = torch.from_numpy(train_windows)
-    n = len(data)
+    n = len(train_windows)
     n_steps = max(n // batch_size, 1)
     selection = "lowest validation rotation error" if has_val else "last epoch (no validation)"
     history: list[dict] = []
@@ -693,7 +730,7 @@ def train_vqvae(
         current_lr = optimiser.param_groups[0]["lr"]
         for step in range(n_steps):
             idx = order[step * batch_size : (step + 1) * batch_size]
-            x = data[idx].to(device)
+            x = torch.from_numpy(np.asarray(train_windows[idx.numpy()])).to(device)
             _, indices, losses = model(x, beta=beta, alpha_vel=alpha_vel, alpha_acc=alpha_acc)
             if not torch.isfinite(losses["total"]):
                 raise QpgError(
