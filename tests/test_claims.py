@@ -1,8 +1,10 @@
 """The method's claims, as statistical tests with fixed seeds on held-out demo takes.
 
-Opt-in (``make claims``, or ``QPG_RUN_CLAIMS=1``): they take minutes, and on the tiny test
-database they do not hold yet — the audio tokens of a five-minute corpus rarely match exactly, so
-audio matching is barely better than chance (see the README's "Status" section).
+Opt-in (``make claims``, or ``QPG_RUN_CLAIMS=1``): they build the default demo database (the
+``cpu`` preset on ``qpg demo-corpus`` at its defaults, a few minutes) and match held-out takes.
+One claim does not hold yet and is marked as an expected failure: audio matching does not place
+strokes on stressed syllables better than text-only matching, because the learnt audio tokens
+of a 16-minute corpus rarely match exactly (best window distance 9-10 of 11).
 """
 
 from __future__ import annotations
@@ -25,6 +27,16 @@ from qpg_cli.transcript import read_transcript
 pytestmark = pytest.mark.skipif(
     not os.environ.get("QPG_RUN_CLAIMS"), reason="statistical claims: run with make claims"
 )
+
+
+@pytest.fixture(scope="module")
+def claims_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The database `make demo` builds: default demo corpus, default preset."""
+    from qpg_cli.build import build_database
+
+    root = tmp_path_factory.mktemp("claims")
+    write_demo_corpus(root / "demo", seed=0)
+    return build_database(root / "demo", out=root / "demo.h5", progress=False).path
 
 
 @pytest.fixture(scope="module")
@@ -70,26 +82,37 @@ def random_segments(db_path: Path, duration: float, seed: int) -> Path:
         return decode_motion(db, codes, duration=duration)
 
 
-def test_gesture_strokes_follow_the_stressed_syllables(demo_db, held_out, tmp_path):
-
-    scores = {"full": [], "no-audio": [], "random": []}
+@pytest.fixture(scope="module")
+def stroke_scores(claims_db, held_out, tmp_path_factory) -> dict[str, float]:
+    """Mean alignment of wrist-speed peaks with stressed-syllable onsets, per system."""
+    tmp = tmp_path_factory.mktemp("strokes")
+    scores: dict[str, list[float]] = {"full": [], "no-audio": [], "random": []}
     for i, stem in enumerate(held_out):
         wav, grid = stem.with_suffix(".wav"), stem.with_suffix(".TextGrid")
         onsets = stressed_onsets(read_transcript(grid))
         for system, kw in (("full", {}), ("no-audio", {"use_audio": False})):
-            out = tmp_path / f"{system}{i}.bvh"
-            match_speech(wav, grid, out=out, db=demo_db, seed=i, **kw)
+            out = tmp / f"{system}{i}.bvh"
+            match_speech(wav, grid, out=out, db=claims_db, seed=i, **kw)
             scores[system].append(onset_alignment(*wrist_speed(out), onsets))
         duration = len(load_audio(wav)) / 16000
-        out = tmp_path / f"random{i}.bvh"
-        write_bvh(out, random_segments(demo_db, duration, seed=i))
+        out = tmp / f"random{i}.bvh"
+        write_bvh(out, random_segments(claims_db, duration, seed=i))
         scores["random"].append(onset_alignment(*wrist_speed(out), onsets))
-    mean = {k: float(np.mean(v)) for k, v in scores.items()}
-    assert mean["full"] > mean["no-audio"], mean
-    assert mean["full"] > mean["random"], mean
+    return {k: float(np.mean(v)) for k, v in scores.items()}
 
 
-def test_semantic_gestures_appear_at_their_words_with_text(demo_db, held_out, tmp_path):
+def test_gesture_strokes_follow_stressed_syllables_better_than_random_segments(stroke_scores):
+    assert stroke_scores["full"] > stroke_scores["random"], stroke_scores
+
+
+@pytest.mark.xfail(
+    strict=True, reason="audio tokens of the demo corpus rarely match: see the module docstring"
+)
+def test_gesture_strokes_follow_stressed_syllables_better_with_audio(stroke_scores):
+    assert stroke_scores["full"] > stroke_scores["no-audio"], stroke_scores
+
+
+def test_semantic_gestures_appear_at_their_words_with_text(claims_db, held_out, tmp_path):
     """'big' spreads the arms: wrists are further apart during 'big' with text than without."""
     assert "big" in SEMANTIC_GESTURES
     spread = {"text": [], "no-text": []}
@@ -98,7 +121,7 @@ def test_semantic_gestures_appear_at_their_words_with_text(demo_db, held_out, tm
         bigs = [w for w in read_transcript(grid).words if w.text == "big"]
         for system, kw in (("text", {}), ("no-text", {"use_text": False})):
             out = tmp_path / f"{system}{i}.bvh"
-            match_speech(wav, grid, out=out, db=demo_db, seed=i, **kw)
+            match_speech(wav, grid, out=out, db=claims_db, seed=i, **kw)
             motion = read_bvh(out)
             pos = joint_positions(motion, joints=("RightHand", "LeftHand"))
             apart = np.linalg.norm(pos[:, 0] - pos[:, 1], axis=-1)
