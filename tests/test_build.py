@@ -96,7 +96,8 @@ def test_info_describes_the_database(demo_db):
     result = CliRunner().invoke(main, ["info", str(demo_db)])
     assert result.exit_code == 0, result.output
     out = result.output
-    for needle in ("train", "test", "codebook", "perplexity", "reconstruction error", "°", "text"):
+    needles = ("train", "test", "codebook", "perplexity", "reconstruction error", "°", "PAE loss")
+    for needle in (*needles, "tokenizer", "contexts"):
         assert needle in out
     assert f"schema    {SCHEMA_VERSION}" in out
 

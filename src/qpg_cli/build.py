@@ -599,10 +599,11 @@ def _run_stages(
         if "features" in pg:
             del pg["features"]
         pg.create_dataset("features", data=np.concatenate(rows))
-        last = history[-1] if history else {}
-        return (
-            f"window {cfg.pae_window}, loss {last.get('val_loss', last.get('train_loss', 0)):.4f}"
-        )
+        losses = [h["val_loss"] if h.get("val_loss") is not None else h["loss"] for h in history]
+        final = float(min(losses)) if losses else float("nan")
+        mg["pae"].attrs["final_loss"] = final
+        mg["pae"].attrs["window"] = cfg.pae_window
+        return f"window {cfg.pae_window}, loss {final:.4f}"
 
     # 4. audio -----------------------------------------------------------------------------
     def stage_audio() -> str:
