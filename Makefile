@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 QPG := $(VENV)/bin/qpg
 
-.PHONY: install lint format test claims bench demo clean
+.PHONY: install lint format test claims bench demo eval demo-eval clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
@@ -49,6 +49,32 @@ out/demo.bvh: $(DEMO_DB)
 
 demo: install out/demo.bvh
 	@echo "demo: out/demo.bvh (open it in Blender), out/demo.json (why each step), out/demo.mp4"
+
+# --- evaluation: the paper's objective table (README "Evaluation") ----------------------------
+# make eval CORPUS=path/to/beat SPEAKERS=2 [SPLIT=test] [PRESET=cpu] [SPLIT_RULE=beat] -j2
+# make demo-eval -j2        (the demo corpus at its defaults, db/demo.h5, results in out/demo/)
+SPLIT ?= test
+PRESET ?= cpu
+SPLIT_RULE ?= beat
+SYSTEMS ?= gt,full,no-phase,no-text,no-audio,random,reconstructed
+EVAL_SEED ?= 0
+SCORE_OPTS ?=
+comma := ,
+EVAL_NAME ?= $(notdir $(abspath $(CORPUS)))$(if $(SPEAKERS),-$(subst $(comma),_,$(SPEAKERS)))-$(PRESET)
+EVAL_DB ?= db/$(EVAL_NAME).h5
+EVAL_DIR ?= out/$(EVAL_NAME)
+
+eval: install
+	@test -n "$(CORPUS)" || { echo "error: make eval needs CORPUS=path/to/beat (e.g. make eval CORPUS=beat SPEAKERS=2)" >&2; exit 2; }
+	@test -f $(EVAL_DB) || $(QPG) build-db $(CORPUS) $(if $(SPEAKERS),--speakers $(SPEAKERS)) --split $(SPLIT_RULE) --preset $(PRESET) --resume -o $(EVAL_DB)
+	$(QPG) eval-plan $(EVAL_DB) $(CORPUS) --split $(SPLIT) --systems $(SYSTEMS) --seed $(EVAL_SEED) -d $(EVAL_DIR)
+	$(MAKE) --no-print-directory -f $(EVAL_DIR)/eval.mk QPG=$(abspath $(QPG)) SCORE_OPTS='$(SCORE_OPTS)'
+	@cat $(EVAL_DIR)/results.txt
+
+demo-eval: install $(DEMO_DB)
+	$(QPG) eval-plan $(DEMO_DB) $(DEMO_CORPUS) --split $(SPLIT) --systems $(SYSTEMS) --seed $(EVAL_SEED) -d out/demo
+	$(MAKE) --no-print-directory -f out/demo/eval.mk QPG=$(abspath $(QPG)) SCORE_OPTS='$(SCORE_OPTS)'
+	@cat out/demo/results.txt
 
 bench: install
 	$(PY) bench/bench_match.py

@@ -302,3 +302,138 @@ def render(
     if sheet is not None:
         path = render_sheet(motion, sheet, words=timed, log=lambda m: log.info(m))
         click.echo(f"wrote {path}")
+
+
+@main.command("eval-plan")
+@click.argument("db", type=click.Path(path_type=Path))
+@click.argument("corpus", type=click.Path(path_type=Path))
+@click.option(
+    "--split",
+    type=click.Choice(["test", "val", "train"]),
+    default="test",
+    show_default=True,
+    help="Takes to evaluate on.",
+)
+@click.option(
+    "--systems",
+    default="gt,full,no-phase,no-text,no-audio,random,reconstructed",
+    show_default=True,
+    help="Systems to run, separated by commas (gt is always run: it is the reference).",
+)
+@click.option("--seed", default=0, show_default=True, help="Seed of matching and of random.")
+@click.option(
+    "-d", "--out-dir", type=click.Path(path_type=Path), help="Output folder [out/<db stem>]."
+)
+def eval_plan(
+    db: Path, corpus: Path, split: str, systems: str, seed: int, out_dir: Path | None
+) -> None:
+    """Plan an evaluation: OUT/plan.json and OUT/eval.mk (one make target per system and take).
+
+    CORPUS must be the folder DB was built from (checked by its fingerprint).
+    """
+    from .evaluate import plan_evaluation, write_plan
+
+    plan = plan_evaluation(
+        db,
+        corpus,
+        split=split,
+        systems=[s.strip() for s in systems.split(",") if s.strip()],
+        seed=seed,
+        out_dir=out_dir,
+        warn=lambda m: log.warning(m),
+    )
+    plan_path, makefile = write_plan(plan)
+    click.echo(
+        f"{plan_path}: {len(plan.takes)} {plan.split} takes x {len(plan.systems)} systems; "
+        f"run them with: make -f {makefile} QPG=qpg -j2"
+    )
+
+
+@main.command("eval-take")
+@click.argument("plan", type=click.Path(path_type=Path))
+@click.argument("system")
+@click.argument("stem")
+def eval_take(plan: Path, system: str, stem: str) -> None:
+    """Run one SYSTEM of an evaluation PLAN on one take (OUT/SYSTEM/STEM.bvh)."""
+    from .evaluate import run_take
+
+    out = run_take(plan, system, stem, warn=lambda m: log.warning(m))
+    click.echo(f"wrote {out}")
+
+
+@main.command()
+@click.argument("gt_dir", type=click.Path(path_type=Path))
+@click.argument("pred_dirs", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option(
+    "-o", "--out", "out_dir", type=click.Path(path_type=Path), help="Results folder [GT_DIR/..]."
+)
+@click.option(
+    "--audio-dir", type=click.Path(path_type=Path), help="<take>.wav speech [GT_DIR if it has any]."
+)
+@click.option(
+    "--plan",
+    type=click.Path(path_type=Path),
+    help="Evaluation plan: the FGD extractor is trained on its database's training takes.",
+)
+@click.option(
+    "--extractor",
+    type=click.Path(path_type=Path),
+    help="FGD extractor file, reused when it matches [<results folder>/fgd_extractor.h5].",
+)
+@click.option("--fps", default=60.0, show_default=True, help="Frame rate of every metric.")
+@click.option(
+    "--bones",
+    type=click.Choice(["reference", "own"]),
+    default="reference",
+    show_default=True,
+    help="Forward kinematics on the reference take's bone lengths, or each file's own.",
+)
+@click.option("--clip-length", default=60, show_default=True, help="FGD clip length (frames).")
+@click.option("--clip-stride", default=30, show_default=True, help="FGD clip stride (frames).")
+@click.option("--min-std", default=0.01, show_default=True, help="FGD z-score std floor (cm).")
+@click.option("--bin-width", default=1.0, show_default=True, help="Speed histogram bin (cm/s).")
+@click.option("--max-speed", default=49.0, show_default=True, help="Top histogram edge (cm/s).")
+@click.option("--clip-overflow", is_flag=True, help="Count faster speeds in the last bin.")
+@click.option("--per-joint", is_flag=True, help="Hellinger per joint, then averaged.")
+@click.option("--sigma", default=0.3, show_default=True, help="BeatAlign tolerance (s).")
+@click.option("--order", type=int, help="BeatAlign minimum half-width in frames [7·fps/30].")
+@click.option("--min-speed", default=0.1, show_default=True, help="BeatAlign beat speed floor.")
+@click.option("--trim", default=2.0, show_default=True, help="BeatAlign: seconds cut at ends.")
+@click.option("--shifts", default=20, show_default=True, help="BeatAlign null: time shifts.")
+@click.option("--min-shift", default=3.0, show_default=True, help="BeatAlign null: min shift (s).")
+@click.option("--seed", default=0, show_default=True, help="Seed of the shifts and the extractor.")
+@click.option("--fgd-epochs", default=50, show_default=True, help="FGD extractor epochs.")
+@click.option("--fgd-batch", default=64, show_default=True, help="FGD extractor batch size.")
+@click.option("--fgd-lr", default=5e-4, show_default=True, help="FGD extractor learning rate.")
+@click.option("--fgd-latent", default=32, show_default=True, help="FGD feature size.")
+@click.option("--fgd-train-stride", type=int, help="FGD training clip stride [--clip-stride].")
+def score(
+    gt_dir: Path,
+    pred_dirs: tuple[Path, ...],
+    out_dir: Path | None,
+    audio_dir: Path | None,
+    plan: Path | None,
+    extractor: Path | None,
+    **options,
+) -> None:
+    """Score folders of BVH (one per system) against GT_DIR: FGD, Hellinger, BeatAlign, ...
+
+    Every GT_DIR/<take>.bvh needs a <take>.bvh of the same skeleton in each PRED_DIR. Writes
+    results.json, results.md, results.txt and speed_<system>.png into the results folder.
+    """
+    from .evaluate import ScoreParams, format_table, score_and_write
+
+    if log.level > logging.INFO:
+        log.setLevel(logging.INFO)  # say when the FGD extractor is trained or reused
+    result, written = score_and_write(
+        gt_dir,
+        list(pred_dirs),
+        out_dir=out_dir,
+        audio_dir=audio_dir,
+        plan=plan,
+        extractor=extractor,
+        params=ScoreParams(**options),
+    )
+    for line in format_table(result):
+        click.echo(line)
+    click.echo(f"wrote {written[-1]} and {len(written) - 1} more files in {written[-1].parent}")

@@ -47,6 +47,7 @@ import logging
 import math
 import os
 import shlex
+import struct
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
@@ -574,10 +575,25 @@ def _take_words(take: PlanTake, duration: float):
     return replace(transcript, words=tuple(words)) if words else None
 
 
+def _write_float_wav(path: Path, samples: np.ndarray, *, sr: int) -> None:
+    """A mono 32-bit float WAV, written atomically.
+
+    Float samples make :func:`~qpg_cli.audio.load_audio` give back exactly these values whatever
+    the source format was. Written by hand because libsndfile adds a PEAK chunk with the time of
+    writing, and the same take must give the same bytes.
+    """
+    data = np.ascontiguousarray(samples, dtype="<f4").tobytes()
+    n = len(samples)
+    # fmt: IEEE float (3), 1 channel, rate, byte rate, block align 4, 32 bits, cbSize 0
+    fmt = struct.pack("<HHIIHHH", 3, 1, sr, 4 * sr, 4, 32, 0)
+    body = b"WAVE" + b"fmt " + struct.pack("<I", len(fmt)) + fmt
+    body += b"fact" + struct.pack("<II", 4, n) + b"data" + struct.pack("<I", len(data)) + data
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(b"RIFF" + struct.pack("<I", len(body)) + body)
+
+
 def _run_gt(plan: EvalPlan, take: PlanTake, out: Path) -> None:
     """The reference: the corpus motion, audio and words of the part the database used."""
-    import soundfile as sf
-
     from .transcript import write_textgrid
 
     motion = _crop_rows(read_bvh(take.bvh), take, path=take.bvh)
@@ -590,23 +606,28 @@ def _run_gt(plan: EvalPlan, take: PlanTake, out: Path) -> None:
     duration = n / SAMPLE_RATE
     words = _take_words(take, duration)
     folder = out.parent
-    for old in (folder / f"{take.stem}.TextGrid", folder / f"{take.stem}.txt"):
-        old.unlink(missing_ok=True)
-    # float samples: load_audio gives back exactly these values, whatever the source format
-    with atomic_path(folder / f"{take.stem}.wav") as tmp:
-        sf.write(str(tmp), seg, SAMPLE_RATE, subtype="FLOAT", format="WAV")
+    # The BVH goes first and comes back last: until then the take's files count as not made.
+    out.unlink(missing_ok=True)
+    _write_float_wav(folder / f"{take.stem}.wav", seg, sr=SAMPLE_RATE)
+    written = None
     if words is not None and words.timed:
         try:
-            write_textgrid(folder / f"{take.stem}.TextGrid", words, xmax=duration)
+            written = folder / f"{take.stem}.TextGrid"
+            write_textgrid(written, words, xmax=duration)
         except ValueError as exc:  # overlapping words: keep them as a start/end/word table
             log.debug("TextGrid not written (%s), writing a table", exc)
-            with atomic_text(folder / f"{take.stem}.txt") as fh:
+            written = folder / f"{take.stem}.txt"
+            with atomic_text(written) as fh:
                 for w in words.words:
                     fh.write(f"{w.start!r}\t{w.end!r}\t{w.text}\n")
     elif words is not None:
-        with atomic_text(folder / f"{take.stem}.txt") as fh:
+        written = folder / f"{take.stem}.txt"
+        with atomic_text(written) as fh:
             fh.write(words.text + "\n")
-    write_bvh(out, motion)  # last: its time stamp says the take's files are complete
+    for ext in (".TextGrid", ".txt"):  # a transcript left from an earlier corpus version
+        if folder / f"{take.stem}{ext}" != written:
+            (folder / f"{take.stem}{ext}").unlink(missing_ok=True)
+    write_bvh(out, motion)
 
 
 def _gt_inputs(plan: EvalPlan, take: PlanTake) -> tuple[Path, Path | None]:
@@ -1402,7 +1423,7 @@ def _beat_scores(
     return {
         "value": value,
         "null_mean": mean,
-        "null_std": std,
+        "null_std": std if math.isfinite(std) else None,
         "z": z if math.isfinite(z) else None,
         "takes": len(used),
     }
@@ -1624,7 +1645,7 @@ def score_folders(
         "fingerprint": ex.fingerprint,
         "training_clips": ex.n_clips,
         "final_loss": ex.loss,
-        **{k: v for k, v in ex.params.items() if k != "joints"},
+        **{k: ex.params[k] for k in sorted(ex.params) if k != "joints"},
     }
     return ScoreResult(
         reference=ref_info,
@@ -1764,6 +1785,7 @@ def _plot_histograms(result: ScoreResult, out_dir: Path) -> list[Path]:
         fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=100)
         ax.stairs(ref, edges, label="ground truth", color="black", linewidth=1.5)
         ax.stairs(hist, edges, label=name, color="tab:orange", fill=True, alpha=0.5)
+        ax.set_yscale("log")  # slow joints fill the first bins; the tail is where systems differ
         ax.set_xlabel("joint speed (cm/s)")
         ax.set_ylabel("fraction of frames × joints")
         ax.set_title(f"{name}: Hellinger distance {_num(s['hellinger'], 3)}")
