@@ -1,0 +1,600 @@
+"""Time the search and ``qpg match`` (targets: 24 s of speech on 100,000 windows in under 0.5 s).
+
+Usage: .venv/bin/python bench/bench_match.py [--sizes 10k,100k,500k,2M] [--quick] [--db DB.h5]
+       [--reference-steps N] [--repeat 3] [--seconds 24] [--no-match]
+
+1. **Search against database size.** For every size, search tables with the shapes of a real
+   database are generated (``size`` candidate windows in 60-s takes of 450 codes, 512 codes with
+   Zipf-like use, 11-symbol audio windows cut by ``audio_windows`` from a stream of 2 × 320 tokens
+   at 100 Hz, one distinct 384-d context vector per two codes on the text grid, phase (8P, 16)),
+   written to a temporary folder, and searched for a 24-s utterance (180 codes, 45 steps) by a
+   fresh subprocess that loads them. It prints the time to prepare the tables, the first search
+   and the warm one (best of ``--repeat`` up to 200k windows, one run above), the audio and
+   text distances of the warm search timed alone, the search's working memory (tracemalloc peak)
+   and the subprocess's resident memory after its imports and at its peak (``VmHWM``).
+2. **Fast against reference engine**, on the same database (the size nearest 100,000) and the same
+   input, in the same run: the reference engine loops over every window in Python, so it runs on
+   the first ``--reference-steps`` steps of the utterance (all 45 by default, 4 with ``--quick``),
+   and the fast engine is timed on exactly those steps too. Both must choose identical codes.
+3. **The whole ``qpg match``** of a 24-s clip as a subprocess (start-up, database load, audio
+   tokens, text embedding, search, decoding and BVH writing), on a database given by ``--db`` or
+   else built in a temporary folder (``qpg demo-corpus`` of 2 speakers × 6 takes of 60 s, then
+   ``qpg build-db --preset tiny --epochs 2``: few epochs, since model quality does not change the
+   time), and the same steps timed one by one in a fresh interpreter.
+
+``--quick`` runs 10k and 100k windows, 4 reference steps and one repeat (about a minute, plus the
+demo database build).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+from qpg_cli.models.audio_tokens import ENTRIES, GROUPS, audio_windows, code_token
+from qpg_cli.search import (
+    CODES_PER_STEP,
+    Query,
+    SearchTables,
+    audio_minima_bulk,
+    search_codes,
+    text_minima_bulk,
+    to_text_grid,
+)
+from qpg_cli.text import EMBEDDING_DIM
+
+CODEBOOK = 512
+TAKE_CODES = 450  # a 60-s take: 450 codes of 2/15 s
+CODE_SECONDS = 2 / 15
+PHASE_COLUMNS = 16  # phase and amplitude of 8 phase channels
+CONTEXTS_PER_CODE = 0.5  # ~2.5 words/s enter and leave a ±0.47-s context: a new one every 2 codes
+TABLE_FIELDS = (
+    "codes",
+    "candidates",
+    "code_distance",
+    "usage",
+    "phase",
+    "audio_windows",
+    "text_vectors",
+    "text_index",
+)
+
+
+def parse_size(text: str) -> int:
+    """``"100k"`` -> 100000, ``"2M"`` -> 2000000, ``"5000"`` -> 5000."""
+    text = text.strip()
+    scale = {"k": 1_000, "K": 1_000, "m": 1_000_000, "M": 1_000_000}.get(text[-1:], 1)
+    number = text[:-1] if scale > 1 else text
+    return int(round(float(number) * scale))
+
+
+def format_size(n: int) -> str:
+    if n >= 1_000_000 and n % 100_000 == 0:
+        return f"{n / 1_000_000:g}M"
+    if n >= 1_000 and n % 100 == 0:
+        return f"{n / 1_000:g}k"
+    return str(n)
+
+
+# ----------------------------------------------------------------------------------------------
+# Synthetic tables with the shapes of a real database
+
+
+def take_lengths(windows: int) -> np.ndarray:
+    """Codes per take so that exactly ``windows`` positions start a 4-code continuation."""
+    per_take = TAKE_CODES - (CODES_PER_STEP - 1)
+    n_takes = -(-windows // per_take)
+    lengths = np.full(n_takes, TAKE_CODES, dtype=np.int64)
+    lengths[-1] = windows - per_take * (n_takes - 1) + CODES_PER_STEP - 1
+    return lengths
+
+
+def token_stream(n: int, *, rng: np.random.Generator) -> np.ndarray:
+    """Audio tokens (n, 2) that hold each value for a few frames, with Zipf-like entry use.
+
+    Real tokens come in runs (a phone lasts several 10-ms frames) and use some entries far more
+    than others; both change how often windows share symbols, so mimic both.
+    """
+    weights = 1.0 / (np.arange(ENTRIES) + 5.0)
+    weights /= weights.sum()
+    out = np.empty((n, GROUPS), dtype=np.int32)
+    for g in range(GROUPS):
+        runs = rng.geometric(0.3, size=n // 2 + 16)  # mean 3.3 frames
+        while runs.sum() < n:
+            runs = np.concatenate([runs, rng.geometric(0.3, size=n // 2 + 16)])
+        values = rng.permutation(ENTRIES)[rng.choice(ENTRIES, size=len(runs), p=weights)]
+        out[:, g] = np.repeat(values, runs)[:n]
+    return out
+
+
+def unit_grid_vectors(n: int, *, rng: np.random.Generator, out: np.ndarray | None = None):
+    """``n`` random unit vectors of 384 dimensions on the text grid, float32, made in blocks."""
+    out = np.empty((n, EMBEDDING_DIM), dtype=np.float32) if out is None else out
+    for lo in range(0, n, 65536):
+        x = rng.standard_normal((min(65536, n - lo), EMBEDDING_DIM))
+        x /= np.linalg.norm(x, axis=1, keepdims=True)
+        out[lo : lo + len(x)] = to_text_grid(x)
+    return out
+
+
+def context_rows(n_codes: int, *, rng: np.random.Generator, start: int = 0) -> np.ndarray:
+    """Context row of each code: a new distinct context at about every second code."""
+    change = rng.random(n_codes) < CONTEXTS_PER_CODE
+    change[0] = True
+    return start + np.cumsum(change) - 1
+
+
+def synthetic_tables(windows: int, *, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Arrays of :class:`SearchTables` for a database of ``windows`` candidate windows.
+
+    Built block by block in their final dtypes, so that generating them needs little more memory
+    than the tables themselves.
+    """
+    lengths = take_lengths(windows)
+    p = int(lengths.sum())
+    use = 1.0 / (np.arange(CODEBOOK) + 10.0)
+    use = rng.permutation(use / use.sum())
+    codes = rng.choice(CODEBOOK, size=p, p=use).astype(np.int64)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    position = np.arange(p) - np.repeat(starts, lengths)
+    candidates = np.flatnonzero(position + CODES_PER_STEP <= np.repeat(lengths, lengths))
+    signatures = rng.standard_normal((CODEBOOK, 64))
+    sq = np.einsum("ij,ij->i", signatures, signatures)
+    code_distance = np.sqrt(np.maximum(sq[:, None] + sq[None] - 2 * signatures @ signatures.T, 0))
+    phase = np.empty((8 * p, PHASE_COLUMNS), dtype=np.float32)
+    rng.standard_normal(dtype=np.float32, out=phase)
+    windows_out = np.empty((p, 11), dtype=np.int32)
+    text_index = np.empty(p, dtype=np.int64)
+    n_rows = 0
+    for start, n in zip(starts, lengths, strict=True):
+        tokens = token_stream(int(code_token(int(n))) + 1, rng=rng)
+        windows_out[start : start + n] = audio_windows(tokens, n_codes=int(n))
+        rows = context_rows(int(n), rng=rng, start=n_rows)
+        text_index[start : start + n] = rows
+        n_rows = int(rows[-1]) + 1
+    return {
+        "codes": codes,
+        "candidates": candidates,
+        "code_distance": code_distance.astype(np.float32),
+        "usage": np.bincount(codes, minlength=CODEBOOK).astype(np.int64),
+        "phase": phase,
+        "audio_windows": windows_out,
+        "text_vectors": unit_grid_vectors(n_rows, rng=rng),
+        "text_index": text_index,
+    }
+
+
+def synthetic_query(seconds: float, *, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Per-code audio windows and context vectors of an utterance of ``seconds``."""
+    n_codes = max(1, round(seconds / CODE_SECONDS))
+    tokens = token_stream(int(code_token(n_codes)) + 1, rng=rng)
+    rows = context_rows(n_codes, rng=rng)
+    vectors = unit_grid_vectors(int(rows[-1]) + 1, rng=rng)[rows]
+    return {"q_audio": audio_windows(tokens, n_codes=n_codes), "q_text": vectors}
+
+
+def write_arrays(folder: Path, arrays: dict[str, np.ndarray]) -> None:
+    for name, arr in arrays.items():
+        np.save(folder / f"{name}.npy", arr, allow_pickle=False)
+
+
+def read_arrays(folder: Path, names) -> dict[str, np.ndarray]:
+    return {n: np.load(folder / f"{n}.npy", allow_pickle=False) for n in names}
+
+
+# ----------------------------------------------------------------------------------------------
+# Worker: one database size, in a fresh process (its peak memory is its own)
+
+
+def _query(arrays: dict[str, np.ndarray], n_codes: int) -> Query:
+    return Query(
+        n_codes=n_codes,
+        audio_windows=arrays["q_audio"][:n_codes],
+        text_vectors=arrays["q_text"][:n_codes],
+    )
+
+
+def _timed(fn, repeat: int) -> tuple[float, object]:
+    """Best seconds of ``repeat`` calls (what the code costs; other jobs only add) and a result."""
+    times, result = [], None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        result = fn()
+        times.append(time.perf_counter() - t0)
+    return min(times), result
+
+
+def rss_mb(field: str = "VmHWM") -> float:
+    """Resident memory of this process in MB: peak (``VmHWM``) or current (``VmRSS``).
+
+    /proc is read rather than ``ru_maxrss``, which Linux carries over from the forking parent
+    into the child across exec; ``VmHWM`` belongs to this process image alone.
+    """
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
+    """Load the tables of ``folder``, time the searches and report as a dict."""
+    base_mb = rss_mb("VmRSS")
+    arrays = read_arrays(folder, (*TABLE_FIELDS, "q_audio", "q_text"))
+    t0 = time.perf_counter()
+    tables = SearchTables(**{k: arrays.pop(k) for k in TABLE_FIELDS})
+    prepare = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    strings = tables.window_strings
+    strings_s = time.perf_counter() - t0
+    query = _query(arrays, len(arrays["q_audio"]))
+    steps = np.arange(-(-query.n_codes // CODES_PER_STEP)) * CODES_PER_STEP
+
+    # The first search runs under tracemalloc: its peak is the search's working memory (the
+    # tables were allocated before tracing began); tracing a few thousand numpy allocations
+    # costs milliseconds.
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    first = search_codes(tables, query)
+    first_s = time.perf_counter() - t0
+    work_bytes = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    search_s, result = _timed(lambda: search_codes(tables, query), repeat)
+    audio_s, _ = _timed(lambda: audio_minima_bulk(tables, query.audio_windows[steps]), 1)
+    text_s, _ = _timed(lambda: text_minima_bulk(tables, query.text_vectors[steps]), 1)
+    deterministic = bool(np.array_equal(first.codes, result.codes))
+    peak_mb = rss_mb("VmHWM")
+    # every array the tables hold (inputs and derived), and the window strings
+    table_bytes = sum(v.nbytes for v in vars(tables).values() if isinstance(v, np.ndarray))
+    table_bytes += sum(sys.getsizeof(s) for s in strings) + sys.getsizeof(strings)
+
+    out = {
+        "windows": len(tables.candidates),
+        "positions": len(tables.codes),
+        "contexts": len(tables.text_vectors),
+        "steps": len(steps),
+        "prepare_s": prepare,
+        "strings_s": strings_s,
+        "first_s": first_s,
+        "search_s": search_s,
+        "audio_s": audio_s,
+        "text_s": text_s,
+        "deterministic": deterministic,
+        "tables_mb": table_bytes / 2**20,
+        "work_mb": work_bytes / 2**20,
+        "base_mb": base_mb,
+        "peak_mb": peak_mb,
+    }
+    if reference_steps > 0:
+        short = _query(arrays, min(query.n_codes, reference_steps * CODES_PER_STEP))
+        t0 = time.perf_counter()
+        ref = search_codes(tables, short, engine="reference")
+        out["reference_s"] = time.perf_counter() - t0
+        out["fast_same_s"], fast = _timed(lambda: search_codes(tables, short), repeat)
+        out["reference_steps"] = len(ref.steps)
+        out["identical"] = bool(
+            np.array_equal(ref.codes, fast.codes)
+            and [s.position for s in ref.steps] == [s.position for s in fast.steps]
+        )
+    return out
+
+
+def measure_size(
+    windows: int, *, seconds: float, repeat: int, reference_steps: int, seed: int
+) -> dict:
+    """Generate the tables of one size in a temporary folder and measure them in a subprocess."""
+    rng = np.random.default_rng(seed)
+    with tempfile.TemporaryDirectory(prefix="qpg-bench-match-") as work:
+        folder = Path(work)
+        t0 = time.perf_counter()
+        write_arrays(folder, synthetic_tables(windows, rng=rng))
+        write_arrays(folder, synthetic_query(seconds, rng=rng))
+        generate_s = time.perf_counter() - t0
+        cmd = [
+            sys.executable,
+            __file__,
+            "--worker",
+            str(folder),
+            "--repeat",
+            str(repeat),
+            "--reference-steps",
+            str(reference_steps),
+        ]
+        done = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        if done.returncode != 0:
+            raise RuntimeError(f"worker for {windows} windows failed:\n{done.stderr}")
+        report = json.loads(done.stdout.strip().splitlines()[-1])
+    report["generate_s"] = generate_s
+    return report
+
+
+# ----------------------------------------------------------------------------------------------
+# The whole qpg match, on a real demo database
+
+
+def qpg_command() -> list[str]:
+    exe = Path(sys.executable).with_name("qpg")
+    if exe.exists():
+        return [str(exe)]
+    found = shutil.which("qpg")
+    if found is None:
+        raise SystemExit("the qpg command is not installed (run make install)")
+    return [found]
+
+
+def run_checked(cmd: list[str], *, what: str) -> float:
+    t0 = time.perf_counter()
+    done = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise SystemExit(f"{what} failed ({' '.join(cmd)}):\n{done.stdout}{done.stderr}")
+    return time.perf_counter() - t0
+
+
+def build_demo_database(folder: Path) -> Path:
+    qpg = qpg_command()
+    corpus, db = folder / "corpus", folder / "demo.h5"
+    dt = run_checked(
+        [*qpg, "demo-corpus", str(corpus), "--speakers", "2", "--takes", "6", "--seconds", "60"],
+        what="qpg demo-corpus",
+    )
+    print(f"  qpg demo-corpus (2 speakers x 6 takes x 60 s): {dt:.1f} s")
+    dt = run_checked(
+        [*qpg, "build-db", str(corpus), "-o", str(db), "--preset", "tiny", "--epochs", "2"],
+        what="qpg build-db",
+    )
+    print(f"  qpg build-db --preset tiny --epochs 2: {dt:.1f} s")
+    return db
+
+
+def write_clip(folder: Path, seconds: float) -> tuple[Path, Path]:
+    """A held-out demo take (test take number, another seed) of ``seconds``."""
+    from qpg_cli.demo_corpus import SPEAKERS, plan_take, write_demo_take
+
+    stem = write_demo_take(plan_take(SPEAKERS[0], 1, seconds=seconds, seed=99), folder)
+    return stem.with_suffix(".wav"), stem.with_suffix(".TextGrid")
+
+
+# Run by a fresh interpreter: the imports of qpg match are timed before this file (which imports
+# numpy, rapidfuzz and torch itself) is loaded.
+MATCH_WORKER = (
+    "import sys, time; t0 = time.perf_counter(); import qpg_cli.match, qpg_cli.decode; "
+    "import_s = time.perf_counter() - t0; sys.path.insert(0, sys.argv[1]); import bench_match; "
+    "bench_match.match_worker_main(sys.argv[2:], import_s=import_s)"
+)
+
+
+def match_worker_main(argv: list[str], *, import_s: float) -> None:
+    """Print the step timings of :func:`run_match_worker` as one JSON line."""
+    db, wav, transcript, out = (Path(a) for a in argv)
+    print(json.dumps(run_match_worker(db, wav, transcript, out, import_s=import_s)))
+
+
+def run_match_worker(db: Path, wav: Path, transcript: Path, out: Path, *, import_s: float) -> dict:
+    """The steps of ``qpg match`` one by one, cold, in this (fresh) process."""
+    from qpg_cli import match as qmatch
+    from qpg_cli.audio import SAMPLE_RATE, load_audio
+    from qpg_cli.bvh import write_bvh
+    from qpg_cli.database import FRAMES_PER_CODE, open_database
+    from qpg_cli.decode import decode_motion
+    from qpg_cli.features import FEATURE_FPS
+    from qpg_cli.models.audio_tokens import frame_features
+    from qpg_cli.text import SentenceEmbedder, code_contexts, embed_unique
+    from qpg_cli.transcript import read_transcript
+
+    seconds: dict[str, float] = {"import qpg_cli.match (torch, h5py)": import_s}
+    t0 = time.perf_counter()
+    database = open_database(db)
+    wav_data = load_audio(wav, sr=SAMPLE_RATE)
+    words = read_transcript(transcript)
+    seconds["open db, read audio + words"] = time.perf_counter() - t0
+    duration = len(wav_data) / SAMPLE_RATE
+    n_codes = max(1, -(-max(1, round(duration * FEATURE_FPS)) // FRAMES_PER_CODE))
+    t = time.perf_counter()
+    frame_features(np.zeros(1600, dtype=np.float32))  # librosa imports its parts on first use
+    seconds["librosa first use (imports)"] = time.perf_counter() - t
+    t = time.perf_counter()
+    tokenizer = qmatch.load_tokenizer(database)
+    windows = audio_windows(
+        tokenizer.tokenize(wav_data), n_codes=n_codes, entries=tokenizer.entries
+    )
+    seconds["audio tokens + windows"] = time.perf_counter() - t
+    t = time.perf_counter()
+    embedder = SentenceEmbedder()
+    embedder.embed([""])  # the sentence model's import and load, timed apart from the embedding
+    seconds["sentence model import + load"] = time.perf_counter() - t
+    t = time.perf_counter()
+    unique, index = embed_unique(code_contexts(list(words.words), n_codes=n_codes), embedder)
+    vectors = to_text_grid(unique.astype(np.float32)).astype(np.float32)[index]
+    seconds[f"embed {len(unique)} contexts"] = time.perf_counter() - t
+    t = time.perf_counter()
+    tables = qmatch.load_search_tables(database)
+    seconds["load search tables"] = time.perf_counter() - t
+    t = time.perf_counter()
+    query = Query(n_codes=n_codes, audio_windows=windows, text_vectors=vectors)
+    result = search_codes(tables, query)
+    seconds["search"] = time.perf_counter() - t
+    t = time.perf_counter()
+    write_bvh(out, decode_motion(database, result.codes, duration=duration))
+    seconds["decode + write BVH"] = time.perf_counter() - t
+    seconds["total"] = sum(seconds.values())
+    info = {
+        "windows": len(tables.candidates),
+        "hours": len(tables.codes) * CODE_SECONDS / 3600,
+        "contexts": len(tables.text_vectors),
+        "preset": database.config.get("preset", "?"),
+    }
+    database.close()
+    return {"seconds": seconds, **info}
+
+
+def bench_qpg_match(db: Path | None, *, seconds: float, repeat: int) -> None:
+    with tempfile.TemporaryDirectory(prefix="qpg-bench-match-db-") as work:
+        folder = Path(work)
+        if db is None:
+            print("building a demo database:")
+            db = build_demo_database(folder)
+        wav, transcript = write_clip(folder / "clip", seconds)
+        cmd = [*qpg_command(), "match", str(wav), str(transcript), "--db", str(db)]
+        walls = []
+        for i in range(repeat):
+            walls.append(run_checked([*cmd, "-o", str(folder / f"out{i}.bvh")], what="qpg match"))
+        same = all(
+            (folder / f"out{i}.bvh").read_bytes() == (folder / "out0.bvh").read_bytes()
+            for i in range(repeat)
+        )
+        done = subprocess.run(
+            [sys.executable, "-c", MATCH_WORKER, str(Path(__file__).resolve().parent)]
+            + [str(p) for p in (db, wav, transcript, folder / "steps.bvh")],
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+        if done.returncode != 0:
+            raise SystemExit(f"match breakdown failed:\n{done.stderr}")
+        steps = json.loads(done.stdout.strip().splitlines()[-1])
+        same_steps = (folder / "steps.bvh").read_bytes() == (folder / "out0.bvh").read_bytes()
+    print(
+        f"database {db.name}: preset {steps['preset']}, {steps['windows']} windows "
+        f"({steps['hours'] * 60:.1f} min), {steps['contexts']} distinct contexts"
+    )
+    runs = ", ".join(f"{w:.2f}" for w in walls)
+    print(
+        f"qpg match of a {seconds:g}-s clip (wav + TextGrid), whole command as a subprocess: "
+        f"{min(walls):.2f} s best of {repeat} ({runs} s); target < 15 s; "
+        + (f"outputs byte-identical: {'yes' if same else 'NO'}" if repeat > 1 else "one run")
+    )
+    print("the same steps one by one, in a fresh process:")
+    for name, value in steps["seconds"].items():
+        print(f"  {name:>36}: {value:6.2f} s")
+    print(f"  (steps give the same BVH as qpg match: {'yes' if same_steps else 'NO'})")
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+def print_size_table(reports: list[dict], seconds: float) -> None:
+    steps = reports[0]["steps"]
+    print(
+        f"search of {seconds:g} s of speech ({steps} steps, fast engine, both modalities, phase), "
+        f"time in s (warm: best of the repeats), memory in MB"
+    )
+    header = (
+        f"{'windows':>8} {'hours':>6} {'contexts':>9} {'prepare':>8} {'first':>7} "
+        f"{'search':>7} {'audio':>7} {'text':>7} {'loop':>6} {'tables':>7} {'work':>6} "
+        f"{'base':>5} {'peak':>6}"
+    )
+    print(header)
+    for r in reports:
+        hours = r["positions"] * CODE_SECONDS / 3600
+        loop = max(r["search_s"] - r["audio_s"] - r["text_s"], 0.0)
+        print(
+            f"{format_size(r['windows']):>8} {hours:6.1f} {r['contexts']:9d} "
+            f"{r['prepare_s'] + r['strings_s']:8.2f} {r['first_s']:7.3f} {r['search_s']:7.3f} "
+            f"{r['audio_s']:7.3f} {r['text_s']:7.3f} {loop:6.3f} {r['tables_mb']:7.0f} "
+            f"{r['work_mb']:6.0f} {r['base_mb']:5.0f} {r['peak_mb']:6.0f}"
+        )
+    print(
+        "  prepare: SearchTables() + window strings; first: first search (cold caches); "
+        "search: warm; loop = search - audio - text;\n"
+        "  tables: arrays + strings held; work: tracemalloc peak of one search; base: resident "
+        "after the imports (numpy, rapidfuzz, torch);\n"
+        "  peak: peak resident memory of the measuring process (imports, tables, searches)"
+    )
+    if not all(r["deterministic"] for r in reports):
+        print("  WARNING: repeated searches gave different codes")
+
+
+def print_reference(r: dict) -> None:
+    ratio = r["reference_s"] / r["fast_same_s"]
+    per_step_ref = r["reference_s"] / r["reference_steps"]
+    print(
+        f"fast vs reference engine on {format_size(r['windows'])} windows, same input, "
+        f"first {r['reference_steps']} of {r['steps']} steps:"
+    )
+    print(
+        f"  reference {r['reference_s']:.2f} s ({per_step_ref:.3f} s/step, "
+        f"~{per_step_ref * r['steps']:.1f} s for all {r['steps']} steps), "
+        f"fast {r['fast_same_s']:.4f} s: {ratio:.0f}x faster (target >= 100x); "
+        f"identical codes and positions: {'yes' if r['identical'] else 'NO'}"
+    )
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", help="database sizes in windows [10k,100k,500k,2M]")
+    parser.add_argument("--quick", action="store_true", help="10k,100k, 4 reference steps")
+    parser.add_argument("--db", type=Path, help="time qpg match on this database")
+    parser.add_argument("--reference-steps", type=int, help="steps for the reference engine")
+    parser.add_argument("--repeat", type=int, help="warm runs per measurement [3; 1 if --quick]")
+    parser.add_argument("--seconds", type=float, default=24.0, help="utterance length [24]")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-match", action="store_true", help="skip the qpg match part")
+    parser.add_argument("--worker", type=Path, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    repeat = args.repeat or (1 if args.quick else 3)
+    if args.worker is not None:
+        report = run_worker(
+            args.worker, repeat=repeat, reference_steps=max(args.reference_steps or 0, 0)
+        )
+        print(json.dumps(report))
+        return 0
+
+    try:
+        sizes = [
+            parse_size(s)
+            for s in (args.sizes or ("10k,100k" if args.quick else "10k,100k,500k,2M")).split(",")
+        ]
+    except ValueError:
+        parser.error(f"--sizes takes numbers like 10k,100k,2M, not {args.sizes!r}")
+    if any(s < 1 for s in sizes):
+        parser.error("sizes must be positive")
+    ref_size = min(sizes, key=lambda s: abs(np.log(s / 100_000)))
+    ref_steps = (
+        args.reference_steps if args.reference_steps is not None else (4 if args.quick else 45)
+    )
+    print(
+        f"{os.cpu_count()} CPU(s), load average {os.getloadavg()[0]:.2f}; numpy {np.__version__}; "
+        f"python {sys.version.split()[0]}"
+    )
+    reports = []
+    for size in sizes:
+        print(f"measuring {format_size(size)} windows ...", file=sys.stderr, flush=True)
+        reports.append(
+            measure_size(
+                size,
+                seconds=args.seconds,
+                # large tables: one warm run (the first, traced run has warmed the caches)
+                repeat=repeat if args.repeat or size <= 200_000 else 1,
+                reference_steps=ref_steps if size == ref_size else 0,
+                seed=args.seed,
+            )
+        )
+    print_size_table(reports, args.seconds)
+    print()
+    for r in reports:
+        if "reference_s" in r:
+            print_reference(r)
+    if not args.no_match:
+        print()
+        bench_qpg_match(
+            args.db, seconds=args.seconds, repeat=max(repeat, 2) if not args.quick else 1
+        )
+    print(f"load average at the end {os.getloadavg()[0]:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
