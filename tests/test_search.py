@@ -31,7 +31,7 @@ def make_tables(rng: np.random.Generator, *, takes=6, codes_per_take=60, k=48, v
     audio_windows = rng.integers(0, vocab, size=(p, 11)).astype(np.int32)
     contexts = rng.normal(size=(20, 16))
     contexts /= np.linalg.norm(contexts, axis=1, keepdims=True)
-    text_vectors = to_text_grid(contexts).astype(np.float32)
+    text_vectors = to_text_grid(contexts)  # float16, as the database holds them
     text_index = rng.integers(0, 20, size=p)
     return SearchTables(
         codes=codes,

@@ -59,9 +59,9 @@ def load_search_tables(db: GestureDatabase) -> SearchTables:
         candidates=db.candidates,
         code_distance=db.code_distance,
         usage=db.usage,
-        phase=db.phase,
+        phase=db.h5["phase/features"].astype(np.float16)[()],  # half the memory, read once
         audio_windows=db.audio_windows,
-        text_vectors=db.text_vectors.astype(np.float32),
+        text_vectors=db.text_vectors,
         text_index=db.text_index,
     )
 

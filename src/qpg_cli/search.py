@@ -74,11 +74,11 @@ class SearchTables:
         Signature distance between codes.
     usage : (K,) int64
         Code use counts over the training takes.
-    phase : (8P, 2M) float32
+    phase : (8P, 2M) float16 or float32
         Per-frame phase features; position ``p`` covers rows ``8p .. 8p+7``.
     audio_windows : (P, W) int32
         Audio-token window of every position.
-    text_vectors : (U, E) float32
+    text_vectors : (U, E) float16
         Distinct context vectors on the text grid; ``text_index`` (P,) maps positions to rows.
     """
 
@@ -273,8 +273,13 @@ def text_minima_bulk(
     """
     rows = tables.text_index[tables.candidates]
     mins, firsts = [], []
+    block = 65536  # vectors stay float16 in memory; each block is widened for the product
+    n_vec = len(tables.text_vectors)
     for start in range(0, len(vectors), chunk):
-        sims = tables.text_vectors @ np.asarray(vectors[start : start + chunk], np.float32).T
+        queries = np.asarray(vectors[start : start + chunk], np.float32).T
+        sims = np.empty((n_vec, queries.shape[1]), dtype=np.float32)
+        for b in range(0, n_vec, block):
+            sims[b : b + block] = tables.text_vectors[b : b + block].astype(np.float32) @ queries
         dist = np.float32(1.0) - sims[rows].T  # (s, N), exact (text grid)
         m, f = _per_code_minimum(np.ascontiguousarray(dist), tables)
         mins.append(m)
@@ -467,7 +472,8 @@ def _reference_minima(
             if modality == "audio":
                 d: float = Levenshtein.distance(query, db_windows[n])
             else:
-                d = float(np.float32(1.0) - np.dot(tables.text_vectors[db_rows[n]], query))
+                vector = tables.text_vectors[db_rows[n]].astype(np.float32)
+                d = float(np.float32(1.0) - np.dot(vector, query))
             code = int(tables.codes[p])
             if code not in best or d < best[code][0]:  # strict: first occurrence wins ties
                 best[code] = (d, n)
