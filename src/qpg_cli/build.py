@@ -42,7 +42,7 @@ from .audio import SAMPLE_RATE, load_audio
 from .bvh import format_hierarchy, read_bvh
 from .corpus import Take, discover_takes, split_takes
 from .database import FRAMES_PER_CODE, SCHEMA_VERSION, open_database
-from .errors import CorpusError, InputError, OutputError, QpgError
+from .errors import CorpusError, InputError, QpgError
 from .features import FEATURE_FPS, mirror_features, motion_features, normalization_stats
 from .models import pae, vqvae
 from .models.audio_tokens import KMeansAudioTokenizer, audio_windows
@@ -325,11 +325,7 @@ def build_database(
     if device not in ("cpu", "cuda"):
         raise InputError(f"unknown device {device!r}", hint="use cpu or cuda")
     out_path = check_writable(out if out is not None else default_output(corpus))
-    scratch_path = out_path.with_name(out_path.name + ".partial")
-    try:
-        check_writable(scratch_path)
-    except OutputError:
-        raise
+    scratch_path = check_writable(out_path.with_name(out_path.name + ".partial"))
     corpus = Path(corpus)
     if not corpus.is_dir():
         raise CorpusError("is not a folder", path=corpus, hint="give the corpus root folder")
