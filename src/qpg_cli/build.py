@@ -414,6 +414,24 @@ def _reconstruction_quality(
     }
 
 
+def _replace_dataset(group: h5py.Group, name: str, data: np.ndarray, **kwargs) -> None:
+    """(Re)write one dataset: a resumed stage overwrites what an interrupted run left."""
+    if name in group:
+        del group[name]
+    group.create_dataset(name, data=data, **kwargs)
+
+
+def _store_model(h5: h5py.File, name: str, model: torch.nn.Module, history: list) -> h5py.Group:
+    """Save a trained model's weights (plain arrays) and training log under ``/models/<name>``."""
+    models = h5.require_group("models")
+    if name in models:
+        del models[name]
+    group = models.create_group(name)
+    save_module(group, model, config=model.config)
+    group.attrs["history"] = json.dumps(history)
+    return group
+
+
 def _run_stages(
     scratch: _Scratch,
     ordered: list[tuple[str, Take]],
@@ -465,9 +483,7 @@ def _run_stages(
         mean, std = normalization_stats((g[str(i)][()] for i in train_ids), min_std=0.01)
         gg = h5.require_group("gesture")
         for name, arr in (("norm_mean", mean), ("norm_std", std)):
-            if name in gg:
-                del gg[name]
-            gg.create_dataset(name, data=arr.astype(np.float32))
+            _replace_dataset(gg, name, arr.astype(np.float32))
         frames = {s: 0 for s in SPLITS}
         for i, (s, _) in enumerate(ordered):
             frames[s] += len(g[str(i)])
@@ -511,11 +527,7 @@ def _run_stages(
         )
         bar.close()
         model = model.to("cpu").eval()
-        mg = h5.require_group("models")
-        if "vqvae" in mg:
-            del mg["vqvae"]
-        save_module(mg.create_group("vqvae"), model, config=model.config)
-        mg["vqvae"].attrs["history"] = json.dumps(history)
+        vq_group = _store_model(h5, "vqvae", model, history)
         # Encode every take (all splits) in one pass each; searchable tables from training takes.
         all_codes, n_codes = [], []
         for i, (s, _) in enumerate(ordered):
@@ -526,9 +538,7 @@ def _run_stages(
             n_codes.append(len(c))
         tg = h5.require_group("work/codes")
         for i, c in enumerate(all_codes):
-            if str(i) in tg:
-                del tg[str(i)]
-            tg.create_dataset(str(i), data=c.astype(np.int16))
+            _replace_dataset(tg, str(i), c.astype(np.int16))
         train_codes = np.concatenate([all_codes[i] for i in train_ids])
         k = cfg.codebook_size
         usage = np.bincount(train_codes, minlength=k)
@@ -536,20 +546,16 @@ def _run_stages(
         dist = np.linalg.norm(sig[:, None, :] - sig[None, :, :], axis=-1).astype(np.float32)
         gg = h5.require_group("gesture")
         for name, arr in (("signatures", sig.astype(np.float32)), ("code_distance", dist)):
-            if name in gg:
-                del gg[name]
-            gg.create_dataset(name, data=arr)
-        if "usage" in gg:
-            del gg["usage"]
-        gg.create_dataset("usage", data=usage.astype(np.int64))
+            _replace_dataset(gg, name, arr)
+        _replace_dataset(gg, "usage", usage.astype(np.int64))
         quality = _reconstruction_quality(
             model,
             [feats(i) for i in (val_ids or train_ids)],
             h5["gesture/norm_mean"][()],
             h5["gesture/norm_std"][()],
         )
-        mg["vqvae"].attrs.update(quality)
-        mg["vqvae"].attrs["error_split"] = "val" if val_ids else "train"
+        vq_group.attrs.update(quality)
+        vq_group.attrs["error_split"] = "val" if val_ids else "train"
         used = int((usage > 0).sum())
         return (
             f"{len(train_w)} windows, {used}/{k} codes used, reconstruction error "
@@ -578,11 +584,7 @@ def _run_stages(
         )
         bar.close()
         model = model.to("cpu").eval()
-        mg = h5.require_group("models")
-        if "pae" in mg:
-            del mg["pae"]
-        save_module(mg.create_group("pae"), model, config=model.config)
-        mg["pae"].attrs["history"] = json.dumps(history)
+        pae_group = _store_model(h5, "pae", model, history)
         rows = []
         bar = _progress(len(train_ids), "phase", progress)
         for i in train_ids:
@@ -592,13 +594,11 @@ def _run_stages(
             bar.update()
         bar.close()
         pg = h5.require_group("phase")
-        if "features" in pg:
-            del pg["features"]
-        pg.create_dataset("features", data=np.concatenate(rows))
+        _replace_dataset(pg, "features", np.concatenate(rows))
         losses = [h["val_loss"] if h.get("val_loss") is not None else h["loss"] for h in history]
         final = float(min(losses)) if losses else float("nan")
-        mg["pae"].attrs["final_loss"] = final
-        mg["pae"].attrs["window"] = cfg.pae_window
+        pae_group.attrs["final_loss"] = final
+        pae_group.attrs["window"] = cfg.pae_window
         return f"window {cfg.pae_window}, loss {final:.4f}"
 
     # 4. audio -----------------------------------------------------------------------------
@@ -661,12 +661,9 @@ def _run_stages(
             report.warnings.append(f"{missing} takes without text")
         vectors, index = embed_unique(contexts, SentenceEmbedder())
         tg = h5.require_group("text")
-        for name in ("vectors", "index", "has_text"):
-            if name in tg:
-                del tg[name]
-        tg.create_dataset("vectors", data=to_text_grid(vectors.astype(np.float32)))
-        tg.create_dataset("index", data=index.astype(np.int32))
-        tg.create_dataset("has_text", data=np.concatenate(has_text))
+        _replace_dataset(tg, "vectors", to_text_grid(vectors.astype(np.float32)))
+        _replace_dataset(tg, "index", index.astype(np.int32))
+        _replace_dataset(tg, "has_text", np.concatenate(has_text))
         tg.attrs["model"] = MODEL_NAME
         share = float(np.mean([c != "" for c in contexts])) if contexts else 0.0
         return f"{len(vectors)} distinct contexts, {share:.0%} of codes have words"
