@@ -238,7 +238,7 @@ def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
     tables = SearchTables(**{k: arrays.pop(k) for k in TABLE_FIELDS})
     prepare = time.perf_counter() - t0
     t0 = time.perf_counter()
-    strings = tables.window_strings
+    strings = tables.sorted_strings
     strings_s = time.perf_counter() - t0
     query = _query(arrays, len(arrays["q_audio"]))
     steps = np.arange(-(-query.n_codes // CODES_PER_STEP)) * CODES_PER_STEP

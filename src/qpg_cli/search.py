@@ -113,11 +113,16 @@ class SearchTables:
         self.freq_rank[self.present] = stable_rank(g[self.present])
 
     @property
-    def window_strings(self) -> list[str]:
-        """Candidate audio windows as rapidfuzz strings (built on first use)."""
+    def sorted_strings(self) -> list[str]:
+        """Candidate audio windows as rapidfuzz strings, in code order (built on first use)."""
         if self._strings is None:
-            self._strings = windows_to_strings(self.audio_windows[self.candidates])
+            self._strings = windows_to_strings(self.audio_windows[self.candidates[self.order]])
         return self._strings
+
+    @property
+    def sorted_rows(self) -> np.ndarray:
+        """Text-vector row of every candidate, in code order."""
+        return self.text_index[self.candidates[self.order]]
 
 
 def stable_rank(values: np.ndarray) -> np.ndarray:
@@ -203,34 +208,14 @@ def phase_distance(seed: np.ndarray, head: np.ndarray) -> float:
 # Bulk distances (fast engine)
 
 
-def _per_code_minimum(dist: np.ndarray, tables: SearchTables) -> tuple[np.ndarray, np.ndarray]:
-    """Per-code minimum of candidate distances and the first candidate reaching it.
-
-    Parameters
-    ----------
-    dist : (S, N) array
-        Distance of every candidate (database order) for S steps.
-
-    Returns
-    -------
-    minimum : (S, n_present) array
-    first : (S, n_present) int64
-        Index into ``tables.candidates`` of the first candidate (database order) at the minimum.
-    """
-    sorted_dist = dist[:, tables.order]
-    minimum = np.minimum.reduceat(sorted_dist, tables.seg_start, axis=1)
-    lengths = np.diff(np.append(tables.seg_start, sorted_dist.shape[1]))
-    at_min = sorted_dist == np.repeat(minimum, lengths, axis=1)
-    n = sorted_dist.shape[1]
-    idx = np.where(at_min, np.arange(n, dtype=np.int64), n)
-    first_sorted = np.minimum.reduceat(idx, tables.seg_start, axis=1)
-    return minimum, tables.order[first_sorted]
-
-
 def audio_minima_bulk(
-    tables: SearchTables, windows: np.ndarray, *, chunk: int = 16
-) -> tuple[np.ndarray, np.ndarray]:
+    tables: SearchTables, windows: np.ndarray, *, chunk: int = 64
+) -> tuple[np.ndarray, None]:
     """Per-code minimum Levenshtein distance for every query window, in bulk.
+
+    The candidates' strings are kept in code order, so one ``np.minimum.reduceat`` gives every
+    code's minimum; the first position reaching it is looked up later, only for the one or two
+    codes a step considers (:func:`_first_candidate`).
 
     Parameters
     ----------
@@ -239,28 +224,38 @@ def audio_minima_bulk(
 
     Returns
     -------
-    minimum : (S, n_present) uint8, first : (S, n_present) int64
+    minimum : (S, n_present) uint8, None
     """
-    choices = tables.window_strings
     queries = windows_to_strings(windows)
-    mins, firsts = [], []
-    for start in range(0, len(queries), chunk):
+    mins = []
+    for start in range(0, len(queries), chunk):  # many queries per call: rapidfuzz's fast path
         dist = cdist(
             queries[start : start + chunk],
-            choices,
+            tables.sorted_strings,
             scorer=Levenshtein.distance,
             dtype=np.uint8,
             workers=-1,
         )
-        m, f = _per_code_minimum(dist, tables)
-        mins.append(m)
-        firsts.append(f)
-    return np.concatenate(mins), np.concatenate(firsts)
+        mins.append(np.minimum.reduceat(dist, tables.seg_start, axis=1))
+    return np.concatenate(mins), None
+
+
+def _text_distances(tables: SearchTables, queries: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """1 − cosine between queries (E, S) float32 and the context rows ``rows``: (len(rows), S).
+
+    Vectors stay float16 in memory and are widened block by block; on the text grid the float32
+    products are exact, so every path computes the same numbers.
+    """
+    block = 65536
+    out = np.empty((len(rows), queries.shape[1]), dtype=np.float32)
+    for b in range(0, len(rows), block):
+        out[b : b + block] = tables.text_vectors[rows[b : b + block]].astype(np.float32) @ queries
+    return np.float32(1.0) - out
 
 
 def text_minima_bulk(
-    tables: SearchTables, vectors: np.ndarray, *, chunk: int = 16
-) -> tuple[np.ndarray, np.ndarray]:
+    tables: SearchTables, vectors: np.ndarray, *, chunk: int = 64
+) -> tuple[np.ndarray, None]:
     """Per-code minimum cosine distance for every query context vector, in bulk.
 
     Parameters
@@ -269,22 +264,31 @@ def text_minima_bulk(
 
     Returns
     -------
-    minimum : (S, n_present) float32, first : (S, n_present) int64
+    minimum : (S, n_present) float32, None
     """
-    rows = tables.text_index[tables.candidates]
-    mins, firsts = [], []
-    block = 65536  # vectors stay float16 in memory; each block is widened for the product
-    n_vec = len(tables.text_vectors)
+    unique = np.arange(len(tables.text_vectors))
+    mins = []
     for start in range(0, len(vectors), chunk):
         queries = np.asarray(vectors[start : start + chunk], np.float32).T
-        sims = np.empty((n_vec, queries.shape[1]), dtype=np.float32)
-        for b in range(0, n_vec, block):
-            sims[b : b + block] = tables.text_vectors[b : b + block].astype(np.float32) @ queries
-        dist = np.float32(1.0) - sims[rows].T  # (s, N), exact (text grid)
-        m, f = _per_code_minimum(np.ascontiguousarray(dist), tables)
-        mins.append(m)
-        firsts.append(f)
-    return np.concatenate(mins), np.concatenate(firsts)
+        dist = _text_distances(tables, queries, unique)[tables.sorted_rows]  # (N, s), code order
+        mins.append(np.minimum.reduceat(dist, tables.seg_start, axis=0).T)
+    return np.concatenate(mins), None
+
+
+def _first_candidate(
+    tables: SearchTables, modality: str, i: int, query: np.ndarray, minimum: float
+) -> int:
+    """Index into ``tables.candidates`` of present code ``i``'s first window at ``minimum``."""
+    lo = int(tables.seg_start[i])
+    hi = int(tables.seg_start[i + 1]) if i + 1 < len(tables.seg_start) else len(tables.order)
+    if modality == "audio":
+        (q,) = windows_to_strings(np.asarray(query)[None])
+        d = cdist([q], tables.sorted_strings[lo:hi], scorer=Levenshtein.distance, dtype=np.uint8)
+        d = d[0]
+    else:
+        q = np.asarray(query, np.float32)[:, None]
+        d = _text_distances(tables, q, tables.sorted_rows[lo:hi])[:, 0]
+    return int(tables.order[lo + int(np.flatnonzero(d == minimum)[0])])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -313,8 +317,8 @@ def _modal_winners(
 
 def _position(
     tables: SearchTables,
-    aud: tuple[np.ndarray, np.ndarray] | None,
-    txt: tuple[np.ndarray, np.ndarray] | None,
+    found: tuple[np.ndarray, np.ndarray | None] | None,
+    query: np.ndarray | None,
     step: int,
     modality: str,
     i: int,
@@ -322,8 +326,11 @@ def _position(
     """Database position of present code ``i`` as found by ``modality`` at ``step``."""
     if modality == "pose":  # first database occurrence of the code
         return int(tables.candidates[tables.order[tables.seg_start[i]]])
-    firsts = aud[1] if modality == "audio" else txt[1]
-    return int(tables.candidates[firsts[step][i]])
+    minimum, first = found
+    if first is not None:  # the reference engine found it already
+        return int(tables.candidates[first[step][i]])
+    n = _first_candidate(tables, modality, i, query[step], minimum[step][i])
+    return int(tables.candidates[n])
 
 
 def search_codes(
@@ -369,12 +376,14 @@ def search_codes(
         # The last partial step reads the last code's features (the output is trimmed anyway).
         return features[np.minimum(step_codes, len(features) - 1)]
 
+    q_aud = padded(query.audio_windows) if audio_on else None
+    q_txt = padded(query.text_vectors) if text_on else None
     if engine == "fast":
-        aud = audio_minima_bulk(tables, padded(query.audio_windows)) if audio_on else None
-        txt = text_minima_bulk(tables, padded(query.text_vectors)) if text_on else None
+        aud = audio_minima_bulk(tables, q_aud) if audio_on else None
+        txt = text_minima_bulk(tables, q_txt) if text_on else None
     else:
-        aud = _reference_minima(tables, padded(query.audio_windows), "audio") if audio_on else None
-        txt = _reference_minima(tables, padded(query.text_vectors), "text") if text_on else None
+        aud = _reference_minima(tables, q_aud, "audio") if audio_on else None
+        txt = _reference_minima(tables, q_txt, "text") if text_on else None
 
     rng = np.random.default_rng(seed)
     seed_pos = int(tables.candidates[rng.integers(len(tables.candidates))])
@@ -409,7 +418,10 @@ def search_codes(
             order = np.argsort(np.where(mask, pose_score, np.iinfo(np.int64).max), kind="stable")
             cands = [("pose", int(order[0]))]
 
-        positions = [_position(tables, aud, txt, s, m, i) for m, i in cands]
+        positions = [
+            _position(tables, *((aud, q_aud) if m == "audio" else (txt, q_txt)), s, m, i)
+            for m, i in cands
+        ]
         phase_d: dict[str, float] | None = None
         choice = 0
         if use_phase and len(cands) == 2:
