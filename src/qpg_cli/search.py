@@ -96,6 +96,7 @@ class SearchTables:
     seg_start: np.ndarray = field(init=False)
     freq_rank: np.ndarray = field(init=False)
     _strings: list[str] | None = field(init=False, default=None)
+    _rows: np.ndarray | None = field(init=False, default=None)
 
     def __post_init__(self) -> None:
         self.codes = np.asarray(self.codes, dtype=np.int64)
@@ -121,8 +122,10 @@ class SearchTables:
 
     @property
     def sorted_rows(self) -> np.ndarray:
-        """Text-vector row of every candidate, in code order."""
-        return self.text_index[self.candidates[self.order]]
+        """Text-vector row of every candidate, in code order (built on first use)."""
+        if self._rows is None:
+            self._rows = self.text_index[self.candidates[self.order]]
+        return self._rows
 
 
 def stable_rank(values: np.ndarray) -> np.ndarray:
