@@ -165,19 +165,7 @@ def time_vqvae(cfg: Preset, windows: np.ndarray, steps: int) -> float:
     """Seconds per training step (batch of the preset), after a warm-up epoch."""
     n = cfg.vq_batch * steps
     data = np.resize(windows, (n, *windows.shape[1:]))  # repeats the windows if too few
-    _, history = vqvae.train_vqvae(
-        data,
-        None,
-        width=cfg.vq_width,
-        depth=cfg.vq_depth,
-        codebook_size=cfg.codebook_size,
-        beta=cfg.vq_beta,
-        lr=cfg.vq_lr,
-        betas=cfg.vq_betas,
-        batch_size=cfg.vq_batch,
-        epochs=2,
-        seed=0,
-    )
+    _, history = vqvae.train_vqvae(data, None, **{**cfg.vqvae_kwargs(), "epochs": 2}, seed=0)
     return history[-1]["seconds"] / steps
 
 
@@ -185,18 +173,7 @@ def time_pae(cfg: Preset, motion: np.ndarray, steps: int) -> float:
     """Seconds per PAE training step (batch of the preset), after a warm-up epoch."""
     frames = cfg.pae_batch * steps * cfg.pae_stride
     seq = np.resize(motion, (frames, motion.shape[1]))
-    _, history = pae.train_pae(
-        [seq],
-        None,
-        window=cfg.pae_window,
-        phases=8,
-        lr=cfg.pae_lr,
-        weight_decay=cfg.pae_weight_decay,
-        batch_size=cfg.pae_batch,
-        epochs=2,
-        stride=cfg.pae_stride,
-        seed=0,
-    )
+    _, history = pae.train_pae([seq], None, **{**cfg.pae_kwargs(), "epochs": 2}, seed=0)
     return history[-1]["seconds"] / steps
 
 

@@ -50,7 +50,7 @@ from .models.weights import save_module
 from .rotations import rotation_angle, rotation_project
 from .search import to_text_grid
 from .text import MODEL_NAME, SentenceEmbedder, code_contexts, embed_unique
-from .transcript import read_transcript
+from .transcript import read_transcript, words_within
 
 log = logging.getLogger("qpg")
 
@@ -80,6 +80,31 @@ class Preset:
     audio_entries: int = 320
     audio_max_frames: int = 200_000
     mirror: bool = True
+
+    def vqvae_kwargs(self) -> dict:
+        """Keyword arguments of :func:`qpg_cli.models.vqvae.train_vqvae` for this preset."""
+        return {
+            "width": self.vq_width,
+            "depth": self.vq_depth,
+            "codebook_size": self.codebook_size,
+            "beta": self.vq_beta,
+            "lr": self.vq_lr,
+            "betas": self.vq_betas,
+            "batch_size": self.vq_batch,
+            "epochs": self.vq_epochs,
+        }
+
+    def pae_kwargs(self) -> dict:
+        """Keyword arguments of :func:`qpg_cli.models.pae.train_pae` for this preset."""
+        return {
+            "window": self.pae_window,
+            "phases": 8,
+            "lr": self.pae_lr,
+            "weight_decay": self.pae_weight_decay,
+            "batch_size": self.pae_batch,
+            "epochs": self.pae_epochs,
+            "stride": self.pae_stride,
+        }
 
 
 PRESETS: dict[str, Preset] = {
@@ -206,14 +231,7 @@ def _take_words(take: Take, n_frames: int) -> list | None:
     if not transcript.timed:
         return None
     offset = 0.0 if take.span is None else take.span[0]
-    duration = n_frames / FEATURE_FPS
-    words = []
-    for w in transcript.words:
-        s, e = w.start - offset, w.end - offset
-        if e <= 0 or s >= duration:
-            continue
-        words.append(replace(w, start=max(s, 0.0), end=min(e, duration)))
-    return words
+    return words_within(transcript.words, start=offset, duration=n_frames / FEATURE_FPS)
 
 
 class _Scratch:
@@ -512,14 +530,7 @@ def _run_stages(
         model, history = vqvae.train_vqvae(
             train_w,
             val_w,
-            width=cfg.vq_width,
-            depth=cfg.vq_depth,
-            codebook_size=cfg.codebook_size,
-            beta=cfg.vq_beta,
-            lr=cfg.vq_lr,
-            betas=cfg.vq_betas,
-            batch_size=cfg.vq_batch,
-            epochs=cfg.vq_epochs,
+            **cfg.vqvae_kwargs(),
             seed=seed,
             device=device,
             progress=bar,
@@ -570,13 +581,7 @@ def _run_stages(
         model, history = pae.train_pae(
             train_seq,
             val_seq or None,
-            window=cfg.pae_window,
-            phases=8,
-            lr=cfg.pae_lr,
-            weight_decay=cfg.pae_weight_decay,
-            batch_size=cfg.pae_batch,
-            epochs=cfg.pae_epochs,
-            stride=cfg.pae_stride,
+            **cfg.pae_kwargs(),
             seed=seed,
             device=device,
             progress=bar,

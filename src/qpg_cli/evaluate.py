@@ -558,20 +558,14 @@ def _crop_rows(motion: BvhMotion, take: PlanTake, *, path: str) -> BvhMotion:
 
 def _take_words(take: PlanTake, duration: float):
     """The take's transcript moved to the take's time frame and clipped, or None."""
-    from .transcript import read_transcript
+    from .transcript import read_transcript, words_within
 
     if take.transcript is None:
         return None
     transcript = read_transcript(take.transcript)
     if not transcript.timed:
         return transcript if take.start_frame == 0 else None
-    offset = take.start_frame / FEATURE_FPS
-    words = []
-    for w in transcript.words:
-        s, e = w.start - offset, w.end - offset
-        if e <= 0 or s >= duration:
-            continue
-        words.append(replace(w, start=max(s, 0.0), end=min(e, duration)))
+    words = words_within(transcript.words, start=take.start_frame / FEATURE_FPS, duration=duration)
     return replace(transcript, words=tuple(words)) if words else None
 
 

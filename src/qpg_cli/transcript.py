@@ -17,6 +17,7 @@ import json
 import math
 import os
 import re
+from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -589,3 +590,18 @@ def write_textgrid(path: str | os.PathLike[str], transcript: Transcript, *, xmax
         ]
     with atomic_text(path) as fh:
         fh.write("\n".join(lines) + "\n")
+
+
+def words_within(words: Iterable[Word], *, start: float, duration: float) -> list[Word]:
+    """Words moved to a window ``[start, start + duration)`` of their recording and clipped to it.
+
+    Times become relative to ``start``; words wholly outside are dropped, words straddling an
+    edge are cut at it. Used to give a take's span (or its crop to the audio) its own words.
+    """
+    out = []
+    for w in words:
+        s, e = w.start - start, w.end - start
+        if e <= 0 or s >= duration:
+            continue
+        out.append(replace(w, start=max(s, 0.0), end=min(e, duration)))
+    return out
