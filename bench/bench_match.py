@@ -6,7 +6,8 @@ Usage: .venv/bin/python bench/bench_match.py [--sizes 10k,100k,500k,2M] [--quick
 1. **Search against database size.** For every size, search tables with the shapes of a real
    database are generated (``size`` candidate windows in 60-s takes of 450 codes, 512 codes with
    Zipf-like use, 11-symbol audio windows cut by ``audio_windows`` from a stream of 2 × 320 tokens
-   at 100 Hz, one distinct 384-d context vector per two codes on the text grid, phase (8P, 16)),
+   at 100 Hz, one distinct 384-d context vector per two codes on the text grid (int16), phase
+   (8P, 16) float32 memory-mapped from its file as ``qpg match`` reads it from the database),
    written to a temporary folder, and searched for a 24-s utterance (180 codes, 45 steps) by a
    fresh subprocess that loads them. It prints the time to prepare the tables, the first search
    and the warm one (best of ``--repeat`` up to 200k windows, one run above), the audio and
@@ -50,6 +51,7 @@ from qpg_cli.search import (
     audio_minima_bulk,
     search_codes,
     text_minima_bulk,
+    text_products_bulk,
     to_text_grid,
 )
 from qpg_cli.text import EMBEDDING_DIM
@@ -119,8 +121,8 @@ def token_stream(n: int, *, rng: np.random.Generator) -> np.ndarray:
 
 
 def unit_grid_vectors(n: int, *, rng: np.random.Generator, out: np.ndarray | None = None):
-    """``n`` random unit vectors of 384 dimensions on the text grid, float32, made in blocks."""
-    out = np.empty((n, EMBEDDING_DIM), dtype=np.float32) if out is None else out
+    """``n`` random unit vectors of 384 dimensions on the text grid (int16), made in blocks."""
+    out = np.empty((n, EMBEDDING_DIM), dtype=np.int16) if out is None else out
     for lo in range(0, n, 65536):
         x = rng.standard_normal((min(65536, n - lo), EMBEDDING_DIM))
         x /= np.linalg.norm(x, axis=1, keepdims=True)
@@ -190,7 +192,12 @@ def write_arrays(folder: Path, arrays: dict[str, np.ndarray]) -> None:
 
 
 def read_arrays(folder: Path, names) -> dict[str, np.ndarray]:
-    return {n: np.load(folder / f"{n}.npy", allow_pickle=False) for n in names}
+    """The arrays, in memory, but the phase table memory-mapped: like ``qpg match``, which reads
+    two 8-row slices of it per step from the database file and never loads it whole."""
+    return {
+        n: np.load(folder / f"{n}.npy", allow_pickle=False, mmap_mode="r" if n == "phase" else None)
+        for n in names
+    }
 
 
 # ----------------------------------------------------------------------------------------------
@@ -254,11 +261,17 @@ def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
     tracemalloc.stop()
     search_s, result = _timed(lambda: search_codes(tables, query), repeat)
     audio_s, _ = _timed(lambda: audio_minima_bulk(tables, query.audio_windows[steps]), 1)
-    text_s, _ = _timed(lambda: text_minima_bulk(tables, query.text_vectors[steps]), 1)
+    text_s, _ = _timed(
+        lambda: text_minima_bulk(tables, text_products_bulk(tables, query.text_vectors[steps])), 1
+    )
     deterministic = bool(np.array_equal(first.codes, result.codes))
     peak_mb = rss_mb("VmHWM")
     # every array the tables hold (inputs and derived), and the window strings
-    table_bytes = sum(v.nbytes for v in vars(tables).values() if isinstance(v, np.ndarray))
+    table_bytes = sum(
+        v.nbytes
+        for v in vars(tables).values()
+        if isinstance(v, np.ndarray) and not isinstance(v, np.memmap)
+    )
     table_bytes += sum(sys.getsizeof(s) for s in strings) + sys.getsizeof(strings)
 
     out = {
@@ -417,7 +430,7 @@ def run_match_worker(db: Path, wav: Path, transcript: Path, out: Path, *, import
     seconds["sentence model import + load"] = time.perf_counter() - t
     t = time.perf_counter()
     unique, index = embed_unique(code_contexts(list(words.words), n_codes=n_codes), embedder)
-    vectors = to_text_grid(unique.astype(np.float32)).astype(np.float32)[index]
+    vectors = to_text_grid(unique)[index]
     seconds[f"embed {len(unique)} contexts"] = time.perf_counter() - t
     t = time.perf_counter()
     tables = qmatch.load_search_tables(database)

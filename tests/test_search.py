@@ -7,6 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
+from qpg_cli import search
 from qpg_cli.search import (
     CODES_PER_STEP,
     Query,
@@ -14,6 +15,7 @@ from qpg_cli.search import (
     phase_distance,
     search_codes,
     stable_rank,
+    text_distance,
     to_text_grid,
 )
 
@@ -31,7 +33,7 @@ def make_tables(rng: np.random.Generator, *, takes=6, codes_per_take=60, k=48, v
     audio_windows = rng.integers(0, vocab, size=(p, 11)).astype(np.int32)
     contexts = rng.normal(size=(20, 16))
     contexts /= np.linalg.norm(contexts, axis=1, keepdims=True)
-    text_vectors = to_text_grid(contexts)  # float16, as the database holds them
+    text_vectors = to_text_grid(contexts)  # int16 grid units, as the database holds them
     text_index = rng.integers(0, 20, size=p)
     return SearchTables(
         codes=codes,
@@ -135,10 +137,42 @@ def test_phase_distance_prefers_a_continuous_junction():
 def test_text_grid_dot_products_are_exact(rng):
     v = rng.normal(size=(50, 384))
     v /= np.linalg.norm(v, axis=1, keepdims=True)
-    g = to_text_grid(v).astype(np.float32)
-    blas = g @ g[0]
-    loop = np.array([sum(float(a) * float(b) for a, b in zip(row, g[0], strict=True)) for row in g])
-    assert np.array_equal(blas.astype(np.float64), loop)
+    g = to_text_grid(v)
+    assert g.dtype == np.int16
+    blas = g.astype(np.float32) @ g[0].astype(np.float32)
+    exact = g.astype(np.int64) @ g[0].astype(np.int64)  # integer arithmetic: the truth
+    assert np.array_equal(blas.astype(np.int64), exact)
+    # and the grid's cosine is the real one to ~1e-3
+    np.testing.assert_allclose(1 - text_distance(blas), v @ v[0], atol=2e-3)
+
+
+@pytest.mark.parametrize(("query_chunk", "segment_block"), [(2, 7), (3, 1), (64, 1 << 18)])
+def test_bulk_blocks_do_not_change_the_result(rng, monkeypatch, query_chunk, segment_block):
+    """Chunks of steps and blocks of candidates only bound memory: the codes stay the same."""
+    tables = make_tables(rng)
+    query = make_query(rng, tables, 41)
+    ref = search_codes(tables, query, engine="reference")
+    monkeypatch.setattr(search, "QUERY_CHUNK", query_chunk)
+    monkeypatch.setattr(search, "SEGMENT_BLOCK", segment_block)
+    fast = search_codes(tables, query)
+    assert np.array_equal(fast.codes, ref.codes)
+    assert [s.position for s in fast.steps] == [s.position for s in ref.steps]
+    assert [s.audio_distance for s in fast.steps] == [s.audio_distance for s in ref.steps]
+    assert [s.text_distance for s in fast.steps] == [s.text_distance for s in ref.steps]
+
+
+def test_phase_may_be_any_sliceable_table(rng, tmp_path):
+    """An h5py dataset serves as the phase table (qpg match never loads it whole)."""
+    h5py = pytest.importorskip("h5py")
+    tables = make_tables(rng)
+    query = make_query(rng, tables, 20)
+    in_memory = search_codes(tables, query)
+    with h5py.File(tmp_path / "phase.h5", "w") as f:
+        f["phase"] = tables.phase
+    with h5py.File(tmp_path / "phase.h5", "r") as f:
+        tables.phase = f["phase"]
+        from_file = search_codes(tables, query)
+    assert np.array_equal(in_memory.codes, from_file.codes)
 
 
 def test_stable_rank_breaks_ties_by_position():

@@ -666,7 +666,7 @@ def _run_stages(
             report.warnings.append(f"{missing} takes without text")
         vectors, index = embed_unique(contexts, SentenceEmbedder())
         tg = h5.require_group("text")
-        _replace_dataset(tg, "vectors", to_text_grid(vectors.astype(np.float32)))
+        _replace_dataset(tg, "vectors", to_text_grid(vectors))
         _replace_dataset(tg, "index", index.astype(np.int32))
         _replace_dataset(tg, "has_text", np.concatenate(has_text))
         tg.attrs["model"] = MODEL_NAME

@@ -23,7 +23,7 @@ from . import __version__
 from .bvh import BvhMotion, parse_hierarchy
 from .errors import DatabaseError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 FRAMES_PER_CODE = 8
 GROUPS = ("takes", "gesture", "phase", "audio", "text", "models", "skeleton")
 
@@ -180,7 +180,7 @@ class GestureDatabase:
 
     @cached_property
     def text_vectors(self) -> np.ndarray:
-        """Distinct context embeddings, shape (U, E), float16 on a 1/2048 grid (see text)."""
+        """Distinct context embeddings, shape (U, E), int16 grid units (``search.to_text_grid``)."""
         return self._array("text/vectors")
 
     @cached_property

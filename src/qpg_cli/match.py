@@ -59,7 +59,7 @@ def load_search_tables(db: GestureDatabase) -> SearchTables:
         candidates=db.candidates,
         code_distance=db.code_distance,
         usage=db.usage,
-        phase=db.h5["phase/features"].astype(np.float16)[()],  # half the memory, read once
+        phase=db.h5["phase/features"],  # read two 8-row slices per step, never loaded whole
         audio_windows=db.audio_windows,
         text_vectors=db.text_vectors,
         text_index=db.text_index,
@@ -88,7 +88,7 @@ def speech_query(
     if transcript is not None:
         contexts = code_contexts(list(transcript.words), n_codes=n_codes)
         unique, index = embed_unique(contexts, embedder or SentenceEmbedder())
-        vectors = to_text_grid(unique.astype(np.float32)).astype(np.float32)[index]
+        vectors = to_text_grid(unique)[index]
     return Query(n_codes=n_codes, audio_windows=windows, text_vectors=vectors)
 
 

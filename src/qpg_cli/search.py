@@ -20,17 +20,19 @@ engines compare exactly the same numbers. Codes absent from the database are nev
 Two engines compute the same result:
 
 * ``"fast"`` (default): the audio and text distances of all steps do not depend on the path taken,
-  so they are computed up front in bulk (one ``rapidfuzz.process.cdist`` call, one matrix product),
-  and only the cheap per-step choice runs sequentially;
+  so they are computed in bulk, 64 steps at a time (one ``rapidfuzz.process.cdist`` call, one
+  matrix product, one ``reduceat`` per modality and block of candidates), and only the cheap
+  per-step choice runs sequentially;
 * ``"reference"``: a plain loop over every database window at every step, kept as the correctness
   oracle and the benchmark baseline.
 
-Text vectors live on a 1/2048 grid (see :func:`to_text_grid`), which makes every float32 dot product
-exact whatever the summation order, so the two engines' text distances agree bit for bit.
+Text vectors live on an integer grid (see :func:`to_text_grid`), which makes every float32 dot
+product exact whatever the summation order, so the two engines' text distances agree bit for bit.
 """
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -46,18 +48,30 @@ PHASE_WINDOW = 8  # N_phase
 PHASE_STRIDE = 3  # N_stride
 TEXT_GRID = 2048
 ENGINES = ("fast", "reference")
+QUERY_CHUNK = 64  # steps whose distances are computed together (bounds the working memory)
+SEGMENT_BLOCK = 1 << 18  # candidates per reduction block (whole codes)
+TEXT_BLOCK = 16384  # contexts widened to float32 at a time (a few MB: stays in cache)
 
 
 def to_text_grid(vectors: np.ndarray) -> np.ndarray:
-    """Round unit vectors to multiples of 1/2048, stored as float16 (exactly representable).
+    """Unit vectors as integers on the text grid: ``round(2048 · x)``, int16.
 
-    With components k/2048 and norms close to 1, every partial sum of a dot product is a multiple
-    of 2⁻²² below 2 in magnitude, which float32 represents exactly: dot products are then exact and
-    independent of summation order (BLAS blocking, FMA). The rounding changes a cosine by ~1e-4.
+    The dot product of two grid vectors is an integer, and so is every partial sum of it; by
+    Cauchy-Schwarz they stay below 2058² < 2²⁴ in magnitude, which float32 represents exactly.
+    Dot products are then exact and independent of summation order (BLAS blocking, FMA), so every
+    engine computes the same distances. The rounding changes a cosine by ~1e-4.
+
+    Parameters
+    ----------
+    vectors : (..., E) array
+        L2-normalised vectors.
+
+    Returns
+    -------
+    (..., E) int16
     """
-    return (np.round(np.asarray(vectors, dtype=np.float64) * TEXT_GRID) / TEXT_GRID).astype(
-        np.float16
-    )
+    scaled = np.round(np.asarray(vectors, dtype=np.float64) * TEXT_GRID)
+    return np.clip(scaled, -TEXT_GRID, TEXT_GRID).astype(np.int16)
 
 
 @dataclass
@@ -74,12 +88,14 @@ class SearchTables:
         Signature distance between codes.
     usage : (K,) int64
         Code use counts over the training takes.
-    phase : (8P, 2M) float16 or float32
-        Per-frame phase features; position ``p`` covers rows ``8p .. 8p+7``.
+    phase : (8P, 2M) array-like
+        Per-frame phase features; position ``p`` covers rows ``8p .. 8p+7``. Only such 8-row
+        slices are read (two per step), so an h5py dataset serves without loading the table.
     audio_windows : (P, W) int32
         Audio-token window of every position.
-    text_vectors : (U, E) float16
-        Distinct context vectors on the text grid; ``text_index`` (P,) maps positions to rows.
+    text_vectors : (U, E) int16
+        Distinct context vectors on the text grid (:func:`to_text_grid`); ``text_index`` (P,)
+        maps positions to rows.
     """
 
     codes: np.ndarray
@@ -146,7 +162,7 @@ class Query:
         Output codes wanted (the utterance's length in codes).
     audio_windows : (n_codes, W) int32 or None
         Audio-token window of each output code; None when audio is off.
-    text_vectors : (n_codes, E) float32 or None
+    text_vectors : (n_codes, E) int16 or None
         Context vector of each output code on the text grid; None when text is off.
     """
 
@@ -208,17 +224,49 @@ def phase_distance(seed: np.ndarray, head: np.ndarray) -> float:
 
 
 # ----------------------------------------------------------------------------------------------
-# Bulk distances (fast engine)
+# Distances per code: what each step compares
 
 
-def audio_minima_bulk(
-    tables: SearchTables, windows: np.ndarray, *, chunk: int = 64
-) -> tuple[np.ndarray, None]:
-    """Per-code minimum Levenshtein distance for every query window, in bulk.
+def text_distance(products: np.ndarray) -> np.ndarray:
+    """Cosine distance from integer dot products of grid vectors: ``1 − products / 2048²``.
 
-    The candidates' strings are kept in code order, so one ``np.minimum.reduceat`` gives every
-    code's minimum; the first position reaching it is looked up later, only for the one or two
-    codes a step considers (:func:`_first_candidate`).
+    Both factors are exact in float32 (see :func:`to_text_grid`), so every engine and every
+    summation order gives the same distance.
+    """
+    return np.float32(1.0) - np.asarray(products, np.float32) * np.float32(TEXT_GRID**-2)
+
+
+def _segments(tables: SearchTables, block: int) -> list[tuple[int, int]]:
+    """Runs of whole codes ``[first present index, end)`` of about ``block`` candidates each."""
+    bounds = [0]
+    target = block
+    for i, start in enumerate(tables.seg_start[1:], start=1):
+        if start >= target:
+            bounds.append(i)
+            target = start + block
+    bounds.append(len(tables.present))
+    return list(itertools.pairwise(bounds))
+
+
+def _per_code(tables: SearchTables, values: Callable[[int, int], np.ndarray], ufunc) -> np.ndarray:
+    """Reduce ``values(lo, hi)`` (S, hi − lo), candidates in code order, to (S, n_present).
+
+    Blocks of whole codes bound the working memory; each block is one ``reduceat``.
+    """
+    ends = np.append(tables.seg_start, len(tables.order))
+    parts = []
+    for a, b in _segments(tables, SEGMENT_BLOCK):
+        lo, hi = int(ends[a]), int(ends[b])
+        parts.append(ufunc.reduceat(values(lo, hi), tables.seg_start[a:b] - lo, axis=1))
+    return np.concatenate(parts, axis=1)
+
+
+def audio_minima_bulk(tables: SearchTables, windows: np.ndarray) -> np.ndarray:
+    """Per-code minimum Levenshtein distance of every query window, in bulk.
+
+    All queries go to rapidfuzz in one call per block of candidates (many queries per call is
+    its fast path); the candidates' strings are kept in code order, so one ``reduceat`` per block
+    gives every code's minimum.
 
     Parameters
     ----------
@@ -227,75 +275,61 @@ def audio_minima_bulk(
 
     Returns
     -------
-    minimum : (S, n_present) uint8, None
+    minimum : (S, n_present) uint8
     """
     queries = windows_to_strings(windows)
-    mins = []
-    for start in range(0, len(queries), chunk):  # many queries per call: rapidfuzz's fast path
-        dist = cdist(
-            queries[start : start + chunk],
-            tables.sorted_strings,
-            scorer=Levenshtein.distance,
-            dtype=np.uint8,
-            workers=-1,
+    strings = tables.sorted_strings
+
+    def distances(lo: int, hi: int) -> np.ndarray:
+        return cdist(
+            queries, strings[lo:hi], scorer=Levenshtein.distance, dtype=np.uint8, workers=-1
         )
-        mins.append(np.minimum.reduceat(dist, tables.seg_start, axis=1))
-    return np.concatenate(mins), None
+
+    return _per_code(tables, distances, np.minimum)
 
 
-def _text_distances(tables: SearchTables, queries: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """1 − cosine between queries (E, S) float32 and the context rows ``rows``: (len(rows), S).
+def text_products_bulk(tables: SearchTables, vectors: np.ndarray) -> np.ndarray:
+    """Dot products of every query vector with every distinct context, in grid units.
 
-    Vectors stay float16 in memory and are widened block by block; on the text grid the float32
-    products are exact, so every path computes the same numbers.
-    """
-    block = 65536
-    out = np.empty((len(rows), queries.shape[1]), dtype=np.float32)
-    for b in range(0, len(rows), block):
-        out[b : b + block] = tables.text_vectors[rows[b : b + block]].astype(np.float32) @ queries
-    return np.float32(1.0) - out
-
-
-def text_minima_bulk(
-    tables: SearchTables, vectors: np.ndarray, *, chunk: int = 64
-) -> tuple[np.ndarray, None]:
-    """Per-code minimum cosine distance for every query context vector, in bulk.
+    The int16 contexts are widened block by block into one reused float32 buffer (small enough
+    to stay in cache) and multiplied by all queries at once.
 
     Parameters
     ----------
-    vectors : (S, E) float32 on the text grid
+    vectors : (S, E) int16
+        Query context vectors on the text grid.
 
     Returns
     -------
-    minimum : (S, n_present) float32, None
+    products : (S, U) float32
+        Integer-valued, exact.
     """
-    unique = np.arange(len(tables.text_vectors))
-    mins = []
-    for start in range(0, len(vectors), chunk):
-        queries = np.asarray(vectors[start : start + chunk], np.float32).T
-        dist = _text_distances(tables, queries, unique)[tables.sorted_rows]  # (N, s), code order
-        mins.append(np.minimum.reduceat(dist, tables.seg_start, axis=0).T)
-    return np.concatenate(mins), None
+    queries = np.asarray(vectors, dtype=np.float32)
+    contexts = tables.text_vectors
+    n_rows = len(contexts)
+    out = np.empty((len(queries), n_rows), dtype=np.float32)
+    buffer = np.empty((min(TEXT_BLOCK, n_rows), contexts.shape[1]), dtype=np.float32)
+    for lo in range(0, n_rows, TEXT_BLOCK):
+        block = buffer[: min(TEXT_BLOCK, n_rows - lo)]
+        np.copyto(block, contexts[lo : lo + len(block)], casting="unsafe")
+        np.matmul(queries, block.T, out=out[:, lo : lo + len(block)])
+    return out
 
 
-def _first_candidate(
-    tables: SearchTables, modality: str, i: int, query: np.ndarray, minimum: float
-) -> int:
-    """Index into ``tables.candidates`` of present code ``i``'s first window at ``minimum``."""
-    lo = int(tables.seg_start[i])
-    hi = int(tables.seg_start[i + 1]) if i + 1 < len(tables.seg_start) else len(tables.order)
-    if modality == "audio":
-        (q,) = windows_to_strings(np.asarray(query)[None])
-        d = cdist([q], tables.sorted_strings[lo:hi], scorer=Levenshtein.distance, dtype=np.uint8)
-        d = d[0]
-    else:
-        q = np.asarray(query, np.float32)[:, None]
-        d = _text_distances(tables, q, tables.sorted_rows[lo:hi])[:, 0]
-    return int(tables.order[lo + int(np.flatnonzero(d == minimum)[0])])
+def text_minima_bulk(tables: SearchTables, products: np.ndarray) -> np.ndarray:
+    """Per-code minimum cosine distance from :func:`text_products_bulk`: (S, n_present) float32."""
+    rows = tables.sorted_rows
+    best = _per_code(tables, lambda lo, hi: np.take(products, rows[lo:hi], axis=1), np.maximum)
+    return text_distance(best)
 
 
 # ----------------------------------------------------------------------------------------------
 # The sequential part
+
+
+def _phase_rows(tables: SearchTables, position: int) -> np.ndarray:
+    """The 8 phase rows (frames) of a database position, (8, 2M) float32."""
+    return np.asarray(tables.phase[8 * position : 8 * position + 8], dtype=np.float32)
 
 
 def _pose_rank(tables: SearchTables, last_code: int) -> np.ndarray:
@@ -318,22 +352,76 @@ def _modal_winners(
     return [int(i) for i in order[:top] if mask[i]]
 
 
-def _position(
-    tables: SearchTables,
-    found: tuple[np.ndarray, np.ndarray | None] | None,
-    query: np.ndarray | None,
-    step: int,
-    modality: str,
-    i: int,
-) -> int:
-    """Database position of present code ``i`` as found by ``modality`` at ``step``."""
-    if modality == "pose":  # first database occurrence of the code
+class BulkModality:
+    """One modality's per-code minima, step by step, for the fast engine.
+
+    The distances do not depend on the path, so they are computed for ``QUERY_CHUNK`` steps at a
+    time, in bulk, when the loop first reaches a chunk; the first database position at a code's
+    minimum is looked up only for the codes a step compares (one or two).
+
+    Parameters
+    ----------
+    tables : SearchTables
+    name : {"audio", "text"}
+    features : (S, W) audio windows or (S, E) int16 context vectors, one per step
+    """
+
+    def __init__(self, tables: SearchTables, name: str, features: np.ndarray) -> None:
+        self.tables, self.name, self.features = tables, name, features
+        self._start = -1
+        self._minimum = np.empty((0, 0))
+        self._products: np.ndarray | None = None
+
+    def _chunk(self, step: int) -> int:
+        start = step - step % QUERY_CHUNK
+        if start != self._start:
+            q = self.features[start : start + QUERY_CHUNK]
+            if self.name == "audio":
+                self._minimum = audio_minima_bulk(self.tables, q)
+            else:
+                self._products = text_products_bulk(self.tables, q)
+                self._minimum = text_minima_bulk(self.tables, self._products)
+            self._start = start
+        return step - start
+
+    def minimum(self, step: int) -> np.ndarray:
+        """Per-code minimum distance at ``step``, (n_present,)."""
+        row = self._chunk(step)  # first: it may compute a new chunk
+        return self._minimum[row]
+
+    def first(self, step: int, i: int) -> int:
+        """Index into ``tables.candidates`` of present code ``i``'s first window at its minimum."""
+        t = self.tables
+        row = self._chunk(step)
+        lo = int(t.seg_start[i])
+        hi = int(t.seg_start[i + 1]) if i + 1 < len(t.seg_start) else len(t.order)
+        if self.name == "audio":
+            (q,) = windows_to_strings(np.asarray(self.features[step])[None])
+            d = cdist([q], t.sorted_strings[lo:hi], scorer=Levenshtein.distance, dtype=np.uint8)[0]
+        else:
+            d = text_distance(self._products[row, t.sorted_rows[lo:hi]])
+        return int(t.order[lo + int(np.flatnonzero(d == self._minimum[row, i])[0])])
+
+
+class ReferenceModality:
+    """Per-code minima and first positions of every step, from the plain loop (the oracle)."""
+
+    def __init__(self, tables: SearchTables, name: str, features: np.ndarray) -> None:
+        self.name = name
+        self._minimum, self._first = _reference_minima(tables, features, name)
+
+    def minimum(self, step: int) -> np.ndarray:
+        return self._minimum[step]
+
+    def first(self, step: int, i: int) -> int:
+        return int(self._first[step][i])
+
+
+def _position(tables: SearchTables, found: BulkModality | ReferenceModality | None, s: int, i: int):
+    """Database position of present code ``i`` as found at step ``s`` (pose: first occurrence)."""
+    if found is None:
         return int(tables.candidates[tables.order[tables.seg_start[i]]])
-    minimum, first = found
-    if first is not None:  # the reference engine found it already
-        return int(tables.candidates[first[step][i]])
-    n = _first_candidate(tables, modality, i, query[step], minimum[step][i])
-    return int(tables.candidates[n])
+    return int(tables.candidates[found.first(s, i)])
 
 
 def search_codes(
@@ -379,19 +467,15 @@ def search_codes(
         # The last partial step reads the last code's features (the output is trimmed anyway).
         return features[np.minimum(step_codes, len(features) - 1)]
 
-    q_aud = padded(query.audio_windows) if audio_on else None
-    q_txt = padded(query.text_vectors) if text_on else None
-    if engine == "fast":
-        aud = audio_minima_bulk(tables, q_aud) if audio_on else None
-        txt = text_minima_bulk(tables, q_txt) if text_on else None
-    else:
-        aud = _reference_minima(tables, q_aud, "audio") if audio_on else None
-        txt = _reference_minima(tables, q_txt, "text") if text_on else None
+    modality = BulkModality if engine == "fast" else ReferenceModality
+    aud = modality(tables, "audio", padded(query.audio_windows)) if audio_on else None
+    txt = modality(tables, "text", padded(query.text_vectors)) if text_on else None
+    found = {"audio": aud, "text": txt, "pose": None}
 
     rng = np.random.default_rng(seed)
     seed_pos = int(tables.candidates[rng.integers(len(tables.candidates))])
     last_code = int(tables.codes[seed_pos])
-    seed_phase = tables.phase[8 * seed_pos : 8 * seed_pos + 8]
+    seed_phase = _phase_rows(tables, seed_pos)
     emitted: list[int] = []
     steps: list[Step] = []
     for s, q_code in enumerate(step_codes):
@@ -400,35 +484,29 @@ def search_codes(
         mask = tables.present != last_code
         cands: list[tuple[str, int]] = []  # (modality, present index)
         if audio_on and text_on and use_phase:
-            a = _modal_winners(tables, pose_score, aud[0][s], mask, 1)
-            t = _modal_winners(tables, pose_score, txt[0][s], mask, 1)
+            a = _modal_winners(tables, pose_score, aud.minimum(s), mask, 1)
+            t = _modal_winners(tables, pose_score, txt.minimum(s), mask, 1)
             cands = [("audio", a[0]), ("text", t[0])]
         elif audio_on and text_on:
-            score = (
-                pose_score
-                + FREQ_WEIGHT_DEN * stable_rank(aud[0][s])
-                + FREQ_WEIGHT_DEN * stable_rank(txt[0][s])
-            )
+            rank_a, rank_t = stable_rank(aud.minimum(s)), stable_rank(txt.minimum(s))
+            score = pose_score + FREQ_WEIGHT_DEN * rank_a + FREQ_WEIGHT_DEN * rank_t
             score = np.where(mask, score, np.iinfo(np.int64).max)
             best = int(np.argsort(score, kind="stable")[0])
-            ra, rt = stable_rank(aud[0][s])[best], stable_rank(txt[0][s])[best]
-            cands = [("text" if rt < ra else "audio", best)]
+            cands = [("text" if rank_t[best] < rank_a[best] else "audio", best)]
         elif audio_on or text_on:
-            name, (minimum, _) = ("audio", aud) if audio_on else ("text", txt)
+            name, one = ("audio", aud) if audio_on else ("text", txt)
             top = 2 if use_phase else 1
-            cands = [(name, i) for i in _modal_winners(tables, pose_score, minimum[s], mask, top)]
+            winners = _modal_winners(tables, pose_score, one.minimum(s), mask, top)
+            cands = [(name, i) for i in winners]
         else:
             order = np.argsort(np.where(mask, pose_score, np.iinfo(np.int64).max), kind="stable")
             cands = [("pose", int(order[0]))]
 
-        positions = [
-            _position(tables, *((aud, q_aud) if m == "audio" else (txt, q_txt)), s, m, i)
-            for m, i in cands
-        ]
+        positions = [_position(tables, found[m], s, i) for m, i in cands]
         phase_d: dict[str, float] | None = None
         choice = 0
         if use_phase and len(cands) == 2:
-            d = [phase_distance(seed_phase, tables.phase[8 * p : 8 * p + 8]) for p in positions]
+            d = [phase_distance(seed_phase, _phase_rows(tables, p)) for p in positions]
             same = cands[0][0] == cands[1][0]
             labels = [f"{m}{k + 1}" if same else m for k, (m, _) in enumerate(cands)]
             phase_d = dict(zip(labels, d, strict=True))
@@ -439,7 +517,7 @@ def search_codes(
         emitted.extend(chunk)
         last_code = chunk[-1]
         tail = pos + CODES_PER_STEP - 1
-        seed_phase = tables.phase[8 * tail : 8 * tail + 8]
+        seed_phase = _phase_rows(tables, tail)
         steps.append(
             Step(
                 index=s,
@@ -447,8 +525,8 @@ def search_codes(
                 winner=modality,
                 position=pos,
                 codes=chunk,
-                audio_distance=int(aud[0][s][ci]) if audio_on else None,
-                text_distance=float(txt[0][s][ci]) if text_on else None,
+                audio_distance=int(aud.minimum(s)[ci]) if audio_on else None,
+                text_distance=float(txt.minimum(s)[ci]) if text_on else None,
                 phase_distances=phase_d,
             )
         )
@@ -477,6 +555,8 @@ def _reference_minima(
     first = np.zeros((n_steps, n_present), dtype=np.int64)
     db_windows = [list(map(int, tables.audio_windows[p])) for p in tables.candidates]
     db_rows = [int(tables.text_index[p]) for p in tables.candidates]
+    db_vectors = tables.text_vectors.astype(np.float32) if modality == "text" else None
+    scale = np.float32(TEXT_GRID**-2)  # as text_distance: 1 − dot / 2048², in float32
     for s in range(n_steps):
         best: dict[int, tuple[float, int]] = {}
         if modality == "audio":
@@ -487,8 +567,7 @@ def _reference_minima(
             if modality == "audio":
                 d: float = Levenshtein.distance(query, db_windows[n])
             else:
-                vector = tables.text_vectors[db_rows[n]].astype(np.float32)
-                d = float(np.float32(1.0) - np.dot(vector, query))
+                d = float(np.float32(1.0) - np.dot(db_vectors[db_rows[n]], query) * scale)
             code = int(tables.codes[p])
             if code not in best or d < best[code][0]:  # strict: first occurrence wins ties
                 best[code] = (d, n)
