@@ -28,8 +28,8 @@ test: lint
 	$(VENV)/bin/pytest -q
 
 # The method's claims as statistical tests on held-out demo takes (minutes; see tests/test_claims.py).
-claims: install
-	QPG_RUN_CLAIMS=1 $(VENV)/bin/pytest -q tests/test_claims.py
+claims: install $(DEMO_DB)
+	QPG_RUN_CLAIMS=1 QPG_CLAIMS_DB=$(DEMO_DB) $(VENV)/bin/pytest -q tests/test_claims.py
 
 # --- demo: synthetic corpus -> database -> gestures for a held-out take, with a video ----------
 DEMO_CORPUS := data/demo

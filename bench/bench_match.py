@@ -102,20 +102,28 @@ def take_lengths(windows: int) -> np.ndarray:
     return lengths
 
 
+ZIPF_OFFSET = 2.0
+POPULARITY = np.random.default_rng(320).permuted(np.tile(np.arange(ENTRIES), (GROUPS, 1)), axis=1)
+
+
 def token_stream(n: int, *, rng: np.random.Generator) -> np.ndarray:
     """Audio tokens (n, 2) that hold each value for a few frames, with Zipf-like entry use.
 
     Real tokens come in runs (a phone lasts several 10-ms frames) and use some entries far more
-    than others; both change how often windows share symbols, so mimic both.
+    than others. How often windows share a symbol sets the cost of the audio search (only those
+    are compared), so the entry use is calibrated on it: a query window of these tables shares a
+    symbol with about 4 % of the windows, against 5.3 % on the demo database (the table prints
+    the share measured).
     """
-    weights = 1.0 / (np.arange(ENTRIES) + 5.0)
+    weights = 1.0 / (np.arange(ENTRIES) + ZIPF_OFFSET)
     weights /= weights.sum()
     out = np.empty((n, GROUPS), dtype=np.int32)
     for g in range(GROUPS):
         runs = rng.geometric(0.3, size=n // 2 + 16)  # mean 3.3 frames
         while runs.sum() < n:
             runs = np.concatenate([runs, rng.geometric(0.3, size=n // 2 + 16)])
-        values = rng.permutation(ENTRIES)[rng.choice(ENTRIES, size=len(runs), p=weights)]
+        # the same entries are popular in every take (one tokenizer): one fixed popularity order
+        values = POPULARITY[g][rng.choice(ENTRIES, size=len(runs), p=weights)]
         out[:, g] = np.repeat(values, runs)[:n]
     return out
 
@@ -246,6 +254,7 @@ def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
     prepare = time.perf_counter() - t0
     t0 = time.perf_counter()
     strings = tables.sorted_strings
+    tables.symbol_index  # noqa: B018 (built on first use: timed as preparation)
     strings_s = time.perf_counter() - t0
     query = _query(arrays, len(arrays["q_audio"]))
     steps = np.arange(-(-query.n_codes // CODES_PER_STEP)) * CODES_PER_STEP
@@ -261,18 +270,22 @@ def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
     tracemalloc.stop()
     search_s, result = _timed(lambda: search_codes(tables, query), repeat)
     audio_s, _ = _timed(lambda: audio_minima_bulk(tables, query.audio_windows[steps]), 1)
+    share = np.mean([len(tables.symbol_index.sharing(w)) for w in query.audio_windows[steps]])
+    share /= len(tables.candidates)
     text_s, _ = _timed(
         lambda: text_minima_bulk(tables, text_products_bulk(tables, query.text_vectors[steps])), 1
     )
     deterministic = bool(np.array_equal(first.codes, result.codes))
     peak_mb = rss_mb("VmHWM")
-    # every array the tables hold (inputs and derived), and the window strings
+    # every array the tables hold (inputs and derived; the phase stays in its file), the window
+    # strings the object array points to, and the symbol index
     table_bytes = sum(
         v.nbytes
         for v in vars(tables).values()
         if isinstance(v, np.ndarray) and not isinstance(v, np.memmap)
     )
-    table_bytes += sum(sys.getsizeof(s) for s in strings) + sys.getsizeof(strings)
+    table_bytes += sum(sys.getsizeof(s) for s in strings)
+    table_bytes += sum(a.nbytes for a in vars(tables.symbol_index).values())
 
     out = {
         "windows": len(tables.candidates),
@@ -285,6 +298,7 @@ def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
         "search_s": search_s,
         "audio_s": audio_s,
         "text_s": text_s,
+        "share": float(share),
         "deterministic": deterministic,
         "tables_mb": table_bytes / 2**20,
         "work_mb": work_bytes / 2**20,
@@ -505,7 +519,7 @@ def print_size_table(reports: list[dict], seconds: float) -> None:
         f"time in s (warm: best of the repeats), memory in MB"
     )
     header = (
-        f"{'windows':>8} {'hours':>6} {'contexts':>9} {'prepare':>8} {'first':>7} "
+        f"{'windows':>8} {'hours':>6} {'contexts':>9} {'share':>6} {'prepare':>8} {'first':>7} "
         f"{'search':>7} {'audio':>7} {'text':>7} {'loop':>6} {'tables':>7} {'work':>6} "
         f"{'base':>5} {'peak':>6}"
     )
@@ -515,13 +529,15 @@ def print_size_table(reports: list[dict], seconds: float) -> None:
         loop = max(r["search_s"] - r["audio_s"] - r["text_s"], 0.0)
         print(
             f"{format_size(r['windows']):>8} {hours:6.1f} {r['contexts']:9d} "
+            f"{100 * r['share']:5.1f}% "
             f"{r['prepare_s'] + r['strings_s']:8.2f} {r['first_s']:7.3f} {r['search_s']:7.3f} "
             f"{r['audio_s']:7.3f} {r['text_s']:7.3f} {loop:6.3f} {r['tables_mb']:7.0f} "
             f"{r['work_mb']:6.0f} {r['base_mb']:5.0f} {r['peak_mb']:6.0f}"
         )
     print(
-        "  prepare: SearchTables() + window strings; first: first search (cold caches); "
-        "search: warm; loop = search - audio - text;\n"
+        "  share: windows sharing an audio symbol with a query (the ones compared); "
+        "prepare: SearchTables() + window strings + symbol index;\n"
+        "  first: first search (cold caches); search: warm; loop = search - audio - text;\n"
         "  tables: arrays + strings held; work: tracemalloc peak of one search; base: resident "
         "after the imports (numpy, rapidfuzz, torch);\n"
         "  peak: peak resident memory of the measuring process (imports, tables, searches)"

@@ -24,6 +24,8 @@ from qpg_cli.features import joint_positions
 from qpg_cli.match import match_speech
 from qpg_cli.transcript import read_transcript
 
+HELD_OUT_TAKES = 12  # 8 minutes of held-out speech: enough for a paired comparison
+
 pytestmark = pytest.mark.skipif(
     not os.environ.get("QPG_RUN_CLAIMS"), reason="statistical claims: run with make claims"
 )
@@ -31,9 +33,14 @@ pytestmark = pytest.mark.skipif(
 
 @pytest.fixture(scope="module")
 def claims_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The database `make demo` builds: default demo corpus, default preset."""
+    """The database `make demo` builds: default demo corpus, default preset.
+
+    ``QPG_CLAIMS_DB`` names one already built that way (``make claims`` passes ``db/demo.h5``).
+    """
     from qpg_cli.build import build_database
 
+    if os.environ.get("QPG_CLAIMS_DB"):
+        return Path(os.environ["QPG_CLAIMS_DB"])
     root = tmp_path_factory.mktemp("claims")
     write_demo_corpus(root / "demo", seed=0)
     return build_database(root / "demo", out=root / "demo.h5", progress=False).path
@@ -43,7 +50,7 @@ def claims_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def held_out(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
     """Demo takes the database never saw (another corpus seed, same speaker)."""
     root = tmp_path_factory.mktemp("held_out")
-    stems = write_demo_corpus(root, speakers=1, takes=4, seconds=40.0, seed=11)
+    stems = write_demo_corpus(root, speakers=1, takes=HELD_OUT_TAKES, seconds=40.0, seed=11)
     return [Path(s) for s in stems]
 
 
@@ -98,18 +105,27 @@ def stroke_scores(claims_db, held_out, tmp_path_factory) -> dict[str, float]:
         out = tmp / f"random{i}.bvh"
         write_bvh(out, random_segments(claims_db, duration, seed=i))
         scores["random"].append(onset_alignment(*wrist_speed(out), onsets))
-    return {k: float(np.mean(v)) for k, v in scores.items()}
+    return {k: np.asarray(v) for k, v in scores.items()}
+
+
+def paired(a: np.ndarray, b: np.ndarray) -> str:
+    d = a - b
+    se = d.std(ddof=1) / np.sqrt(len(d))
+    wins = int((d > 0).sum())
+    return f"{a.mean():.3f} vs {b.mean():.3f}: {d.mean():+.3f} ± {se:.3f} (se), {wins}/{len(d)}"
 
 
 def test_gesture_strokes_follow_stressed_syllables_better_than_random_segments(stroke_scores):
-    assert stroke_scores["full"] > stroke_scores["random"], stroke_scores
+    print("full vs random", paired(stroke_scores["full"], stroke_scores["random"]))
+    print("full vs no-audio", paired(stroke_scores["full"], stroke_scores["no-audio"]))
+    assert stroke_scores["full"].mean() > stroke_scores["random"].mean(), stroke_scores
 
 
 @pytest.mark.xfail(
     strict=True, reason="audio tokens of the demo corpus rarely match: see the module docstring"
 )
 def test_gesture_strokes_follow_stressed_syllables_better_with_audio(stroke_scores):
-    assert stroke_scores["full"] > stroke_scores["no-audio"], stroke_scores
+    assert stroke_scores["full"].mean() > stroke_scores["no-audio"].mean(), stroke_scores
 
 
 def test_semantic_gestures_appear_at_their_words_with_text(claims_db, held_out, tmp_path):

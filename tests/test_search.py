@@ -6,12 +6,16 @@ import itertools
 
 import numpy as np
 import pytest
+from rapidfuzz.distance import Levenshtein
+from rapidfuzz.process import cdist
 
 from qpg_cli import search
+from qpg_cli.models.audio_tokens import windows_to_strings
 from qpg_cli.search import (
     CODES_PER_STEP,
     Query,
     SearchTables,
+    SymbolIndex,
     phase_distance,
     search_codes,
     stable_rank,
@@ -47,8 +51,8 @@ def make_tables(rng: np.random.Generator, *, takes=6, codes_per_take=60, k=48, v
     )
 
 
-def make_query(rng, tables, n_codes):
-    windows = rng.integers(0, 12, size=(n_codes, 11)).astype(np.int32)
+def make_query(rng, tables, n_codes, *, vocab=12):
+    windows = rng.integers(0, vocab, size=(n_codes, 11)).astype(np.int32)
     vectors = tables.text_vectors[rng.integers(0, len(tables.text_vectors), size=n_codes)]
     return Query(n_codes=n_codes, audio_windows=windows, text_vectors=vectors)
 
@@ -146,19 +150,39 @@ def test_text_grid_dot_products_are_exact(rng):
     np.testing.assert_allclose(1 - text_distance(blas), v @ v[0], atol=2e-3)
 
 
+@pytest.mark.parametrize("vocab", [12, 300, 3000])
+@pytest.mark.parametrize(("dense_share", "audio_group"), [(0.0, 8), (0.15, 1), (1.0, 3)])
 @pytest.mark.parametrize(("query_chunk", "segment_block"), [(2, 7), (3, 1), (64, 1 << 18)])
-def test_bulk_blocks_do_not_change_the_result(rng, monkeypatch, query_chunk, segment_block):
-    """Chunks of steps and blocks of candidates only bound memory: the codes stay the same."""
-    tables = make_tables(rng)
-    query = make_query(rng, tables, 41)
+def test_bulk_blocks_do_not_change_the_result(
+    rng, monkeypatch, query_chunk, segment_block, dense_share, audio_group, vocab
+):
+    """Chunks of steps, blocks of candidates, and comparing only the windows that share a symbol
+    (or all) are ways to compute the same numbers: codes, positions and distances stay the same."""
+    tables = make_tables(rng, vocab=vocab)
+    query = make_query(rng, tables, 41, vocab=vocab)
     ref = search_codes(tables, query, engine="reference")
     monkeypatch.setattr(search, "QUERY_CHUNK", query_chunk)
     monkeypatch.setattr(search, "SEGMENT_BLOCK", segment_block)
+    monkeypatch.setattr(search, "DENSE_SHARE", dense_share)
+    monkeypatch.setattr(search, "AUDIO_GROUP", audio_group)
     fast = search_codes(tables, query)
     assert np.array_equal(fast.codes, ref.codes)
     assert [s.position for s in fast.steps] == [s.position for s in ref.steps]
     assert [s.audio_distance for s in fast.steps] == [s.audio_distance for s in ref.steps]
     assert [s.text_distance for s in fast.steps] == [s.text_distance for s in ref.steps]
+
+
+def test_symbol_index_finds_exactly_the_windows_sharing_a_symbol(rng):
+    windows = rng.integers(0, 40, size=(200, 11))
+    index = SymbolIndex.build(windows)
+    for query in rng.integers(0, 60, size=(20, 11)):
+        expected = np.flatnonzero(np.isin(windows, query).any(axis=1))
+        assert index.sharing(query).tolist() == expected.tolist()
+        # and every other window is exactly 11 edits away, which the search relies on
+        others = np.setdiff1d(np.arange(200), expected)
+        (q,) = windows_to_strings(query[None])
+        d = cdist([q], windows_to_strings(windows[others]), scorer=Levenshtein.distance)
+        assert (d == 11).all()
 
 
 def test_phase_may_be_any_sliceable_table(rng, tmp_path):

@@ -49,6 +49,8 @@ PHASE_STRIDE = 3  # N_stride
 TEXT_GRID = 2048
 ENGINES = ("fast", "reference")
 QUERY_CHUNK = 64  # steps whose distances are computed together (bounds the working memory)
+AUDIO_GROUP = 8  # queries compared in one rapidfuzz call, with the union of their windows
+DENSE_SHARE = 0.5  # a group sharing symbols with more of the windows than this scans them all
 SEGMENT_BLOCK = 1 << 18  # candidates per reduction block (whole codes)
 TEXT_BLOCK = 16384  # contexts widened to float32 at a time (a few MB: stays in cache)
 
@@ -111,8 +113,10 @@ class SearchTables:
     present: np.ndarray = field(init=False)
     seg_start: np.ndarray = field(init=False)
     freq_rank: np.ndarray = field(init=False)
-    _strings: list[str] | None = field(init=False, default=None)
+    seg_of: np.ndarray = field(init=False)
+    _strings: np.ndarray | None = field(init=False, default=None)
     _rows: np.ndarray | None = field(init=False, default=None)
+    _index: SymbolIndex | None = field(init=False, default=None)
 
     def __post_init__(self) -> None:
         self.codes = np.asarray(self.codes, dtype=np.int64)
@@ -123,6 +127,8 @@ class SearchTables:
         # Candidates grouped by code; within a code, database order (stable sort).
         self.order = np.argsort(self.cand_code, kind="stable")
         self.present, self.seg_start = np.unique(self.cand_code[self.order], return_index=True)
+        sizes = np.diff(np.append(self.seg_start, len(self.order)))
+        self.seg_of = np.repeat(np.arange(len(self.present), dtype=np.int32), sizes)
         k = self.code_distance.shape[0]
         usage = np.asarray(self.usage, dtype=np.float64)
         g = 1.0 - usage / max(usage.sum(), 1.0)
@@ -130,11 +136,23 @@ class SearchTables:
         self.freq_rank[self.present] = stable_rank(g[self.present])
 
     @property
-    def sorted_strings(self) -> list[str]:
-        """Candidate audio windows as rapidfuzz strings, in code order (built on first use)."""
+    def sorted_strings(self) -> np.ndarray:
+        """Candidate audio windows as rapidfuzz strings (an object array), in code order.
+
+        Built on first use, like the other code-ordered tables.
+        """
         if self._strings is None:
-            self._strings = windows_to_strings(self.audio_windows[self.candidates[self.order]])
+            strings = windows_to_strings(self.audio_windows[self.candidates[self.order]])
+            self._strings = np.empty(len(strings), dtype=object)
+            self._strings[:] = strings
         return self._strings
+
+    @property
+    def symbol_index(self) -> SymbolIndex:
+        """Inverted index of the candidates' audio windows, in code order (built on first use)."""
+        if self._index is None:
+            self._index = SymbolIndex.build(self.audio_windows[self.candidates[self.order]])
+        return self._index
 
     @property
     def sorted_rows(self) -> np.ndarray:
@@ -142,6 +160,51 @@ class SearchTables:
         if self._rows is None:
             self._rows = self.text_index[self.candidates[self.order]]
         return self._rows
+
+
+@dataclass(frozen=True)
+class SymbolIndex:
+    """Which windows hold which audio symbol: an inverted index over a window table.
+
+    Two windows of equal length ``W`` that share no symbol are exactly ``W`` edits apart (no
+    alignment can match anything, and ``W`` substitutions suffice), so only the windows that
+    share a symbol with a query need their Levenshtein distance computed. With 320² symbols that
+    is a few percent of a database (4.9 % on the demo database).
+
+    Attributes
+    ----------
+    symbols : (A,) int
+        Distinct symbols, ascending.
+    offsets : (A + 1,) int64
+        The windows holding ``symbols[k]`` are ``windows[offsets[k]:offsets[k + 1]]``.
+    windows : (N·W,) int32
+        Window ids, ascending within each symbol (a window holding a symbol twice is listed twice).
+    """
+
+    symbols: np.ndarray
+    offsets: np.ndarray
+    windows: np.ndarray
+
+    @classmethod
+    def build(cls, windows: np.ndarray) -> SymbolIndex:
+        """Index a window table ``(N, W)``."""
+        windows = np.asarray(windows)
+        flat = windows.ravel()
+        order = np.argsort(flat, kind="stable")  # stable: window ids ascend within a symbol
+        symbols, starts = np.unique(flat[order], return_index=True)
+        ids = (order // max(windows.shape[1], 1)).astype(np.int32)
+        return cls(symbols=symbols, offsets=np.append(starts, len(flat)), windows=ids)
+
+    def sharing(self, window: np.ndarray) -> np.ndarray:
+        """Ascending ids of the windows that hold at least one symbol of ``window`` (W,)."""
+        u = np.unique(np.asarray(window))
+        k = np.minimum(np.searchsorted(self.symbols, u), len(self.symbols) - 1)
+        k = k[self.symbols[k] == u]
+        if len(k) == 0:
+            return np.empty(0, dtype=np.int32)
+        ids = np.concatenate([self.windows[self.offsets[j] : self.offsets[j + 1]] for j in k])
+        ids.sort()  # then drop repeats (a sort and a mask: faster here than np.unique's hashing)
+        return ids[np.r_[True, ids[1:] != ids[:-1]]]
 
 
 def stable_rank(values: np.ndarray) -> np.ndarray:
@@ -261,31 +324,66 @@ def _per_code(tables: SearchTables, values: Callable[[int, int], np.ndarray], uf
     return np.concatenate(parts, axis=1)
 
 
-def audio_minima_bulk(tables: SearchTables, windows: np.ndarray) -> np.ndarray:
+def audio_minima_bulk(
+    tables: SearchTables, windows: np.ndarray
+) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
     """Per-code minimum Levenshtein distance of every query window, in bulk.
 
-    All queries go to rapidfuzz in one call per block of candidates (many queries per call is
-    its fast path); the candidates' strings are kept in code order, so one ``reduceat`` per block
-    gives every code's minimum.
+    Only the candidates that share a symbol with a query need comparing (:class:`SymbolIndex`):
+    all others are exactly ``W`` edits away. Queries go to ``rapidfuzz.process.cdist`` in groups
+    of ``AUDIO_GROUP`` with the union of their sharing candidates (many queries per call is its
+    fast path: per pair, 8 queries together cost a third of one alone), or with all candidates
+    when that union exceeds ``DENSE_SHARE`` of them. The candidates are kept in code order, so
+    each query's minima are one ``reduceat``.
 
     Parameters
     ----------
     windows : (S, W) int
-        One audio window per step.
+        One audio window per step, as wide as the database's.
 
     Returns
     -------
     minimum : (S, n_present) uint8
+    matches : list of S pairs (rows, distance)
+        The code-ordered candidates compared with each query (ascending int32, at least those
+        sharing a symbol with it) and their distances (uint8); every other candidate is at
+        distance ``W``.
     """
-    queries = windows_to_strings(windows)
+    windows = np.asarray(windows)
+    width = tables.audio_windows.shape[1]
+    if windows.ndim != 2 or windows.shape[1] != width:
+        raise ValueError(f"query windows must have shape (S, {width}), got {windows.shape}")
+    n = len(tables.order)
     strings = tables.sorted_strings
-
-    def distances(lo: int, hi: int) -> np.ndarray:
-        return cdist(
-            queries, strings[lo:hi], scorer=Levenshtein.distance, dtype=np.uint8, workers=-1
+    queries = windows_to_strings(windows)
+    every = np.arange(n, dtype=np.int32)
+    nothing = (np.empty(0, np.int32), np.empty(0, np.uint8))
+    matches: list[tuple[np.ndarray, np.ndarray]] = [nothing] * len(windows)
+    for lo in range(0, len(windows), AUDIO_GROUP):
+        group = range(lo, min(lo + AUDIO_GROUP, len(windows)))
+        rows = np.concatenate([tables.symbol_index.sharing(windows[j]) for j in group])
+        rows.sort()
+        rows = rows[np.r_[True, rows[1:] != rows[:-1]]] if len(rows) else rows
+        if len(rows) > DENSE_SHARE * n:
+            rows = every
+        if len(rows) == 0:
+            continue
+        d = cdist(
+            [queries[j] for j in group],
+            strings if rows is every else strings[rows],
+            scorer=Levenshtein.distance,
+            dtype=np.uint8,
+            workers=-1,
         )
-
-    return _per_code(tables, distances, np.minimum)
+        for k, j in enumerate(group):
+            matches[j] = (rows, d[k])
+    minimum = np.full((len(windows), len(tables.present)), width, dtype=np.uint8)
+    for j, (rows, d) in enumerate(matches):
+        if len(rows):
+            segs = tables.seg_of[rows]
+            starts = np.flatnonzero(np.r_[True, segs[1:] != segs[:-1]])
+            minimum[j, segs[starts]] = np.minimum.reduceat(d, starts)
+    return minimum, matches
 
 
 def text_products_bulk(tables: SearchTables, vectors: np.ndarray) -> np.ndarray:
@@ -371,13 +469,14 @@ class BulkModality:
         self._start = -1
         self._minimum = np.empty((0, 0))
         self._products: np.ndarray | None = None
+        self._matches: list[tuple[np.ndarray, np.ndarray]] = []
 
     def _chunk(self, step: int) -> int:
         start = step - step % QUERY_CHUNK
         if start != self._start:
             q = self.features[start : start + QUERY_CHUNK]
             if self.name == "audio":
-                self._minimum = audio_minima_bulk(self.tables, q)
+                self._minimum, self._matches = audio_minima_bulk(self.tables, q)
             else:
                 self._products = text_products_bulk(self.tables, q)
                 self._minimum = text_minima_bulk(self.tables, self._products)
@@ -395,12 +494,23 @@ class BulkModality:
         row = self._chunk(step)
         lo = int(t.seg_start[i])
         hi = int(t.seg_start[i + 1]) if i + 1 < len(t.seg_start) else len(t.order)
-        if self.name == "audio":
-            (q,) = windows_to_strings(np.asarray(self.features[step])[None])
-            d = cdist([q], t.sorted_strings[lo:hi], scorer=Levenshtein.distance, dtype=np.uint8)[0]
-        else:
+        m = self._minimum[row, i]
+        if self.name == "text":
             d = text_distance(self._products[row, t.sorted_rows[lo:hi]])
-        return int(t.order[lo + int(np.flatnonzero(d == self._minimum[row, i])[0])])
+            return int(t.order[lo + int(np.flatnonzero(d == m)[0])])
+        rows, dist = self._matches[row]
+        a, b = np.searchsorted(rows, [lo, hi])
+        rows, dist = rows[a:b], dist[a:b]
+        width = t.audio_windows.shape[1]
+        if m < width:  # only a compared window can be nearer than W
+            return int(t.order[rows[np.flatnonzero(dist == m)[0]]])
+        # at W: the code's first window that was not compared (W by definition) or compared at W
+        options = [int(r) for r in rows[dist == width][:1]]
+        gaps = np.flatnonzero(rows != lo + np.arange(len(rows)))
+        first_other = lo + (int(gaps[0]) if len(gaps) else len(rows))
+        if first_other < hi:
+            options.append(first_other)
+        return int(t.order[min(options)])
 
 
 class ReferenceModality:
