@@ -190,10 +190,19 @@ class SymbolIndex:
         """Index a window table ``(N, W)``."""
         windows = np.asarray(windows)
         flat = windows.ravel()
-        order = np.argsort(flat, kind="stable")  # stable: window ids ascend within a symbol
-        symbols, starts = np.unique(flat[order], return_index=True)
-        ids = (order // max(windows.shape[1], 1)).astype(np.int32)
-        return cls(symbols=symbols, offsets=np.append(starts, len(flat)), windows=ids)
+        n = len(flat)
+        # one sort of (symbol, flat position) keys: positions ascend within a symbol; SIMD sorts
+        # of int64 are several times faster than a stable argsort
+        key = flat.astype(np.int64) * max(n, 1) + np.arange(n, dtype=np.int64)
+        key.sort()
+        symbol = key // max(n, 1)
+        cut = np.flatnonzero(symbol[1:] != symbol[:-1]) + 1
+        symbols = symbol[np.r_[0, cut]] if n else symbol
+        offsets = np.r_[0, cut, n].astype(np.int64) if n else np.zeros(1, np.int64)
+        del symbol
+        key %= max(n, 1)  # flat position
+        key //= max(windows.shape[1], 1)  # window id
+        return cls(symbols=symbols, offsets=offsets, windows=key.astype(np.int32))
 
     def sharing(self, window: np.ndarray) -> np.ndarray:
         """Ascending ids of the windows that hold at least one symbol of ``window`` (W,)."""
