@@ -1,10 +1,16 @@
 """The method's claims, as statistical tests with fixed seeds on held-out demo takes.
 
 Opt-in (``make claims``, or ``QPG_RUN_CLAIMS=1``): they build the default demo database (the
-``cpu`` preset on ``qpg demo-corpus`` at its defaults, a few minutes) and match held-out takes.
-One claim does not hold yet and is marked as an expected failure: audio matching does not place
-strokes on stressed syllables better than text-only matching, because the learnt audio tokens
-of a 16-minute corpus rarely match exactly (best window distance 9-10 of 11).
+``cpu`` preset on ``qpg demo-corpus`` at its defaults, a few minutes; ``make claims`` reuses
+``db/demo.h5``) and match 12 held-out takes of 40 s. Run with ``-s`` to see the paired numbers.
+
+One claim does not hold and is marked as an expected failure: with audio, strokes do not land on
+stressed syllables measurably better than with text alone. Measured (pooled tokens, 12 takes):
+0.447 against 0.454, a paired difference of −0.007 ± 0.019 (standard error), although full
+matching is ahead on 9 of the 12 takes; against random database segments (0.302) the difference
+is +0.146 ± 0.016, ahead on all 12. The audio term is one rank among the pose and frequency
+ranks, and the learnt tokens of a 16-minute corpus seldom match closely (best window distances
+of 7-10 of 11), so on this corpus it moves stroke timing by less than the take-to-take spread.
 """
 
 from __future__ import annotations
@@ -122,7 +128,7 @@ def test_gesture_strokes_follow_stressed_syllables_better_than_random_segments(s
 
 
 @pytest.mark.xfail(
-    strict=True, reason="audio tokens of the demo corpus rarely match: see the module docstring"
+    strict=True, reason="audio's effect on stroke timing is within noise: see the module docstring"
 )
 def test_gesture_strokes_follow_stressed_syllables_better_with_audio(stroke_scores):
     assert stroke_scores["full"].mean() > stroke_scores["no-audio"].mean(), stroke_scores
@@ -145,4 +151,8 @@ def test_semantic_gestures_appear_at_their_words_with_text(claims_db, held_out, 
                 frames = slice(int(w.start * 60), max(int(w.end * 60), int(w.start * 60) + 1))
                 spread[system].append(float(apart[frames].max()))
     assert len(spread["text"]) >= 3
+    print(
+        f"wrist spread at 'big' over {len(spread['text'])} words: "
+        f"{np.mean(spread['text']):.1f} cm with text, {np.mean(spread['no-text']):.1f} without"
+    )
     assert np.mean(spread["text"]) > np.mean(spread["no-text"]), spread
