@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 QPG := $(VENV)/bin/qpg
 
-.PHONY: install lint format test claims bench demo eval demo-eval clean
+.PHONY: install lint format test claims bench demo eval demo-eval demo-eval-seeds clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
@@ -75,6 +75,23 @@ demo-eval: install $(DEMO_DB)
 	$(QPG) eval-plan $(DEMO_DB) $(DEMO_CORPUS) --split $(SPLIT) --systems $(SYSTEMS) --seed $(EVAL_SEED) -d out/demo
 	$(MAKE) --no-print-directory -f out/demo/eval.mk QPG=$(abspath $(QPG)) SCORE_OPTS='$(SCORE_OPTS)'
 	@cat out/demo/results.txt
+
+# The same with several matching seeds, and their mean ± std (README "Evaluation"):
+# make demo-eval-seeds -j2 [SEEDS="0 1 2 3"] [SEED_SYSTEMS=gt,full,random]
+SEEDS ?= 0 1 2 3
+SEED_SYSTEMS ?= gt,full,random
+
+demo-eval-seeds: install $(DEMO_DB)
+	@for s in $(SEEDS); do \
+		d=out/demo-seed$$s; \
+		$(QPG) eval-plan $(DEMO_DB) $(DEMO_CORPUS) --split $(SPLIT) --systems $(SEED_SYSTEMS) \
+			--seed $$s -d $$d || exit 2; \
+		if [ -f out/demo/fgd_extractor.h5 ] && [ ! -f $$d/fgd_extractor.h5 ]; then \
+			cp out/demo/fgd_extractor.h5 $$d/; fi; \
+		$(MAKE) --no-print-directory -f $$d/eval.mk QPG=$(abspath $(QPG)) SCORE_OPTS='$(SCORE_OPTS)' \
+			|| exit 2; \
+	done
+	$(QPG) eval-summary $(foreach s,$(SEEDS),out/demo-seed$(s)) -o out/demo-seeds.json
 
 bench: install
 	$(PY) bench/bench_match.py

@@ -291,3 +291,35 @@ def test_other_frame_rates_are_resampled_to_the_reference_rate(evaluated, tmp_pa
     s = ev.score_folders(ref, [pred], params=FAST).systems["half"]
     assert s["frames"] == plan.takes[0].n_frames  # 30 fps read back at 60 fps: every frame
     assert s["reference_frames_cut"] == 0 and s["fgd_raw"] > 0
+
+
+def test_summary_of_seeded_runs_gives_mean_std_and_wins(evaluated, tmp_path):
+    plan, _ = evaluated
+    data = json.loads((Path(plan.out_dir) / "results.json").read_text())
+    runs = []
+    for k, (full_fgd, random_fgd) in enumerate([(1.0, 2.0), (3.0, 2.0), (2.0, 2.0)]):
+        run = json.loads(json.dumps(data))
+        run["systems"]["full"]["fgd_feature"] = full_fgd
+        run["systems"]["random"]["fgd_feature"] = random_fgd
+        folder = tmp_path / f"seed{k}"
+        folder.mkdir()
+        (folder / "results.json").write_text(json.dumps(run))
+        runs.append(folder)
+    summary = ev.summarize_runs(runs)
+    full = summary["systems"]["full"]["fgd_feature"]
+    assert full["values"] == [1.0, 3.0, 2.0]
+    assert full["mean"] == pytest.approx(2.0) and full["std"] == pytest.approx(1.0)
+    assert summary["wins"]["fgd_feature"] == [1, 3]  # lower is better; a tie is no win
+    assert summary["wins"]["hellinger"][1] == 3
+    assert summary["systems"]["gt"]["hellinger"]["mean"] == 0.0
+    lines = ev.format_summary(summary)
+    assert lines[0].startswith("mean ± std over 3 runs")
+    assert "FGD feature↓ 1/3" in lines[-1]
+    # runs scored another way are not averaged together
+    other = json.loads(json.dumps(data))
+    other["parameters"]["sigma"] = 0.1
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    with pytest.raises(InputError, match="different parameters"):
+        ev.summarize_runs([runs[0], tmp_path / "other.json"])
+    with pytest.raises(InputError, match="cannot read"):
+        ev.summarize_runs([tmp_path / "missing"])

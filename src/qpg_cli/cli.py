@@ -437,3 +437,27 @@ def score(
     for line in format_table(result):
         click.echo(line)
     click.echo(f"wrote {written[-1]} and {len(written) - 1} more files in {written[-1].parent}")
+
+
+@main.command("eval-summary")
+@click.argument("results", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--system", default="full", show_default=True, help="System to compare.")
+@click.option("--baseline", default="random", show_default=True, help="System to compare with.")
+@click.option("-o", "--out", type=click.Path(path_type=Path), help="Also write this JSON file.")
+def eval_summary(results: tuple[Path, ...], system: str, baseline: str, out: Path | None) -> None:
+    """Mean ± std of the scores of several runs of one evaluation (e.g. seeds), and how often
+    SYSTEM beats BASELINE. RESULTS are results.json files or the folders holding them."""
+    import json
+
+    from .atomic import atomic_text, check_writable
+    from .evaluate import format_summary, summarize_runs
+
+    if out is not None:
+        check_writable(out)
+    summary = summarize_runs(results, system=system, baseline=baseline)
+    for line in format_summary(summary):
+        click.echo(line)
+    if out is not None:
+        with atomic_text(out) as fh:
+            fh.write(json.dumps(summary, indent=1) + "\n")
+        click.echo(f"wrote {out}")

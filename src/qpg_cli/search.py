@@ -20,9 +20,9 @@ engines compare exactly the same numbers. Codes absent from the database are nev
 Two engines compute the same result:
 
 * ``"fast"`` (default): the audio and text distances of all steps do not depend on the path taken,
-  so they are computed in bulk, 64 steps at a time (one ``rapidfuzz.process.cdist`` call, one
-  matrix product, one ``reduceat`` per modality and block of candidates), and only the cheap
-  per-step choice runs sequentially;
+  so they are computed in bulk, 64 steps at a time (``rapidfuzz.process.cdist`` over the windows
+  that share a symbol with the queries, one matrix product, one ``reduceat`` per query or block
+  of candidates), and only the cheap per-step choice runs sequentially;
 * ``"reference"``: a plain loop over every database window at every step, kept as the correctness
   oracle and the benchmark baseline.
 
@@ -169,7 +169,7 @@ class SymbolIndex:
     Two windows of equal length ``W`` that share no symbol are exactly ``W`` edits apart (no
     alignment can match anything, and ``W`` substitutions suffice), so only the windows that
     share a symbol with a query need their Levenshtein distance computed. With 320² symbols that
-    is a few percent of a database (4.9 % on the demo database).
+    is a few percent of a database (about 5 % on the demo database).
 
     Attributes
     ----------
@@ -187,7 +187,7 @@ class SymbolIndex:
 
     @classmethod
     def build(cls, windows: np.ndarray) -> SymbolIndex:
-        """Index a window table ``(N, W)``."""
+        """Index a window table ``(N, W)`` of non-negative symbols."""
         windows = np.asarray(windows)
         flat = windows.ravel()
         n = len(flat)
@@ -207,6 +207,8 @@ class SymbolIndex:
     def sharing(self, window: np.ndarray) -> np.ndarray:
         """Ascending ids of the windows that hold at least one symbol of ``window`` (W,)."""
         u = np.unique(np.asarray(window))
+        if len(self.symbols) == 0:
+            return np.empty(0, dtype=np.int32)
         k = np.minimum(np.searchsorted(self.symbols, u), len(self.symbols) - 1)
         k = k[self.symbols[k] == u]
         if len(k) == 0:
@@ -341,9 +343,9 @@ def audio_minima_bulk(
     Only the candidates that share a symbol with a query need comparing (:class:`SymbolIndex`):
     all others are exactly ``W`` edits away. Queries go to ``rapidfuzz.process.cdist`` in groups
     of ``AUDIO_GROUP`` with the union of their sharing candidates (many queries per call is its
-    fast path: per pair, 8 queries together cost a third of one alone), or with all candidates
-    when that union exceeds ``DENSE_SHARE`` of them. The candidates are kept in code order, so
-    each query's minima are one ``reduceat``.
+    fast path: measured here, a pair costs about 5× less in a call of 8 queries than in a call of
+    one), or with all candidates when that union exceeds ``DENSE_SHARE`` of them. The candidates
+    are kept in code order, so each query's minima are one ``reduceat``.
 
     Parameters
     ----------
@@ -388,7 +390,9 @@ def audio_minima_bulk(
             matches[j] = (rows, d[k])
     minimum = np.full((len(windows), len(tables.present)), width, dtype=np.uint8)
     for j, (rows, d) in enumerate(matches):
-        if len(rows):
+        if rows is every:
+            minimum[j] = np.minimum.reduceat(d, tables.seg_start)
+        elif len(rows):
             segs = tables.seg_of[rows]
             starts = np.flatnonzero(np.r_[True, segs[1:] != segs[:-1]])
             minimum[j, segs[starts]] = np.minimum.reduceat(d, starts)
