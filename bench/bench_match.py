@@ -103,17 +103,19 @@ def take_lengths(windows: int) -> np.ndarray:
 
 
 ZIPF_OFFSET = 2.0
+PAUSE_SHARE = 0.01  # fraction of frames in pauses, which hold one symbol for their whole length
 POPULARITY = np.random.default_rng(320).permuted(np.tile(np.arange(ENTRIES), (GROUPS, 1)), axis=1)
 
 
 def token_stream(n: int, *, rng: np.random.Generator) -> np.ndarray:
     """Audio tokens (n, 2) that hold each value for a few frames, with Zipf-like entry use.
 
-    Real tokens come in runs (a phone lasts several 10-ms frames) and use some entries far more
-    than others. How often windows share a symbol sets the cost of the audio search (only those
-    are compared), so the entry use is calibrated on it: a query window of these tables shares a
-    symbol with about 4 % of the windows, against 5.3 % on the demo database (the table prints
-    the share measured).
+    Real tokens come in runs (a phone lasts several 10-ms frames), use some entries far more than
+    others, and pauses hold one symbol for long. Which windows share symbols with a query sets the
+    cost of the audio search (only those with two or more equal pairs are compared, see
+    ``SymbolIndex``), so entry use and pauses are calibrated on it: a query window of these
+    tables shares a symbol with about 5 % of the windows and needs about 1 % compared, against
+    4.9 % and 1.0 % for held-out takes on the demo database (the table prints both).
     """
     weights = 1.0 / (np.arange(ENTRIES) + ZIPF_OFFSET)
     weights /= weights.sum()
@@ -125,6 +127,14 @@ def token_stream(n: int, *, rng: np.random.Generator) -> np.ndarray:
         # the same entries are popular in every take (one tokenizer): one fixed popularity order
         values = POPULARITY[g][rng.choice(ENTRIES, size=len(runs), p=weights)]
         out[:, g] = np.repeat(values, runs)[:n]
+    # pauses of 0.2-1 s, every few seconds: both groups at their most popular entry
+    pause = np.zeros(n, dtype=bool)
+    t = int(rng.integers(0, 300))
+    while t < n:
+        length = int(rng.integers(20, 100))
+        pause[t : t + length] = True
+        t += length + int(rng.integers(1, 2 * 60 / PAUSE_SHARE * (1 - PAUSE_SHARE)))
+    out[pause] = POPULARITY[:, 0]
     return out
 
 
@@ -272,6 +282,8 @@ def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
     audio_s, _ = _timed(lambda: audio_minima_bulk(tables, query.audio_windows[steps]), 1)
     share = np.mean([len(tables.symbol_index.sharing(w)) for w in query.audio_windows[steps]])
     share /= len(tables.candidates)
+    compared = np.mean([len(tables.symbol_index.matches(w)[0]) for w in query.audio_windows[steps]])
+    compared /= len(tables.candidates)
     text_s, _ = _timed(
         lambda: text_minima_bulk(tables, text_products_bulk(tables, query.text_vectors[steps])), 1
     )
@@ -285,7 +297,8 @@ def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
         if isinstance(v, np.ndarray) and not isinstance(v, np.memmap)
     )
     table_bytes += sum(sys.getsizeof(s) for s in strings)
-    table_bytes += sum(a.nbytes for a in vars(tables.symbol_index).values())
+    index = tables.symbol_index
+    table_bytes += index.symbols.nbytes + index.offsets.nbytes + index.cells.nbytes
 
     out = {
         "windows": len(tables.candidates),
@@ -299,6 +312,7 @@ def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
         "audio_s": audio_s,
         "text_s": text_s,
         "share": float(share),
+        "compared": float(compared),
         "deterministic": deterministic,
         "tables_mb": table_bytes / 2**20,
         "work_mb": work_bytes / 2**20,
@@ -519,7 +533,8 @@ def print_size_table(reports: list[dict], seconds: float) -> None:
         f"time in s (warm: best of the repeats), memory in MB"
     )
     header = (
-        f"{'windows':>8} {'hours':>6} {'contexts':>9} {'share':>6} {'prepare':>8} {'first':>7} "
+        f"{'windows':>8} {'hours':>6} {'contexts':>9} {'share':>6} {'comp':>5} {'prepare':>8} "
+        f"{'first':>7} "
         f"{'search':>7} {'audio':>7} {'text':>7} {'loop':>6} {'tables':>7} {'work':>6} "
         f"{'base':>5} {'peak':>6}"
     )
@@ -529,13 +544,14 @@ def print_size_table(reports: list[dict], seconds: float) -> None:
         loop = max(r["search_s"] - r["audio_s"] - r["text_s"], 0.0)
         print(
             f"{format_size(r['windows']):>8} {hours:6.1f} {r['contexts']:9d} "
-            f"{100 * r['share']:5.1f}% "
+            f"{100 * r['share']:5.1f}% {100 * r['compared']:4.1f}% "
             f"{r['prepare_s'] + r['strings_s']:8.2f} {r['first_s']:7.3f} {r['search_s']:7.3f} "
             f"{r['audio_s']:7.3f} {r['text_s']:7.3f} {loop:6.3f} {r['tables_mb']:7.0f} "
             f"{r['work_mb']:6.0f} {r['base_mb']:5.0f} {r['peak_mb']:6.0f}"
         )
     print(
-        "  share: windows sharing an audio symbol with a query (the ones compared); "
+        "  share: windows sharing an audio symbol with a query; comp: those compared (2+ equal "
+        "pairs);\n  "
         "prepare: SearchTables() + window strings + symbol index;\n"
         "  first: first search (cold caches); search: warm; loop = search - audio - text;\n"
         "  tables: arrays + strings held; work: tracemalloc peak of one search; base: resident "

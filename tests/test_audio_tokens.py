@@ -12,7 +12,6 @@ from scipy.signal import lfilter
 from qpg_cli.errors import CorpusError, DatabaseError
 from qpg_cli.models.audio_tokens import (
     PAD_SYMBOL,
-    POOL_FRAMES,
     AudioTokenizer,
     KMeansAudioTokenizer,
     _reservoir_add,
@@ -20,7 +19,6 @@ from qpg_cli.models.audio_tokens import (
     code_token,
     frame_features,
     pad_symbol,
-    pool_frames,
     tokenizer_from_arrays,
     window_offsets,
     windows_to_strings,
@@ -137,7 +135,6 @@ def test_round_trip_through_arrays_and_hdf5_gives_identical_tokens(tokenizer, co
     arrays = tokenizer.to_arrays()
     assert all(isinstance(a, np.ndarray) and a.dtype.kind in "iuf" for a in arrays.values())
     again = KMeansAudioTokenizer.from_arrays(arrays)
-    assert again.pool == tokenizer.pool == POOL_FRAMES
     np.testing.assert_array_equal(again.tokenize(wav), expected)
     # as the database stores them: one HDF5 dataset per array, read back with [()]
     with h5py.File(tmp_path / "t.h5", "w") as h5:
@@ -149,30 +146,6 @@ def test_round_trip_through_arrays_and_hdf5_gives_identical_tokens(tokenizer, co
         g = h5["tokenizer"]
         loaded = tokenizer_from_arrays(str(g.attrs["name"]), {k: g[k][()] for k in g})
     np.testing.assert_array_equal(loaded.tokenize(wav), expected)
-
-
-def test_pool_frames_is_a_centred_moving_average(rng):
-    x = np.zeros((40, 2), np.float32)
-    x[20] = 13.0
-    pooled = pool_frames(x, 13)
-    np.testing.assert_allclose(pooled[14:27], 1.0, rtol=1e-6)  # 13 frames centred on frame 20
-    assert not pooled[:14].any() and not pooled[27:].any()
-    np.testing.assert_allclose(pool_frames(np.full((5, 3), 2.0), 13), 2.0)  # edges extended
-    y = rng.standard_normal((30, 4)).astype(np.float32)
-    np.testing.assert_array_equal(pool_frames(y, 1), y)
-    with pytest.raises(ValueError, match="at least 1"):
-        pool_frames(y, 0)
-
-
-def test_pooled_tokens_change_less_often_than_unpooled(corpus):
-    """Pooling over a code length is what makes 11 sparse tokens describe the whole context."""
-    wavs = [wav for _, wav in corpus]
-    changes = {}
-    for pool in (1, POOL_FRAMES):
-        tok = KMeansAudioTokenizer.fit(iter(wavs), entries=ENTRIES, max_frames=2000, pool=pool)
-        t = np.concatenate([tok.tokenize(w) for w in wavs])
-        changes[pool] = float(np.mean(np.any(t[1:] != t[:-1], axis=1)))
-    assert changes[POOL_FRAMES] < 0.5 * changes[1]
 
 
 def test_from_arrays_reports_missing_or_foreign_tables(tokenizer):

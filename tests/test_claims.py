@@ -2,15 +2,20 @@
 
 Opt-in (``make claims``, or ``QPG_RUN_CLAIMS=1``): they build the default demo database (the
 ``cpu`` preset on ``qpg demo-corpus`` at its defaults, a few minutes; ``make claims`` reuses
-``db/demo.h5``) and match 12 held-out takes of 40 s. Run with ``-s`` to see the paired numbers.
+``db/demo.h5``) and match 12 held-out takes of 40 s. Every claim is a one-sided test at the 5 %
+level; run with ``-s`` to see the numbers. Measured:
 
-One claim does not hold and is marked as an expected failure: with audio, strokes do not land on
-stressed syllables measurably better than with text alone. Measured (pooled tokens, 12 takes):
-0.447 against 0.454, a paired difference of −0.007 ± 0.019 (standard error), although full
-matching is ahead on 9 of the 12 takes; against random database segments (0.302) the difference
-is +0.146 ± 0.016, ahead on all 12. The audio term is one rank among the pose and frequency
-ranks, and the learnt tokens of a 16-minute corpus seldom match closely (best window distances
-of 7-10 of 11), so on this corpus it moves stroke timing by less than the take-to-take spread.
+* strokes land on stressed syllables better than with random database segments: 0.468 against
+  0.302, a paired difference of +0.167 ± 0.020 (standard error), ahead on all 12 takes,
+  p = 2e-6;
+* the planted "big" and "small" gestures appear at their words more often with text: at 25 of
+  66 words against 13 (21 words only with text, 9 only without; sign test p = 0.02);
+* with audio, strokes do **not** land measurably better than with text alone: 0.468 against
+  0.454, +0.015 ± 0.020, ahead on 8 of 12 takes, p = 0.25. That test is an expected failure. The
+  audio term is one rank among the pose and frequency ranks, and the learnt tokens of a
+  16-minute corpus seldom match closely (the chosen steps' windows are 10 of 11 edits from the
+  query on average), so on this corpus it moves stroke timing by less than the take-to-take
+  spread.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.stats import binomtest, ttest_rel
 
 from qpg_cli.audio import load_audio
 from qpg_cli.bvh import read_bvh, write_bvh
@@ -114,45 +120,72 @@ def stroke_scores(claims_db, held_out, tmp_path_factory) -> dict[str, float]:
     return {k: np.asarray(v) for k, v in scores.items()}
 
 
-def paired(a: np.ndarray, b: np.ndarray) -> str:
-    d = a - b
+ALPHA = 0.05  # one-sided significance of every claim
+
+
+def paired(a: np.ndarray, b: np.ndarray) -> tuple[float, str]:
+    """One-sided paired t-test that ``a`` is greater than ``b``: its p-value and a summary."""
+    d = np.asarray(a) - np.asarray(b)
+    p = float(ttest_rel(a, b, alternative="greater").pvalue)
     se = d.std(ddof=1) / np.sqrt(len(d))
     wins = int((d > 0).sum())
-    return f"{a.mean():.3f} vs {b.mean():.3f}: {d.mean():+.3f} ± {se:.3f} (se), {wins}/{len(d)}"
+    return p, (
+        f"{np.mean(a):.3f} vs {np.mean(b):.3f}: {d.mean():+.3f} ± {se:.3f} (se), "
+        f"ahead in {wins}/{len(d)}, one-sided p = {p:.3g}"
+    )
 
 
 def test_gesture_strokes_follow_stressed_syllables_better_than_random_segments(stroke_scores):
-    print("full vs random", paired(stroke_scores["full"], stroke_scores["random"]))
-    print("full vs no-audio", paired(stroke_scores["full"], stroke_scores["no-audio"]))
-    assert stroke_scores["full"].mean() > stroke_scores["random"].mean(), stroke_scores
+    p, summary = paired(stroke_scores["full"], stroke_scores["random"])
+    print("full vs random:", summary)
+    assert p < ALPHA, summary
 
 
 @pytest.mark.xfail(
     strict=True, reason="audio's effect on stroke timing is within noise: see the module docstring"
 )
 def test_gesture_strokes_follow_stressed_syllables_better_with_audio(stroke_scores):
-    assert stroke_scores["full"].mean() > stroke_scores["no-audio"].mean(), stroke_scores
+    p, summary = paired(stroke_scores["full"], stroke_scores["no-audio"])
+    print("full vs no-audio:", summary)
+    assert p < ALPHA, summary
+
+
+# Detectors of the planted two-handed gestures (see demo_corpus.SEMANTIC_GESTURES), on the
+# distance between the wrists (cm) during the word: "big" spreads them about a metre apart,
+# "small" brings them together. The thresholds sit between the gesture and the resting
+# distance of about 50 cm.
+GESTURE_DETECTORS = {
+    "big": lambda apart: apart.max() >= 80.0,
+    "small": lambda apart: apart.min() <= 15.0,
+}
 
 
 def test_semantic_gestures_appear_at_their_words_with_text(claims_db, held_out, tmp_path):
-    """'big' spreads the arms: wrists are further apart during 'big' with text than without."""
-    assert "big" in SEMANTIC_GESTURES
-    spread = {"text": [], "no-text": []}
+    """The planted gestures appear at their words more often with text than with --no-text.
+
+    Each occurrence of "big" or "small" is scored with and without text (the same word, seed and
+    audio), and the discordant pairs go to an exact one-sided sign test (McNemar's test).
+    """
+    assert set(GESTURE_DETECTORS) <= set(SEMANTIC_GESTURES)
+    seen = {"text": [], "no-text": []}
     for i, stem in enumerate(held_out):
         wav, grid = stem.with_suffix(".wav"), stem.with_suffix(".TextGrid")
-        bigs = [w for w in read_transcript(grid).words if w.text == "big"]
+        words = [w for w in read_transcript(grid).words if w.text in GESTURE_DETECTORS]
         for system, kw in (("text", {}), ("no-text", {"use_text": False})):
             out = tmp_path / f"{system}{i}.bvh"
             match_speech(wav, grid, out=out, db=claims_db, seed=i, **kw)
-            motion = read_bvh(out)
-            pos = joint_positions(motion, joints=("RightHand", "LeftHand"))
+            pos = joint_positions(read_bvh(out), joints=("RightHand", "LeftHand"))
             apart = np.linalg.norm(pos[:, 0] - pos[:, 1], axis=-1)
-            for w in bigs:
+            for w in words:
                 frames = slice(int(w.start * 60), max(int(w.end * 60), int(w.start * 60) + 1))
-                spread[system].append(float(apart[frames].max()))
-    assert len(spread["text"]) >= 3
-    print(
-        f"wrist spread at 'big' over {len(spread['text'])} words: "
-        f"{np.mean(spread['text']):.1f} cm with text, {np.mean(spread['no-text']):.1f} without"
+                seen[system].append(bool(GESTURE_DETECTORS[w.text](apart[frames])))
+    text, plain = np.array(seen["text"]), np.array(seen["no-text"])
+    assert len(text) >= 10
+    only_text, only_plain = int((text & ~plain).sum()), int((plain & ~text).sum())
+    p = binomtest(only_text, only_text + only_plain, 0.5, alternative="greater").pvalue
+    summary = (
+        f"gesture at {text.sum()}/{len(text)} words with text, {plain.sum()}/{len(plain)} "
+        f"without; {only_text} only with text, {only_plain} only without, one-sided p = {p:.3g}"
     )
-    assert np.mean(spread["text"]) > np.mean(spread["no-text"]), spread
+    print("semantic gestures:", summary)
+    assert p < ALPHA, summary

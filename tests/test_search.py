@@ -172,17 +172,23 @@ def test_bulk_blocks_do_not_change_the_result(
     assert [s.text_distance for s in fast.steps] == [s.text_distance for s in ref.steps]
 
 
-def test_symbol_index_finds_exactly_the_windows_sharing_a_symbol(rng):
-    windows = rng.integers(0, 40, size=(200, 11))
+@pytest.mark.parametrize("vocab", [15, 60, 400])
+def test_symbol_index_leaves_only_multiple_matches_to_compare(rng, vocab):
+    """What the index says without computing a distance must be the Levenshtein truth."""
+    windows = rng.integers(0, vocab, size=(300, 11))
     index = SymbolIndex.build(windows)
-    for query in rng.integers(0, 60, size=(20, 11)):
-        expected = np.flatnonzero(np.isin(windows, query).any(axis=1))
-        assert index.sharing(query).tolist() == expected.tolist()
-        # and every other window is exactly 11 edits away, which the search relies on
-        others = np.setdiff1d(np.arange(200), expected)
+    strings = windows_to_strings(windows)
+    for query in rng.integers(0, vocab + 20, size=(25, 11)):
         (q,) = windows_to_strings(query[None])
-        d = cdist([q], windows_to_strings(windows[others]), scorer=Levenshtein.distance)
-        assert (d == 11).all()
+        truth = cdist([q], strings, scorer=Levenshtein.distance)[0]
+        sharing = np.flatnonzero(np.isin(windows, query).any(axis=1))
+        assert index.sharing(query).tolist() == sharing.tolist()
+        compare, near = index.matches(query)
+        assert np.all(np.diff(compare) > 0) and np.all(np.diff(near) > 0)
+        assert not np.intersect1d(compare, near).size
+        assert (truth[near] == 10).all()  # one equal pair, same position: W - 1
+        rest = np.setdiff1d(np.arange(300), np.concatenate([compare, near]))
+        assert (truth[rest] == 11).all()  # no pair, or one pair at another position: W
 
 
 def test_phase_may_be_any_sliceable_table(rng, tmp_path):

@@ -164,26 +164,37 @@ class SearchTables:
 
 @dataclass(frozen=True)
 class SymbolIndex:
-    """Which windows hold which audio symbol: an inverted index over a window table.
+    """Which windows hold which audio symbol where: an inverted index over a window table.
 
-    Two windows of equal length ``W`` that share no symbol are exactly ``W`` edits apart (no
-    alignment can match anything, and ``W`` substitutions suffice), so only the windows that
-    share a symbol with a query need their Levenshtein distance computed. With 320² symbols that
-    is a few percent of a database (about 5 % on the demo database).
+    It finds the few windows whose Levenshtein distance to a query needs computing. For two
+    windows of equal length ``W``, an alignment with ``M`` matched symbols and ``D`` deletions
+    (as many insertions) costs ``W − M + D``, so:
+
+    * windows that share no symbol with the query are exactly ``W`` edits away;
+    * windows with exactly one equal pair of symbols (query position ``i``, window position
+      ``j``) are ``W − 1`` away if ``i = j`` and ``W`` away otherwise (the match costs
+      ``|i − j|`` deletions).
+
+    Only windows with two or more equal pairs are left to compare. With 320² symbols a query
+    shares a symbol with about 5 % of the windows of the demo database, and most of those share
+    just one.
 
     Attributes
     ----------
     symbols : (A,) int
         Distinct symbols, ascending.
     offsets : (A + 1,) int64
-        The windows holding ``symbols[k]`` are ``windows[offsets[k]:offsets[k + 1]]``.
-    windows : (N·W,) int32
-        Window ids, ascending within each symbol (a window holding a symbol twice is listed twice).
+        The cells holding ``symbols[k]`` are ``cells[offsets[k]:offsets[k + 1]]``.
+    cells : (N·W,) int32 or int64
+        Flat positions ``window · W + column``, ascending within each symbol.
+    width : int
+        ``W``.
     """
 
     symbols: np.ndarray
     offsets: np.ndarray
-    windows: np.ndarray
+    cells: np.ndarray
+    width: int
 
     @classmethod
     def build(cls, windows: np.ndarray) -> SymbolIndex:
@@ -201,21 +212,54 @@ class SymbolIndex:
         offsets = np.r_[0, cut, n].astype(np.int64) if n else np.zeros(1, np.int64)
         del symbol
         key %= max(n, 1)  # flat position
-        key //= max(windows.shape[1], 1)  # window id
-        return cls(symbols=symbols, offsets=offsets, windows=key.astype(np.int32))
+        cells = key.astype(np.int32) if n < 2**31 else key
+        return cls(symbols=symbols, offsets=offsets, cells=cells, width=int(windows.shape[1]))
+
+    def _pairs(self, window: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every equal pair of symbols of a query window (W,) and the table, sorted by window:
+        (window id, cell, query position)."""
+        window = np.asarray(window)
+        if len(self.symbols) == 0:
+            return (np.empty(0, np.int64),) * 3
+        k = np.minimum(np.searchsorted(self.symbols, window), len(self.symbols) - 1)
+        found = np.flatnonzero(self.symbols[k] == window)  # query positions whose symbol occurs
+        lo, hi = self.offsets[k[found]], self.offsets[k[found] + 1]
+        if len(found) == 0:
+            return (np.empty(0, np.int64),) * 3
+        cells = np.concatenate([self.cells[a:b] for a, b in zip(lo, hi, strict=True)])
+        qpos = np.repeat(found, hi - lo)
+        ids = cells // self.width
+        order = np.argsort(ids, kind="stable")
+        return ids[order], cells[order], qpos[order]
 
     def sharing(self, window: np.ndarray) -> np.ndarray:
-        """Ascending ids of the windows that hold at least one symbol of ``window`` (W,)."""
-        u = np.unique(np.asarray(window))
-        if len(self.symbols) == 0:
-            return np.empty(0, dtype=np.int32)
-        k = np.minimum(np.searchsorted(self.symbols, u), len(self.symbols) - 1)
-        k = k[self.symbols[k] == u]
-        if len(k) == 0:
-            return np.empty(0, dtype=np.int32)
-        ids = np.concatenate([self.windows[self.offsets[j] : self.offsets[j + 1]] for j in k])
-        ids.sort()  # then drop repeats (a sort and a mask: faster here than np.unique's hashing)
-        return ids[np.r_[True, ids[1:] != ids[:-1]]]
+        """Ascending ids (int32) of the windows that hold at least one symbol of ``window``."""
+        ids, _, _ = self._pairs(window)
+        return ids[np.r_[True, ids[1:] != ids[:-1]]].astype(np.int32) if len(ids) else ids
+
+    def matches(self, window: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The windows a query window must be compared with, and those one edit closer than W.
+
+        Parameters
+        ----------
+        window : (W,) int
+
+        Returns
+        -------
+        compare : int32, ascending
+            Windows with two or more equal pairs of symbols: their distance needs computing.
+        near : int32, ascending
+            Windows with exactly one equal pair, at the same position: distance ``W − 1``.
+            Every other window is ``W`` away.
+        """
+        ids, cells, qpos = self._pairs(window)
+        if len(ids) == 0:
+            return ids.astype(np.int32), ids.astype(np.int32)
+        starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
+        count = np.diff(np.r_[starts, len(ids)])
+        single = starts[count == 1]
+        near = ids[single][cells[single] % self.width == qpos[single]]
+        return ids[starts[count > 1]].astype(np.int32), near.astype(np.int32)
 
 
 def stable_rank(values: np.ndarray) -> np.ndarray:
@@ -340,9 +384,10 @@ def audio_minima_bulk(
 ) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
     """Per-code minimum Levenshtein distance of every query window, in bulk.
 
-    Only the candidates that share a symbol with a query need comparing (:class:`SymbolIndex`):
-    all others are exactly ``W`` edits away. Queries go to ``rapidfuzz.process.cdist`` in groups
-    of ``AUDIO_GROUP`` with the union of their sharing candidates (many queries per call is its
+    Only the candidates with two or more symbols equal to a query's need comparing; the others
+    are ``W`` or ``W − 1`` edits away, known from :class:`SymbolIndex` alone. Queries go to
+    ``rapidfuzz.process.cdist`` in groups of ``AUDIO_GROUP`` with the union of the candidates
+    they need compared (many queries per call is its
     fast path: measured here, a pair costs about 5× less in a call of 8 queries than in a call of
     one), or with all candidates when that union exceeds ``DENSE_SHARE`` of them. The candidates
     are kept in code order, so each query's minima are one ``reduceat``.
@@ -356,9 +401,8 @@ def audio_minima_bulk(
     -------
     minimum : (S, n_present) uint8
     matches : list of S pairs (rows, distance)
-        The code-ordered candidates compared with each query (ascending int32, at least those
-        sharing a symbol with it) and their distances (uint8); every other candidate is at
-        distance ``W``.
+        Code-ordered candidates (ascending int32) and their distances (uint8) to each query:
+        all those nearer than ``W`` and maybe some at ``W``; every other candidate is at ``W``.
     """
     windows = np.asarray(windows)
     width = tables.audio_windows.shape[1]
@@ -372,22 +416,31 @@ def audio_minima_bulk(
     matches: list[tuple[np.ndarray, np.ndarray]] = [nothing] * len(windows)
     for lo in range(0, len(windows), AUDIO_GROUP):
         group = range(lo, min(lo + AUDIO_GROUP, len(windows)))
-        rows = np.concatenate([tables.symbol_index.sharing(windows[j]) for j in group])
+        found = [tables.symbol_index.matches(windows[j]) for j in group]
+        rows = np.concatenate([compare for compare, _ in found])
         rows.sort()
         rows = rows[np.r_[True, rows[1:] != rows[:-1]]] if len(rows) else rows
         if len(rows) > DENSE_SHARE * n:
             rows = every
-        if len(rows) == 0:
-            continue
-        d = cdist(
-            [queries[j] for j in group],
-            strings if rows is every else strings[rows],
-            scorer=Levenshtein.distance,
-            dtype=np.uint8,
-            workers=-1,
-        )
-        for k, j in enumerate(group):
-            matches[j] = (rows, d[k])
+        d = np.empty((len(group), 0), np.uint8)
+        if len(rows):
+            d = cdist(
+                [queries[j] for j in group],
+                strings if rows is every else strings[rows],
+                scorer=Levenshtein.distance,
+                dtype=np.uint8,
+                workers=-1,
+            )
+        for k, (j, (_, near)) in enumerate(zip(group, found, strict=True)):
+            if rows is not every:  # add the windows one edit closer than W (not compared)
+                near = near[~np.isin(near, rows, assume_unique=True)]
+            if len(near):
+                all_rows = np.concatenate([rows, near])
+                order = np.argsort(all_rows, kind="stable")
+                dist = np.concatenate([d[k], np.full(len(near), width - 1, np.uint8)])
+                matches[j] = (all_rows[order], dist[order])
+            elif len(rows):
+                matches[j] = (rows, d[k])
     minimum = np.full((len(windows), len(tables.present)), width, dtype=np.uint8)
     for j, (rows, d) in enumerate(matches):
         if rows is every:

@@ -15,27 +15,22 @@ the matcher.
   across unvoiced stretches), the voicing strength, spectral flatness, and the deltas of energy
   and pitch.
 
-This split was chosen (on unpooled frames) by measurement over product quantisation of the same
-vector (its first and second half) and over a static | dynamic split. Fitted on four BEAT takes
-of one speaker (25 000 frames, 320 entries) and applied to held-out synthetic speech of another
-voice with phone labels from a forced alignment, two speech frames (more than 50 ms apart) share
-a symbol 3.9 times more often when they are the same phone than when they are not (mean of 4
-seeds; 2.7 for the halves, 2.1 for static | dynamic), and a frame keeps its symbol under a 10-dB
-level drop plus noise at 30 dB SNR more often (27.7 % of speech frames, against 25.9 % and
-26.4 %). Only symbol equality matters to the Levenshtein matcher, so these two rates are what
-counts. The per-recording
+This split was chosen by measurement over product quantisation of the same vector (its first and
+second half) and over a static | dynamic split. Fitted on four BEAT takes of one speaker (25 000
+frames, 320 entries) and applied to held-out synthetic speech of another voice with phone labels
+from a forced alignment, two speech frames (more than 50 ms apart) share a symbol 3.9 times more
+often when they are the same phone than when they are not (mean of 4 seeds; 2.7 for the halves,
+2.1 for static | dynamic), and a frame keeps its symbol under a 10-dB level drop plus noise at
+30 dB SNR more often (27.7 % of speech frames, against 25.9 % and 26.4 %). Only symbol equality
+matters to the Levenshtein matcher, so these two rates are what counts. The per-recording
 references (cepstral mean, loud level, median pitch) make tokens of a user's microphone and of
 the corpus comparable.
 
-Before quantisation the features are **pooled over one code length** (a centred moving average of
-13 frames, 130 ms ≈ 40/3 tokens). The matcher reads 11 tokens per code, one per code length
-(:func:`audio_windows`), so pooled tokens tile the ±0.7-s context instead of sampling 11 single
-10-ms frames of it: a window then says where in the context the loud, voiced syllables lie, which
-is what the gesture timing follows. Measured on the demo corpus (cpu preset, 12 held-out takes,
-hand-speed peaks against stressed-syllable onsets, `make claims`' score): pooling raised the full
-system from 0.414 to 0.465 and audio-only matching from 0.390 to 0.449 (text-only 0.450, random
-segments 0.301); in an offline check, the database window nearest to a held-out window agreed
-with its syllable timing in 72.8 % of frames against 70.3 % unpooled (34.7 % at random).
+Tokens describe single 10-ms frames, as vq-wav2vec's do. Pooling the features over one code
+length (a centred 13-frame mean) before quantisation, so that the 11 sparse tokens of a window
+would tile its context, was measured and dropped: on the demo database with 12 held-out takes
+and 4 sets of seeds, hand-speed peaks met stressed-syllable onsets less well with pooled tokens
+(full matching 0.439 against 0.462 unpooled, audio-only matching 0.410 against 0.433).
 
 Token ``t`` describes the audio around ``t · 10 ms`` (analysis windows are centred there), so a
 recording of ``S`` samples at 16 kHz gives ``T = S // 160`` tokens: a trailing partial hop is
@@ -88,8 +83,6 @@ _ENVELOPE = tuple(range(0, 2 * _N_MFCC))
 _PROSODY = tuple(range(2 * _N_MFCC, len(FEATURE_NAMES)))
 #: Columns quantised by each group (see the module docstring for why this split).
 GROUP_COLUMNS: tuple[tuple[int, ...], ...] = (_ENVELOPE, _PROSODY)
-#: Frames pooled per token: one code length (40/3 tokens), odd so that the average is centred.
-POOL_FRAMES = 13
 
 
 @runtime_checkable
@@ -237,22 +230,6 @@ def frame_features(wav: np.ndarray, *, sr: int = SAMPLE_RATE) -> np.ndarray:
     return feats.astype(np.float32)
 
 
-def pool_frames(x: np.ndarray, width: int = POOL_FRAMES) -> np.ndarray:
-    """Centred moving average over ``width`` frames, edges extended, (T, F) -> (T, F) float32.
-
-    ``width`` 1 returns the features unchanged.
-    """
-    from scipy.ndimage import uniform_filter1d
-
-    if width < 1:
-        raise ValueError("pool width must be at least 1")
-    if width == 1 or x.shape[0] == 0:
-        return np.asarray(x, dtype=np.float32)
-    return uniform_filter1d(np.asarray(x, np.float64), width, axis=0, mode="nearest").astype(
-        np.float32
-    )
-
-
 def _assign(x: np.ndarray, centroids: np.ndarray) -> np.ndarray:
     """Index of the nearest centroid (lowest index among exact ties), (T, F) -> (T,) int32."""
     c = centroids.astype(np.float64)
@@ -277,11 +254,9 @@ class KMeansAudioTokenizer:
         One codebook per group, in standardised feature units.
     columns : sequence of sequence of int
         Feature columns quantised by each group.
-    pool : int
-        Frames averaged per token before quantisation (:func:`pool_frames`).
     """
 
-    name: ClassVar[str] = "kmeans-envelope-prosody-v2"
+    name: ClassVar[str] = "kmeans-envelope-prosody-v1"
     rate: ClassVar[int] = TOKEN_RATE
 
     def __init__(
@@ -291,7 +266,6 @@ class KMeansAudioTokenizer:
         std: np.ndarray,
         centroids: Iterable[np.ndarray],
         columns: Iterable[Iterable[int]] = GROUP_COLUMNS,
-        pool: int = POOL_FRAMES,
     ) -> None:
         self.mean = np.asarray(mean, dtype=np.float32)
         self.std = np.asarray(std, dtype=np.float32)
@@ -307,16 +281,12 @@ class KMeansAudioTokenizer:
                 raise ValueError("codebook width does not match its feature columns")
         if self.mean.shape != (len(FEATURE_NAMES),) or self.std.shape != self.mean.shape:
             raise ValueError(f"mean/std must have shape ({len(FEATURE_NAMES)},)")
-        if int(pool) < 1:
-            raise ValueError("pool must be at least 1 frame")
         self.groups = len(self.centroids)
         self.entries = entries.pop()
-        self.pool = int(pool)
 
     def standardised_features(self, wav: np.ndarray) -> np.ndarray:
-        """Pooled, standardised frame features of a recording, shape (S // 160, F), float32."""
-        x = pool_frames(frame_features(wav), self.pool)
-        return ((x - self.mean) / self.std).astype(np.float32)
+        """Standardised frame features of a recording, shape (S // 160, F), float32."""
+        return ((frame_features(wav) - self.mean) / self.std).astype(np.float32)
 
     def tokenize(self, wav: np.ndarray) -> np.ndarray:
         """Tokens of a 16-kHz mono recording.
@@ -340,11 +310,10 @@ class KMeansAudioTokenizer:
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Plain arrays that rebuild this tokenizer exactly (for HDF5; never pickled)."""
         arrays: dict[str, np.ndarray] = {
-            "format": np.array(2, dtype=np.int64),
+            "format": np.array(1, dtype=np.int64),
             "sample_rate": np.array(SAMPLE_RATE, dtype=np.int64),
             "hop_length": np.array(HOP_LENGTH, dtype=np.int64),
             "groups": np.array(self.groups, dtype=np.int64),
-            "pool": np.array(self.pool, dtype=np.int64),
             "mean": self.mean.copy(),
             "std": self.std.copy(),
         }
@@ -366,10 +335,10 @@ class KMeansAudioTokenizer:
             fmt = int(np.asarray(arrays["format"]))
             groups = int(np.asarray(arrays["groups"]))
             rate = int(np.asarray(arrays["sample_rate"])), int(np.asarray(arrays["hop_length"]))
-            if fmt != 2 or rate != (SAMPLE_RATE, HOP_LENGTH):
+            if fmt != 1 or rate != (SAMPLE_RATE, HOP_LENGTH):
                 raise DatabaseError(
                     f"audio tokenizer format {fmt} at {rate[0]} Hz / hop {rate[1]} is not "
-                    f"readable by this version (format 2, {SAMPLE_RATE} Hz / hop {HOP_LENGTH})",
+                    f"readable by this version (format 1, {SAMPLE_RATE} Hz / hop {HOP_LENGTH})",
                     hint="rebuild the database with this version's qpg build-db",
                 )
             return cls(
@@ -377,7 +346,6 @@ class KMeansAudioTokenizer:
                 std=np.asarray(arrays["std"]),
                 centroids=[np.asarray(arrays[f"centroids_{g}"]) for g in range(groups)],
                 columns=[np.asarray(arrays[f"columns_{g}"]) for g in range(groups)],
-                pool=int(np.asarray(arrays["pool"])),
             )
         except KeyError as exc:
             raise DatabaseError(
@@ -396,7 +364,6 @@ class KMeansAudioTokenizer:
         groups: int = GROUPS,
         seed: int = 0,
         max_frames: int = 200_000,
-        pool: int = POOL_FRAMES,
     ) -> KMeansAudioTokenizer:
         """Learn the tokenizer from recordings, streaming.
 
@@ -416,8 +383,6 @@ class KMeansAudioTokenizer:
             Seeds the reservoir sample and k-means: the same audio and seed give the same tokenizer.
         max_frames : int
             Reservoir size (frames of 10 ms) for k-means.
-        pool : int
-            Frames averaged per token (:data:`POOL_FRAMES`, one code length; 1 for none).
 
         Raises
         ------
@@ -437,7 +402,7 @@ class KMeansAudioTokenizer:
         total = np.zeros(n_feat)
         total_sq = np.zeros(n_feat)
         for wav in wavs:
-            x = pool_frames(frame_features(wav), pool)
+            x = frame_features(wav)
             if x.shape[0] == 0:
                 continue
             total += x.sum(axis=0, dtype=np.float64)
@@ -456,7 +421,7 @@ class KMeansAudioTokenizer:
             _kmeans(sample[:, list(cols)], entries=entries, seed=seed + g)
             for g, cols in enumerate(GROUP_COLUMNS)
         ]
-        return cls(mean=mean, std=std, centroids=centroids, columns=GROUP_COLUMNS, pool=pool)
+        return cls(mean=mean, std=std, centroids=centroids, columns=GROUP_COLUMNS)
 
 
 def _reservoir_add(
