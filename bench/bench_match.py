@@ -114,8 +114,9 @@ def token_stream(n: int, *, rng: np.random.Generator) -> np.ndarray:
     others, and pauses hold one symbol for long. Which windows share symbols with a query sets the
     cost of the audio search (only those with two or more equal pairs are compared, see
     ``SymbolIndex``), so entry use and pauses are calibrated on it: a query window of these
-    tables shares a symbol with about 5 % of the windows and needs about 1 % compared, against
-    4.9 % and 1.0 % for held-out takes on the demo database (the table prints both).
+    tables shares a symbol with 7-10 % of the windows and needs 1.5-4 % compared (the table
+    prints both), somewhat more than the 4.9 % and 1.0 % of held-out takes on the demo database,
+    so the benchmark errs on the slow side.
     """
     weights = 1.0 / (np.arange(ENTRIES) + ZIPF_OFFSET)
     weights /= weights.sum()
@@ -127,7 +128,7 @@ def token_stream(n: int, *, rng: np.random.Generator) -> np.ndarray:
         # the same entries are popular in every take (one tokenizer): one fixed popularity order
         values = POPULARITY[g][rng.choice(ENTRIES, size=len(runs), p=weights)]
         out[:, g] = np.repeat(values, runs)[:n]
-    # pauses of 0.2-1 s, every few seconds: both groups at their most popular entry
+    # pauses of 0.2-1 s, PAUSE_SHARE of the frames: both groups at their most popular entry
     pause = np.zeros(n, dtype=bool)
     t = int(rng.integers(0, 300))
     while t < n:

@@ -53,7 +53,11 @@ class MatchReport:
 
 
 def load_search_tables(db: GestureDatabase) -> SearchTables:
-    """The path-independent search tables of a database."""
+    """The path-independent search tables of a database.
+
+    The phase table is read from the file as the search needs it (two 8-row slices per step), so
+    keep the database open while searching.
+    """
     return SearchTables(
         codes=db.codes,
         candidates=db.candidates,
