@@ -226,11 +226,12 @@ class SymbolIndex:
         lo, hi = self.offsets[k[found]], self.offsets[k[found] + 1]
         if len(found) == 0:
             return (np.empty(0, np.int64),) * 3
-        cells = np.concatenate([self.cells[a:b] for a, b in zip(lo, hi, strict=True)])
-        qpos = np.repeat(found, hi - lo)
-        ids = cells // self.width
-        order = np.argsort(ids, kind="stable")
-        return ids[order], cells[order], qpos[order]
+        # one int64 key per pair, cell · W + query position: a single sort orders them by window
+        key = np.concatenate([self.cells[a:b] for a, b in zip(lo, hi, strict=True)])
+        key = key.astype(np.int64) * self.width + np.repeat(found, hi - lo)
+        key.sort()
+        cells, qpos = np.divmod(key, self.width)
+        return cells // self.width, cells, qpos
 
     def sharing(self, window: np.ndarray) -> np.ndarray:
         """Ascending ids (int32) of the windows that hold at least one symbol of ``window``."""
