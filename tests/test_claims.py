@@ -15,7 +15,8 @@ level; run with ``-s`` to see the numbers. Measured:
   audio term is one rank among the pose and frequency ranks, and the learnt tokens of a
   16-minute corpus seldom match closely (the chosen steps' windows are 10 of 11 edits from the
   query on average), so on this corpus it moves stroke timing by less than the take-to-take
-  spread.
+  spread. A corpus three times larger (48 minutes of training) gave the same: 0.472 against
+  0.466, p = 0.37; the transcript's exact word times already carry the stroke timing.
 """
 
 from __future__ import annotations
