@@ -38,6 +38,7 @@ from qpg_cli.match import match_speech
 from qpg_cli.transcript import read_transcript
 
 HELD_OUT_TAKES = 12  # 8 minutes of held-out speech: enough for a paired comparison
+ALPHA = 0.05  # one-sided significance level of every claim
 
 pytestmark = pytest.mark.skipif(
     not os.environ.get("QPG_RUN_CLAIMS"), reason="statistical claims: run with make claims"
@@ -103,8 +104,8 @@ def random_segments(db_path: Path, duration: float, seed: int) -> Path:
 
 
 @pytest.fixture(scope="module")
-def stroke_scores(claims_db, held_out, tmp_path_factory) -> dict[str, float]:
-    """Mean alignment of wrist-speed peaks with stressed-syllable onsets, per system."""
+def stroke_scores(claims_db, held_out, tmp_path_factory) -> dict[str, np.ndarray]:
+    """Alignment of wrist-speed peaks with stressed-syllable onsets, per system and take."""
     tmp = tmp_path_factory.mktemp("strokes")
     scores: dict[str, list[float]] = {"full": [], "no-audio": [], "random": []}
     for i, stem in enumerate(held_out):
@@ -119,9 +120,6 @@ def stroke_scores(claims_db, held_out, tmp_path_factory) -> dict[str, float]:
         write_bvh(out, random_segments(claims_db, duration, seed=i))
         scores["random"].append(onset_alignment(*wrist_speed(out), onsets))
     return {k: np.asarray(v) for k, v in scores.items()}
-
-
-ALPHA = 0.05  # one-sided significance of every claim
 
 
 def paired(a: np.ndarray, b: np.ndarray) -> tuple[float, str]:
