@@ -1704,17 +1704,22 @@ def _caption(result: ScoreResult) -> str:
     )
 
 
-def format_table(result: ScoreResult) -> list[str]:
-    """The terminal table, in the paper's layout (Hellinger, FGD feature, FGD raw) and more."""
-    rows = [[c for c, _ in _COLUMNS]] + [_row(n, s) for n, s in result.systems.items()]
-    widths = [max(len(r[i]) for r in rows) for i in range(len(_COLUMNS))]
+def _layout(rows: list[list[str]], aligns: Sequence[str]) -> list[str]:
+    """Rows of cells as aligned text columns, the first row a header underlined with dashes."""
+    widths = [max(len(r[i]) for r in rows) for i in range(len(aligns))]
     lines = []
     for k, r in enumerate(rows):
-        cells = [f"{v:{align}{w}}" for v, (_, align), w in zip(r, _COLUMNS, widths, strict=True)]
+        cells = [f"{v:{align}{w}}" for v, align, w in zip(r, aligns, widths, strict=True)]
         lines.append("  ".join(cells).rstrip())
         if k == 0:
             lines.append("  ".join("-" * w for w in widths))
-    return [_caption(result), *lines]
+    return lines
+
+
+def format_table(result: ScoreResult) -> list[str]:
+    """The terminal table, in the paper's layout (Hellinger, FGD feature, FGD raw) and more."""
+    rows = [[c for c, _ in _COLUMNS]] + [_row(n, s) for n, s in result.systems.items()]
+    return [_caption(result), *_layout(rows, [a for _, a in _COLUMNS])]
 
 
 def format_markdown(result: ScoreResult) -> list[str]:
@@ -1899,13 +1904,13 @@ def score_and_write(
 # ----------------------------------------------------------------------------------------------
 # Several runs (e.g. matching seeds) of one evaluation: mean ± std, and who beats whom how often
 
-#: (key, column, direction): +1 higher is better, -1 lower is better, 0 no better side.
-SUMMARY_METRICS: tuple[tuple[str, str, int], ...] = (
-    ("hellinger", "Hellinger↓", -1),
-    ("fgd_feature", "FGD feature↓", -1),
-    ("fgd_raw", "FGD raw↓", -1),
-    ("beat_z", "BeatAlign z↑", 1),
-    ("l1_diversity", "L1div", 0),
+#: (key, column, direction, digits): direction +1 higher is better, -1 lower, 0 neither.
+SUMMARY_METRICS: tuple[tuple[str, str, int, int], ...] = (
+    ("hellinger", "Hellinger↓", -1, 3),
+    ("fgd_feature", "FGD feature↓", -1, 3),
+    ("fgd_raw", "FGD raw↓", -1, 1),
+    ("beat_z", "BeatAlign z↑", 1, 1),
+    ("l1_diversity", "L1div", 0, 1),
 )
 
 
@@ -1952,12 +1957,14 @@ def summarize_runs(
             ) from None
     if not runs:
         raise InputError("no results to summarise", hint="give one results.json per run")
+
+    def scoring(data: dict) -> dict:
+        return {"takes": data["reference"]["takes"], "parameters": data["parameters"]}
+
     first_path, first = runs[0]
     for path, data in runs[1:]:
-        for part in ("takes", "parameters"):
-            mine = data["reference"]["takes"] if part == "takes" else data["parameters"]
-            theirs = first["reference"]["takes"] if part == "takes" else first["parameters"]
-            if mine != theirs:
+        for part, value in scoring(data).items():
+            if value != scoring(first)[part]:
                 raise InputError(
                     f"{path} and {first_path} were scored with different {part}",
                     hint="summarise runs of one evaluation that differ only in their seed",
@@ -1966,7 +1973,7 @@ def summarize_runs(
     systems: dict[str, dict] = {}
     for name in names:
         systems[name] = {}
-        for key, _, _ in SUMMARY_METRICS:
+        for key, *_ in SUMMARY_METRICS:
             values = [_summary_value(d["systems"][name], key) for _, d in runs]
             known = np.array([v for v in values if v is not None], dtype=np.float64)
             systems[name][key] = {
@@ -1976,7 +1983,7 @@ def summarize_runs(
             }
     wins: dict[str, list[int]] = {}
     if system in systems and baseline in systems:
-        for key, _, direction in SUMMARY_METRICS:
+        for key, _, direction, _ in SUMMARY_METRICS:
             if direction == 0:
                 continue
             pairs = [
@@ -1998,29 +2005,17 @@ def summarize_runs(
 
 def format_summary(summary: dict) -> list[str]:
     """The summary as a terminal table: mean ± std per system and metric, then the wins."""
-    n = len(summary["runs"])
-    header = ["system", *(label for _, label, _ in SUMMARY_METRICS)]
-    rows = [header]
+    rows = [["system", *(label for _, label, _, _ in SUMMARY_METRICS)]]
     for name, metrics in summary["systems"].items():
         row = [name]
-        for key, _, _ in SUMMARY_METRICS:
-            m, s = metrics[key]["mean"], metrics[key]["std"]
-            digits = 1 if key in ("fgd_raw", "beat_z", "l1_diversity") else 3
-            row.append(
-                "–" if m is None else f"{m:.{digits}f}" + ("" if s is None else f"±{s:.{digits}f}")
-            )
+        for key, _, _, digits in SUMMARY_METRICS:
+            m, sd = metrics[key]["mean"], metrics[key]["std"]
+            row.append(_num(m, digits) + ("" if sd is None else f"±{_num(sd, digits)}"))
         rows.append(row)
-    widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
-    lines = [f"mean ± std over {n} runs ({', '.join(summary['runs'])})"]
-    lines += [
-        "  ".join(
-            c.ljust(w) if i == 0 else c.rjust(w)
-            for i, (c, w) in enumerate(zip(r, widths, strict=True))
-        )
-        for r in rows
-    ]
+    lines = [f"mean ± std over {len(summary['runs'])} runs ({', '.join(summary['runs'])})"]
+    lines += _layout(rows, ["<"] + [">"] * len(SUMMARY_METRICS))
     if summary["wins"]:
-        labels = {key: label for key, label, _ in SUMMARY_METRICS}
+        labels = {key: label for key, label, _, _ in SUMMARY_METRICS}
         won = ", ".join(f"{labels[k]} {a}/{b}" for k, (a, b) in summary["wins"].items())
         lines.append(f"{summary['system']} better than {summary['baseline']} in: {won} runs")
     return lines
