@@ -164,6 +164,12 @@ def test_fit_is_deterministic_and_uses_the_seed(corpus, tokenizer):
         np.testing.assert_array_equal(again.to_arrays()[key], arr, err_msg=key)
     other = KMeansAudioTokenizer.fit(iter(wavs), entries=ENTRIES, seed=1, max_frames=2000)
     assert not np.array_equal(other.centroids[0], tokenizer.centroids[0])
+    # from precomputed features (as the database build does): the same tokenizer and tokens
+    feats = [frame_features(w) for w in wavs]
+    same = KMeansAudioTokenizer.fit_features(iter(feats), entries=ENTRIES, seed=0, max_frames=2000)
+    for key, arr in tokenizer.to_arrays().items():
+        np.testing.assert_array_equal(same.to_arrays()[key], arr, err_msg=key)
+    np.testing.assert_array_equal(same.tokenize_features(feats[0]), tokenizer.tokenize(wavs[0]))
 
 
 def test_fit_needs_enough_audio():

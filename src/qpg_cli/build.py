@@ -13,9 +13,10 @@ Stages (algorithm.md §1–§5, §6.1), each resumable after an interruption:
 Only training takes become searchable; validation takes select models; test takes are recorded
 in ``/takes`` (with their codes, for evaluation) but never searchable.
 
-The build works in ``<db>.partial`` (an HDF5 scratch file that also holds the per-take features,
-so memory stays bounded by one take) and writes the final file under a temporary name that is
-renamed at the very end: an interrupted build never touches an earlier database.
+The build works in ``<db>.partial`` (an HDF5 scratch file that also holds the per-take motion
+features, and the audio features while the audio stage runs, so memory stays bounded by one
+take) and writes the final file under a temporary name that is renamed at the very end: an
+interrupted build never touches an earlier database.
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ from .database import FRAMES_PER_CODE, SCHEMA_VERSION, open_database
 from .errors import CorpusError, InputError, QpgError
 from .features import FEATURE_FPS, mirror_features, motion_features, normalization_stats
 from .models import pae, vqvae
-from .models.audio_tokens import KMeansAudioTokenizer, audio_windows
+from .models.audio_tokens import KMeansAudioTokenizer, audio_windows, frame_features
 from .models.weights import save_module
 from .rotations import rotation_angle, rotation_project
 from .search import to_text_grid
@@ -611,12 +612,20 @@ def _run_stages(
         def n_frames(i: int) -> int:
             return len(h5[f"work/codes/{i}"]) * FRAMES_PER_CODE
 
-        def train_audio() -> Iterator[np.ndarray]:
-            for i in train_ids:
-                yield _take_audio(ordered[i][1], n_frames(i))
+        # each take's frame features once, kept in the scratch file: the tokenizer is fitted on
+        # them and then tokenizes them (computing them is most of this stage's time)
+        if "work/audio_features" in h5:
+            del h5["work/audio_features"]
+        cache = h5.create_group("work/audio_features")
 
-        tokenizer = KMeansAudioTokenizer.fit(
-            train_audio(), entries=cfg.audio_entries, seed=seed, max_frames=cfg.audio_max_frames
+        def train_features() -> Iterator[np.ndarray]:
+            for i in train_ids:
+                x = frame_features(_take_audio(ordered[i][1], n_frames(i)))
+                cache.create_dataset(str(i), data=x)
+                yield x
+
+        tokenizer = KMeansAudioTokenizer.fit_features(
+            train_features(), entries=cfg.audio_entries, seed=seed, max_frames=cfg.audio_max_frames
         )
         ag = h5.require_group("audio")
         for name in ("tokenizer", "windows"):
@@ -629,7 +638,7 @@ def _run_stages(
         windows, used = [], np.zeros((2, cfg.audio_entries), dtype=bool)
         bar = _progress(len(train_ids), "audio", progress)
         for i in train_ids:
-            tokens = tokenizer.tokenize(_take_audio(ordered[i][1], n_frames(i)))
+            tokens = tokenizer.tokenize_features(cache[str(i)][()])
             for g in range(2):
                 used[g, tokens[:, g]] = True
             windows.append(
@@ -643,6 +652,7 @@ def _run_stages(
             compression="gzip",
             shuffle=True,
         )
+        del h5["work/audio_features"]
         return f"tokens used per group {used[0].sum()}/{cfg.audio_entries}, {used[1].sum()}"
 
     # 5. text ------------------------------------------------------------------------------

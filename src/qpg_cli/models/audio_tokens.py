@@ -288,6 +288,18 @@ class KMeansAudioTokenizer:
         """Standardised frame features of a recording, shape (S // 160, F), float32."""
         return ((frame_features(wav) - self.mean) / self.std).astype(np.float32)
 
+    def tokenize_features(self, features: np.ndarray) -> np.ndarray:
+        """Tokens from a recording's :func:`frame_features` (T, F): what :meth:`tokenize` gives.
+
+        For callers that already hold the features (the database build fits and tokenizes the
+        same recordings, and computes their features once).
+        """
+        x = ((np.asarray(features) - self.mean) / self.std).astype(np.float32)
+        out = np.empty((x.shape[0], self.groups), dtype=np.int32)
+        for g, (cols, cents) in enumerate(zip(self.columns, self.centroids, strict=True)):
+            out[:, g] = _assign(x[:, cols], cents)
+        return out
+
     def tokenize(self, wav: np.ndarray) -> np.ndarray:
         """Tokens of a 16-kHz mono recording.
 
@@ -301,11 +313,7 @@ class KMeansAudioTokenizer:
         np.ndarray, shape (S // 160, groups), int32
             Entry of each group for each 10-ms frame, in ``0 .. entries-1``.
         """
-        x = self.standardised_features(wav)
-        out = np.empty((x.shape[0], self.groups), dtype=np.int32)
-        for g, (cols, cents) in enumerate(zip(self.columns, self.centroids, strict=True)):
-            out[:, g] = _assign(x[:, cols], cents)
-        return out
+        return self.tokenize_features(frame_features(wav))
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Plain arrays that rebuild this tokenizer exactly (for HDF5; never pickled)."""
@@ -389,6 +397,25 @@ class KMeansAudioTokenizer:
         CorpusError
             If the recordings hold fewer frames than ``entries``.
         """
+        return cls.fit_features(
+            (frame_features(wav) for wav in wavs),
+            entries=entries,
+            groups=groups,
+            seed=seed,
+            max_frames=max_frames,
+        )
+
+    @classmethod
+    def fit_features(
+        cls,
+        features: Iterable[np.ndarray],
+        *,
+        entries: int = ENTRIES,
+        groups: int = GROUPS,
+        seed: int = 0,
+        max_frames: int = 200_000,
+    ) -> KMeansAudioTokenizer:
+        """:meth:`fit` from the recordings' :func:`frame_features` (T_i, F) instead of audio."""
         if groups != len(GROUP_COLUMNS):
             raise ValueError(f"this feature design has {len(GROUP_COLUMNS)} groups, not {groups}")
         if entries < 2:
@@ -401,8 +428,8 @@ class KMeansAudioTokenizer:
         seen = 0
         total = np.zeros(n_feat)
         total_sq = np.zeros(n_feat)
-        for wav in wavs:
-            x = frame_features(wav)
+        for x in features:
+            x = np.asarray(x, dtype=np.float32)
             if x.shape[0] == 0:
                 continue
             total += x.sum(axis=0, dtype=np.float64)
