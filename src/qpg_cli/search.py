@@ -202,8 +202,8 @@ class SymbolIndex:
         windows = np.asarray(windows)
         flat = windows.ravel()
         n = len(flat)
-        # one sort of (symbol, flat position) keys: positions ascend within a symbol; SIMD sorts
-        # of int64 are several times faster than a stable argsort
+        # one sort of (symbol, flat position) keys: positions ascend within a symbol; a plain
+        # int64 sort is about 3× faster than a stable argsort here
         key = flat.astype(np.int64) * max(n, 1) + np.arange(n, dtype=np.int64)
         key.sort()
         symbol = key // max(n, 1)
@@ -223,9 +223,9 @@ class SymbolIndex:
             return (np.empty(0, np.int64),) * 3
         k = np.minimum(np.searchsorted(self.symbols, window), len(self.symbols) - 1)
         found = np.flatnonzero(self.symbols[k] == window)  # query positions whose symbol occurs
-        lo, hi = self.offsets[k[found]], self.offsets[k[found] + 1]
         if len(found) == 0:
             return (np.empty(0, np.int64),) * 3
+        lo, hi = self.offsets[k[found]], self.offsets[k[found] + 1]
         # one int64 key per pair, cell · W + query position: a single sort orders them by window
         key = np.concatenate([self.cells[a:b] for a, b in zip(lo, hi, strict=True)])
         key = key.astype(np.int64) * self.width + np.repeat(found, hi - lo)
@@ -388,10 +388,10 @@ def audio_minima_bulk(
     Only the candidates with two or more symbols equal to a query's need comparing; the others
     are ``W`` or ``W − 1`` edits away, known from :class:`SymbolIndex` alone. Queries go to
     ``rapidfuzz.process.cdist`` in groups of ``AUDIO_GROUP`` with the union of the candidates
-    they need compared (many queries per call is its
-    fast path: measured here, a pair costs about 5× less in a call of 8 queries than in a call of
-    one), or with all candidates when that union exceeds ``DENSE_SHARE`` of them. The candidates
-    are kept in code order, so each query's minima are one ``reduceat``.
+    they need compared (many queries per call is its fast path: measured here, a pair costs about
+    5× less in a call of 8 queries than in a call of one), or with all candidates when that union
+    exceeds ``DENSE_SHARE`` of them. The candidates are kept in code order, so each query's
+    minima are one ``reduceat``.
 
     Parameters
     ----------
@@ -433,8 +433,10 @@ def audio_minima_bulk(
                 workers=-1,
             )
         for k, (j, (_, near)) in enumerate(zip(group, found, strict=True)):
-            if rows is not every:  # add the windows one edit closer than W (not compared)
-                near = near[~np.isin(near, rows, assume_unique=True)]
+            if rows is every:  # every distance computed, the near windows' included
+                matches[j] = (every, d[k])
+                continue
+            near = near[~np.isin(near, rows, assume_unique=True)]  # W − 1, not compared
             if len(near):
                 all_rows = np.concatenate([rows, near])
                 order = np.argsort(all_rows, kind="stable")
@@ -594,7 +596,9 @@ class ReferenceModality:
         return int(self._first[step][i])
 
 
-def _position(tables: SearchTables, found: BulkModality | ReferenceModality | None, s: int, i: int):
+def _position(
+    tables: SearchTables, found: BulkModality | ReferenceModality | None, s: int, i: int
+) -> int:
     """Database position of present code ``i`` as found at step ``s`` (pose: first occurrence)."""
     if found is None:
         return int(tables.candidates[tables.order[tables.seg_start[i]]])
@@ -644,9 +648,9 @@ def search_codes(
         # The last partial step reads the last code's features (the output is trimmed anyway).
         return features[np.minimum(step_codes, len(features) - 1)]
 
-    modality = BulkModality if engine == "fast" else ReferenceModality
-    aud = modality(tables, "audio", padded(query.audio_windows)) if audio_on else None
-    txt = modality(tables, "text", padded(query.text_vectors)) if text_on else None
+    per_step = BulkModality if engine == "fast" else ReferenceModality
+    aud = per_step(tables, "audio", padded(query.audio_windows)) if audio_on else None
+    txt = per_step(tables, "text", padded(query.text_vectors)) if text_on else None
     found = {"audio": aud, "text": txt, "pose": None}
 
     rng = np.random.default_rng(seed)

@@ -286,7 +286,10 @@ class KMeansAudioTokenizer:
 
     def standardised_features(self, wav: np.ndarray) -> np.ndarray:
         """Standardised frame features of a recording, shape (S // 160, F), float32."""
-        return ((frame_features(wav) - self.mean) / self.std).astype(np.float32)
+        return self._standardise(frame_features(wav))
+
+    def _standardise(self, features: np.ndarray) -> np.ndarray:
+        return ((np.asarray(features) - self.mean) / self.std).astype(np.float32)
 
     def tokenize_features(self, features: np.ndarray) -> np.ndarray:
         """Tokens from a recording's :func:`frame_features` (T, F): what :meth:`tokenize` gives.
@@ -294,7 +297,7 @@ class KMeansAudioTokenizer:
         For callers that already hold the features (the database build fits and tokenizes the
         same recordings, and computes their features once).
         """
-        x = ((np.asarray(features) - self.mean) / self.std).astype(np.float32)
+        x = self._standardise(features)
         out = np.empty((x.shape[0], self.groups), dtype=np.int32)
         for g, (cols, cents) in enumerate(zip(self.columns, self.centroids, strict=True)):
             out[:, g] = _assign(x[:, cols], cents)
@@ -364,25 +367,39 @@ class KMeansAudioTokenizer:
             raise DatabaseError(f"audio tokenizer tables are inconsistent: {exc}") from None
 
     @classmethod
-    def fit(
+    def fit(cls, wavs: Iterable[np.ndarray], **options: int) -> KMeansAudioTokenizer:
+        """Learn the tokenizer from recordings, streaming: :meth:`fit_features` of their
+        :func:`frame_features`.
+
+        Parameters
+        ----------
+        wavs : iterable of np.ndarray, shapes (S_i,)
+            16-kHz mono recordings (e.g. a generator reading one take at a time).
+        **options
+            ``entries``, ``groups``, ``seed``, ``max_frames``: see :meth:`fit_features`.
+        """
+        return cls.fit_features((frame_features(wav) for wav in wavs), **options)
+
+    @classmethod
+    def fit_features(
         cls,
-        wavs: Iterable[np.ndarray],
+        features: Iterable[np.ndarray],
         *,
         entries: int = ENTRIES,
         groups: int = GROUPS,
         seed: int = 0,
         max_frames: int = 200_000,
     ) -> KMeansAudioTokenizer:
-        """Learn the tokenizer from recordings, streaming.
+        """Learn the tokenizer from the recordings' :func:`frame_features`, streaming.
 
-        Each recording is turned into frame features and dropped: the standardisation uses exact
-        running sums over every frame, and k-means runs on a uniform reservoir sample of at most
+        Each recording's features are used and dropped: the standardisation uses exact running
+        sums over every frame, and k-means runs on a uniform reservoir sample of at most
         ``max_frames`` frames, so memory does not grow with the corpus.
 
         Parameters
         ----------
-        wavs : iterable of np.ndarray, shapes (S_i,)
-            16-kHz mono recordings (e.g. a generator reading one take at a time).
+        features : iterable of np.ndarray, shapes (T_i, F)
+            Frame features of each recording (e.g. a generator computing one take at a time).
         entries : int
             Codebook size per group (320, as vq-wav2vec).
         groups : int
@@ -397,25 +414,6 @@ class KMeansAudioTokenizer:
         CorpusError
             If the recordings hold fewer frames than ``entries``.
         """
-        return cls.fit_features(
-            (frame_features(wav) for wav in wavs),
-            entries=entries,
-            groups=groups,
-            seed=seed,
-            max_frames=max_frames,
-        )
-
-    @classmethod
-    def fit_features(
-        cls,
-        features: Iterable[np.ndarray],
-        *,
-        entries: int = ENTRIES,
-        groups: int = GROUPS,
-        seed: int = 0,
-        max_frames: int = 200_000,
-    ) -> KMeansAudioTokenizer:
-        """:meth:`fit` from the recordings' :func:`frame_features` (T_i, F) instead of audio."""
         if groups != len(GROUP_COLUMNS):
             raise ValueError(f"this feature design has {len(GROUP_COLUMNS)} groups, not {groups}")
         if entries < 2:
