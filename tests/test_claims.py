@@ -32,12 +32,14 @@ from qpg_cli.audio import load_audio
 from qpg_cli.bvh import read_bvh, write_bvh
 from qpg_cli.database import open_database
 from qpg_cli.decode import decode_motion
-from qpg_cli.demo_corpus import SEMANTIC_GESTURES, stressed_onsets, write_demo_corpus
+from qpg_cli.demo_corpus import SEMANTIC_GESTURES, SPEAKERS, plan_take, write_demo_corpus
 from qpg_cli.features import joint_positions
 from qpg_cli.match import match_speech
 from qpg_cli.transcript import read_transcript
 
 HELD_OUT_TAKES = 12  # 8 minutes of held-out speech: enough for a paired comparison
+HELD_OUT_SECONDS = 40.0
+HELD_OUT_SEED = 11
 ALPHA = 0.05  # one-sided significance level of every claim
 
 pytestmark = pytest.mark.skipif(
@@ -64,8 +66,17 @@ def claims_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def held_out(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
     """Demo takes the database never saw (another corpus seed, same speaker)."""
     root = tmp_path_factory.mktemp("held_out")
-    stems = write_demo_corpus(root, speakers=1, takes=HELD_OUT_TAKES, seconds=40.0, seed=11)
+    stems = write_demo_corpus(
+        root, speakers=1, takes=HELD_OUT_TAKES, seconds=HELD_OUT_SECONDS, seed=HELD_OUT_SEED
+    )
     return [Path(s) for s in stems]
+
+
+def beat_onsets(stem: Path) -> np.ndarray:
+    """Where the take's beats fall: the stressed onsets of its accented words (in the plan)."""
+    take = int(stem.name.split("_")[3])
+    plan = plan_take(SPEAKERS[0], take, seconds=HELD_OUT_SECONDS, seed=HELD_OUT_SEED)
+    return plan.accented_onsets
 
 
 def wrist_speed(path: Path) -> tuple[np.ndarray, float]:
@@ -110,7 +121,7 @@ def stroke_scores(claims_db, held_out, tmp_path_factory) -> dict[str, np.ndarray
     scores: dict[str, list[float]] = {"full": [], "no-audio": [], "random": []}
     for i, stem in enumerate(held_out):
         wav, grid = stem.with_suffix(".wav"), stem.with_suffix(".TextGrid")
-        onsets = stressed_onsets(read_transcript(grid))
+        onsets = beat_onsets(stem)
         for system, kw in (("full", {}), ("no-audio", {"use_audio": False})):
             out = tmp / f"{system}{i}.bvh"
             match_speech(wav, grid, out=out, db=claims_db, seed=i, **kw)

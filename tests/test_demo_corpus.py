@@ -207,35 +207,65 @@ def _peak_speed(speed: np.ndarray, times: np.ndarray) -> list[float]:
     return [float(speed[max(f - 6, 0) : f + 7].max()) for f in frames]
 
 
-def test_wrist_speed_peaks_at_stressed_onsets(corpus, rng):
+def _plan_of(stem: Path) -> dc.TakePlan:
+    speaker, _, _, take, _ = BEAT_NAME.match(stem.name).groups()
+    return dc.plan_take(int(speaker), int(take), seconds=SECONDS, seed=0)
+
+
+def test_wrist_speed_peaks_at_accented_onsets(corpus, rng):
     _, stems, _ = corpus
-    at_onsets, at_random = [], []
+    at_accents, at_plain, at_random = [], [], []
     for stem in stems:
         motion = read_bvh(stem.with_suffix(".bvh"))
         skel = motion.skeleton
         hand = dc.SPEAKERS[0].hand.capitalize() + "Hand"
         wrist = positions(motion.values.astype(np.float64), skel)[:, skel.index(hand)]
         speed = np.r_[0.0, np.linalg.norm(np.diff(wrist, axis=0), axis=1) * 120]
-        onsets = dc.stressed_onsets(read_transcript(stem.with_suffix(".TextGrid")))
-        assert onsets.size >= 3
+        plan = _plan_of(stem)
+        accented = plan.accented_onsets
+        assert accented.size >= 2
+        # the transcript gives every stressed onset; the accented ones are among them
+        every = dc.stressed_onsets(read_transcript(stem.with_suffix(".TextGrid")))
+        assert np.abs(every[:, None] - accented[None, :]).min(axis=0).max() < 1e-6
+        plain = [w.stress_onset for w in plan.words if w.content and not w.accented]
 
-        at_onsets += _peak_speed(speed, onsets)
+        at_accents += _peak_speed(speed, accented)
+        at_plain += _peak_speed(speed, np.asarray(plain))
         at_random += _peak_speed(speed, rng.uniform(0.5, SECONDS - 0.5, 200))
-    assert np.median(at_onsets) > 2.0 * np.median(at_random)
+    assert len(at_plain) >= 3
+    assert np.median(at_accents) > 2.0 * np.median(at_random)
+    assert np.median(at_accents) > 1.5 * np.median(at_plain)
 
 
-def test_plan_strokes_lie_within_40_ms_of_stressed_onsets():
+def test_plan_strokes_lie_within_40_ms_of_accented_onsets():
     plan = dc.plan_take(2, 9, seconds=30.0, seed=3)
-    onsets = dc.stressed_onsets(plan.transcript)
+    onsets = plan.accented_onsets
     strokes = np.array([s.time for s in plan.strokes])
     assert strokes.size >= 10
     assert np.abs(strokes[:, None] - onsets[None, :]).min(axis=1).max() <= 0.04 + 1e-9
+    beaten = {s.word for s in plan.strokes}
+    assert all(plan.words[i].accented for i in beaten)
     # Tempo-free: the onset is the same fraction of the word for every speaker.
     assert dc.stress_fraction("big") == 0.0
     assert 0.1 < dc.stress_fraction("important") < 0.4  # im-POR-tant
     slow = dc.word_duration("important", tempo=0.9)
     fast = dc.word_duration("important", tempo=1.1)
     assert slow > fast
+
+
+def test_accents_fall_on_content_words_at_their_rate():
+    words = [w for take in range(9, 19) for w in dc.plan_take(1, take, seconds=60.0).words]
+    assert not any(w.accented for w in words if not w.content)
+    assert all(w.accented for w in words if w.text in dc.SEMANTIC_GESTURES)
+    free = [w.accented for w in words if w.content and w.text not in dc.SEMANTIC_GESTURES]
+    assert len(free) > 200
+    assert abs(np.mean(free) - dc.ACCENT_RATE) < 0.06
+    # the same word is accented in some places and not in others
+    by_word: dict[str, set[bool]] = {}
+    for w in words:
+        if w.content and w.text not in dc.SEMANTIC_GESTURES:
+            by_word.setdefault(w.text, set()).add(w.accented)
+    assert sum(len(v) == 2 for v in by_word.values()) >= 10
 
 
 def _plan_with(word: str, speaker: int) -> dc.TakePlan:
@@ -330,3 +360,35 @@ def test_the_stressed_syllable_is_louder():
         louder.append(np.sqrt(np.mean(y[t[inside]] ** 2)) > np.sqrt(np.mean(y[t[~inside]] ** 2)))
     assert len(louder) >= 5
     assert np.mean(louder) >= 0.8
+
+
+def _stress_prosody(plan: dc.TakePlan) -> dict[tuple[str, bool], list[tuple[float, float]]]:
+    """Per (word, accented): the stressed syllable's level (dB) and peak pitch (Hz) per use."""
+    y = dc.synthesize_speech(plan).astype(np.float64)
+    f0 = librosa.yin(y, fmin=60, fmax=400, sr=16000, frame_length=1024, hop_length=160)
+    out: dict[tuple[str, bool], list[tuple[float, float]]] = {}
+    for w in plan.words:
+        if not w.content:
+            continue
+        a, b = round(w.stress_onset * 16000), round(w.stress_end * 16000)
+        level = 10 * np.log10(np.mean(y[a:b] ** 2))
+        pitch = float(np.median(f0[a // 160 : b // 160 + 1]))
+        out.setdefault((w.text, w.accented), []).append((level, pitch))
+    return out
+
+
+def test_an_accented_stress_is_louder_and_higher_than_the_same_word_unaccented():
+    # one speaker, one tempo: compare each word with itself
+    table: dict[tuple[str, bool], list[tuple[float, float]]] = {}
+    for take in (9, 10, 11):
+        for key, values in _stress_prosody(dc.plan_take(1, take, seconds=60.0)).items():
+            table.setdefault(key, []).extend(values)
+    level_gain, pitch_gain = [], []
+    for (word, accented), values in table.items():
+        if accented and (word, False) in table:
+            acc, plain = np.mean(values, axis=0), np.mean(table[(word, False)], axis=0)
+            level_gain.append(acc[0] - plain[0])
+            pitch_gain.append(acc[1] / plain[1])
+    assert len(level_gain) >= 8
+    assert 1.5 < np.median(level_gain) < 4.5  # +3 dB planted
+    assert np.median(pitch_gain) > 1.03  # +16 % against +6 % at the vowel's centre

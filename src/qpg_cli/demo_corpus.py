@@ -29,16 +29,22 @@ Planted relations (what the tests of the whole project check):
   band-pass noise for fricatives and stop bursts and aspiration. Each word has fixed phones,
   durations and formant targets, so it always sounds the same up to the speaker's pitch, tempo and
   vocal-tract length (and the intonation of its phrase). Each word has one stressed syllable,
-  louder (+4 dB), longer (x1.4 vowel) and higher (pitch accent +16 %, +6 % on function words).
+  louder (+4 dB), longer (x1.4 vowel) and higher (+6 % pitch).
+* **Pitch accents.** Each content word carries a pitch accent with probability
+  :data:`ACCENT_RATE` (semantic words always do): its stressed syllable is a further +3 dB louder
+  and rises +16 % instead of +6 %. Accents are drawn per occurrence, so they are heard in the
+  audio but not written in the transcript.
 * **Phrases and pauses.** Takes are random phrases of 2-7 words from templates
   (:data:`PHRASE_TEMPLATES`), separated by pauses of 0.3-1.2 s; the TextGrid has an empty interval
   for each pause. Word times are exact (the synthesis timeline), rounded to 1 ms.
-* **Beats on stresses.** Each content word's stressed-syllable onset (:func:`stressed_onsets`)
-  gets a beat stroke of the dominant hand (down and slightly forward), whose wrist-speed peak lies
-  within ±40 ms of the onset (jitter N(0, 15 ms) clipped; a stroke closer than 0.3 s to the
-  previous one is skipped). A phrase is gestured with both hands with a speaker-specific
-  probability. Before a phrase the hands rise into gesture space, and they return to rest (arms
-  hanging beside the hips, idle sway) in pauses longer than 0.6 s. The head nods with the beats.
+* **Beats on accents.** Each accented word's stressed-syllable onset
+  (:attr:`TakePlan.accented_onsets`) gets a beat stroke of the dominant hand (down and slightly
+  forward), whose wrist-speed peak lies within ±40 ms of the onset (jitter N(0, 15 ms) clipped; a
+  stroke closer than 0.3 s to the previous one is skipped). Unaccented words get none, so only
+  the audio tells which words of a phrase are beaten, as beat gestures follow prosodic prominence
+  in real speech. A phrase is gestured with both hands with a speaker-specific probability.
+  Before a phrase the hands rise into gesture space, and they return to rest (arms hanging beside
+  the hips, idle sway) in pauses longer than 0.6 s. The head nods with the beats.
 * **Semantic gestures** (:data:`SEMANTIC_GESTURES`), over the word, with their stroke at the
   stressed onset: "big" spreads both arms (wrists about a metre apart), "small" brings both hands
   close together in front, "me" puts the dominant hand on the chest, "you" points forward with
@@ -50,9 +56,10 @@ Planted relations (what the tests of the whole project check):
 
 The ground truth is not written to disk (the tool never needs it): :func:`plan_take` regenerates
 it from ``(speaker, take, seconds, seed)``, and :func:`stressed_onsets` recomputes the stressed
-onsets from any transcript of vocabulary words. Each take draws its random numbers from
-``SeedSequence([seed, speaker id, take, stream])`` (stream 0 plan, 1 audio, 2 motion), so the same
-arguments always give byte-identical files and one take can be regenerated alone.
+onsets from any transcript of vocabulary words (which of them are accented only the plan knows).
+Each take draws its random numbers from ``SeedSequence([seed, speaker id, take, stream])``
+(stream 0 plan, 1 audio, 2 motion), so the same arguments always give byte-identical files and
+one take can be regenerated alone.
 """
 
 from __future__ import annotations
@@ -301,7 +308,7 @@ FUNCTION_WORDS = frozenset(
         "have",
     }
 )
-"""Words that get no beat gesture (all others are content words)."""
+"""Words that never carry a pitch accent, so never a beat (all others are content words)."""
 
 SEMANTIC_GESTURES: dict[str, str] = {
     "big": "both arms spread wide, wrists about a metre apart",
@@ -559,8 +566,8 @@ def stressed_onsets(words: Iterable[Word] | Transcript, *, content_only: bool = 
         Timed words (e.g. read back from a demo TextGrid); words outside :data:`VOCABULARY` are
         ignored.
     content_only : bool
-        Only content words (those that carry a beat gesture or a semantic gesture); otherwise
-        function words too.
+        Only content words (those that may carry a pitch accent, and with it a beat or a
+        semantic gesture); otherwise function words too.
 
     Returns
     -------
@@ -593,6 +600,10 @@ class PlannedWord:
         The stressed syllable's span in seconds.
     phrase : int
         Index of its phrase in :attr:`TakePlan.phrases`.
+    accented : bool
+        Whether it carries a pitch accent (content words only): its stressed syllable is then
+        louder and higher, and it gets the beat. Heard in the audio, not written in the
+        transcript.
     """
 
     text: str
@@ -601,6 +612,7 @@ class PlannedWord:
     stress_onset: float
     stress_end: float
     phrase: int
+    accented: bool = False
 
     @property
     def content(self) -> bool:
@@ -685,6 +697,11 @@ class TakePlan:
         return Transcript(words, timed=True, format="textgrid-long")
 
     @property
+    def accented_onsets(self) -> np.ndarray:
+        """Stressed-syllable onsets of the accented words (where the beats fall), seconds."""
+        return np.array([w.stress_onset for w in self.words if w.accented], dtype=np.float64)
+
+    @property
     def num_frames(self) -> int:
         return round(self.seconds * FPS)
 
@@ -729,6 +746,10 @@ def _vec3(v: np.ndarray) -> tuple[float, float, float]:
 _MIN_SECONDS = 3.0
 _BEAT_DIRECTION = np.array([0.05, -1.0, 0.25])  # right hand; down and a little forward
 _STROKE_GAP = 0.3
+#: Chance that a content word carries a pitch accent (semantic words always do). Only accented
+#: words get beats, so the transcript alone cannot tell where the beats fall: the audio can.
+ACCENT_RATE = 0.5
+_ACCENT_GAIN = 1.4  # +3 dB on an accented word's stressed syllable
 
 
 def plan_take(
@@ -791,6 +812,9 @@ def plan_take(
             ws = _word_sound(text)
             scale = dur / ws.duration
             end = round(t + dur, 3)
+            accented = text not in FUNCTION_WORDS and (
+                text in SEMANTIC_GESTURES or bool(rng.random() < ACCENT_RATE)
+            )
             words.append(
                 PlannedWord(
                     text,
@@ -799,6 +823,7 @@ def plan_take(
                     t + ws.stress_start * scale,
                     t + ws.stress_end * scale,
                     index,
+                    accented,
                 )
             )
             t = end
@@ -812,7 +837,7 @@ def plan_take(
     shakes: list[tuple[float, float]] = []
     last = -np.inf
     for i, w in enumerate(words):
-        if not w.content:
+        if not w.accented:
             continue
         jitter = float(np.clip(rng.normal(0.0, 0.015), -0.04, 0.04))
         amp = float(spk.amplitude * rng.uniform(0.75, 1.25))
@@ -878,12 +903,15 @@ def _segment_table(plan: TakePlan) -> dict[str, np.ndarray]:
         ws = _word_sound(w.text)
         scale = (w.end - w.start) / ws.duration
         t = w.start
+        u = 0.0  # time within the word at tempo 1
         for s in ws.segs:
+            gain = _ACCENT_GAIN if w.accented and ws.stress_start <= u < ws.stress_end else 1.0
+            u += s.dur
             start.append(t)
             dur.append(s.dur * scale)
-            av.append(s.av)
-            asp.append(s.asp)
-            level.append(s.level)
+            av.append(s.av * gain)
+            asp.append(s.asp * gain)
+            level.append(s.level * gain)
             nasal.append(float(s.nasal))
             noise.append(_NOISE_TYPES.index(s.noise) if s.noise else -1)
             fa.append(tuple(f * vt for f in s.f_start) if s.f_start else (np.nan,) * 3)
@@ -951,6 +979,10 @@ def _smooth_white(white: np.ndarray, sigma: float) -> np.ndarray:
     return smooth * math.sqrt(2.0 * math.sqrt(math.pi) * sigma)
 
 
+_PITCH_STRESS = 0.06  # pitch rise on every stressed syllable (lexical stress)
+_PITCH_ACCENT = 0.16  # ... and on an accented word's, instead
+
+
 def _pitch_track(plan: TakePlan, rng: np.random.Generator, t: np.ndarray) -> np.ndarray:
     """f0 in Hz at times ``t``: declination per phrase, accents on stresses, slow drift."""
     step = 0.005
@@ -966,7 +998,7 @@ def _pitch_track(plan: TakePlan, rng: np.random.Generator, t: np.ndarray) -> np.
         ws = _word_sound(w.text)
         centre = w.start + ws.stress_vowel * (w.end - w.start) / ws.duration
         i = min(round(centre / step), grid.size - 1)
-        accents[i] += 0.06 if w.text in FUNCTION_WORDS else 0.16
+        accents[i] += _PITCH_ACCENT if w.accented else _PITCH_STRESS
     # Unit-peak Gaussian bumps of 60 ms around each stressed vowel.
     accents = gaussian_filter1d(accents, 0.06 / step, mode="constant") * (
         math.sqrt(2 * math.pi) * 0.06 / step
