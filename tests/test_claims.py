@@ -3,20 +3,25 @@
 Opt-in (``make claims``, or ``QPG_RUN_CLAIMS=1``): they build the default demo database (the
 ``cpu`` preset on ``qpg demo-corpus`` at its defaults, a few minutes; ``make claims`` reuses
 ``db/demo.h5``) and match 12 held-out takes of 40 s. Every claim is a one-sided test at the 5 %
-level; run with ``-s`` to see the numbers. Measured:
+level; run with ``-s`` to see the numbers. Strokes are scored against the planted beats: the
+stressed onsets of the pitch-accented words, which the audio reveals and the transcript does not
+(see :mod:`qpg_cli.demo_corpus`). Measured:
 
-* strokes land on stressed syllables better than with random database segments: 0.468 against
-  0.302, a paired difference of +0.167 ± 0.020 (standard error), ahead on all 12 takes,
-  p = 2e-6;
-* the planted "big" and "small" gestures appear at their words more often with text: at 25 of
-  66 words against 13 (21 words only with text, 9 only without; sign test p = 0.02);
-* with audio, strokes do **not** land measurably better than with text alone: 0.468 against
-  0.454, +0.015 ± 0.020, ahead on 8 of 12 takes, p = 0.25. That test is an expected failure. The
-  audio term is one rank among the pose and frequency ranks, and the learnt tokens of a
-  16-minute corpus seldom match closely (the chosen steps' windows are 10 of 11 edits from the
-  query on average), so on this corpus it moves stroke timing by less than the take-to-take
-  spread. A corpus three times larger (48 minutes of training) gave the same: 0.472 against
-  0.466, p = 0.37; the transcript's exact word times already carry the stroke timing.
+* strokes land on accented syllables better than with random database segments: 0.427 against
+  0.325, a paired difference of +0.102 ± 0.030 (standard error), ahead on 11 of 12 takes,
+  p = 0.003;
+* the planted "big" and "small" gestures appear at their words more often with text: at 22 of
+  71 words against 11 (18 words only with text, 7 only without; sign test p = 0.02);
+* with audio, strokes do **not** land better than with text alone: 0.427 against 0.451,
+  −0.024 ± 0.023, ahead on 4 of 12 takes, p = 0.85. That test is an expected failure. Audio-only
+  matching (``--no-text``) scores 0.396: the audio branch finds speech and pauses, but it does
+  not tell accented words from unaccented ones (steps without semantic words: the chosen
+  database step holds a stroke 45 % of the time when the query step holds an accent, 52 % when
+  it holds only unaccented words; text-only, which cannot know, 39 % and 38 %). The full
+  model picks, step by step, between the audio winner and the text winner by the smoothness of
+  the phase at the seam, which knows nothing of which is right, so it lands between the two. A
+  corpus three times larger (48 minutes of training) gave 0.451 against 0.442, p = 0.37; plain
+  text transcripts (aligned to the speech) instead of TextGrids, 0.433 against 0.456.
 """
 
 from __future__ import annotations
