@@ -115,8 +115,8 @@ def token_stream(n: int, *, rng: np.random.Generator) -> np.ndarray:
     cost of the audio search (only those with two or more equal pairs are compared, see
     ``SymbolIndex``), so entry use and pauses are calibrated on it: a query window of these
     tables shares a symbol with 7-10 % of the windows and needs 1.5-4 % compared (the table
-    prints both), somewhat more than the 4.9 % and 1.0 % of held-out takes on the demo database,
-    so the benchmark errs on the slow side.
+    prints both), more than the 4.2 % and 0.4 % of held-out takes on the demo database, so the
+    benchmark errs on the slow side.
     """
     weights = 1.0 / (np.arange(ENTRIES) + ZIPF_OFFSET)
     weights /= weights.sum()
