@@ -9,7 +9,11 @@ stressed onsets of the pitch-accented words, which the audio reveals and the tra
 
 * strokes land on accented syllables better than with random database segments: 0.427 against
   0.325, a paired difference of +0.102 ± 0.030 (standard error), ahead on 11 of 12 takes,
-  p = 0.003;
+  p = 0.003. The ceiling, each take's own motion through the VQ-VAE, scores 0.769 (printed), and
+  the planted motion itself 0.924. Most of the margin over random is motion during speech and
+  rest in pauses, not stroke timing: of the speed peaks, 16 % lie within 100 ms of an accented
+  onset for ``full`` and 18 % for random segments (38 % for the ceiling, 66 % planted), with
+  2.2 peaks a second against 1.2 planted;
 * the planted "big" and "small" gestures appear at their words more often with text: at 22 of
   71 words against 11 (18 words only with text, 7 only without; sign test p = 0.02);
 * with audio, strokes do **not** land better than with text alone: 0.427 against 0.451,
@@ -34,12 +38,13 @@ import pytest
 from scipy.stats import binomtest, ttest_rel
 
 from qpg_cli.audio import load_audio
-from qpg_cli.bvh import read_bvh, write_bvh
+from qpg_cli.bvh import BvhMotion, read_bvh, write_bvh
 from qpg_cli.database import open_database
-from qpg_cli.decode import decode_motion
+from qpg_cli.decode import decode_motion, load_vqvae
 from qpg_cli.demo_corpus import SEMANTIC_GESTURES, SPEAKERS, plan_take, write_demo_corpus
-from qpg_cli.features import joint_positions
+from qpg_cli.features import joint_positions, motion_features
 from qpg_cli.match import match_speech
+from qpg_cli.models.vqvae import encode_sequence
 from qpg_cli.transcript import read_transcript
 
 HELD_OUT_TAKES = 12  # 8 minutes of held-out speech: enough for a paired comparison
@@ -109,7 +114,16 @@ def onset_alignment(speed: np.ndarray, fps: float, onsets: np.ndarray, *, sigma=
     return float(np.exp(-(d**2) / (2 * sigma**2)).mean())
 
 
-def random_segments(db_path: Path, duration: float, seed: int) -> Path:
+def reconstructed(db_path: Path, bvh: Path) -> BvhMotion:
+    """The ceiling: the take's own motion through the database's VQ-VAE, decoded the same way."""
+    with open_database(db_path) as db:
+        model = load_vqvae(db)
+        x = (motion_features(read_bvh(bvh)) - db.norm_mean) / db.norm_std
+        codes = encode_sequence(model, x.astype(np.float32))
+        return decode_motion(db, codes, duration=len(x) / 60, model=model)
+
+
+def random_segments(db_path: Path, duration: float, seed: int) -> BvhMotion:
     """The baseline: random database segments of 4 codes, decoded the same way."""
     with open_database(db_path) as db:
         rng = np.random.default_rng(seed)
@@ -123,7 +137,7 @@ def random_segments(db_path: Path, duration: float, seed: int) -> Path:
 def stroke_scores(claims_db, held_out, tmp_path_factory) -> dict[str, np.ndarray]:
     """Alignment of wrist-speed peaks with stressed-syllable onsets, per system and take."""
     tmp = tmp_path_factory.mktemp("strokes")
-    scores: dict[str, list[float]] = {"full": [], "no-audio": [], "random": []}
+    scores: dict[str, list[float]] = {"full": [], "no-audio": [], "random": [], "ceiling": []}
     for i, stem in enumerate(held_out):
         wav, grid = stem.with_suffix(".wav"), stem.with_suffix(".TextGrid")
         onsets = beat_onsets(stem)
@@ -135,6 +149,9 @@ def stroke_scores(claims_db, held_out, tmp_path_factory) -> dict[str, np.ndarray
         out = tmp / f"random{i}.bvh"
         write_bvh(out, random_segments(claims_db, duration, seed=i))
         scores["random"].append(onset_alignment(*wrist_speed(out), onsets))
+        out = tmp / f"reconstructed{i}.bvh"
+        write_bvh(out, reconstructed(claims_db, stem.with_suffix(".bvh")))
+        scores["ceiling"].append(onset_alignment(*wrist_speed(out), onsets))
     return {k: np.asarray(v) for k, v in scores.items()}
 
 
@@ -153,6 +170,7 @@ def paired(a: np.ndarray, b: np.ndarray) -> tuple[float, str]:
 def test_gesture_strokes_follow_stressed_syllables_better_than_random_segments(stroke_scores):
     p, summary = paired(stroke_scores["full"], stroke_scores["random"])
     print("full vs random:", summary)
+    print(f"the take's own codes decoded (the ceiling): {stroke_scores['ceiling'].mean():.3f}")
     assert p < ALPHA, summary
 
 
