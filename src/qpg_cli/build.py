@@ -40,7 +40,7 @@ from tqdm import tqdm
 from . import __version__
 from .atomic import atomic_path, check_writable
 from .audio import SAMPLE_RATE, load_audio
-from .bvh import format_hierarchy, read_bvh
+from .bvh import BvhMotion, format_hierarchy, read_bvh
 from .corpus import Take, discover_takes, split_takes
 from .database import FRAMES_PER_CODE, SCHEMA_VERSION, open_database
 from .errors import CorpusError, InputError, QpgError
@@ -693,80 +693,72 @@ def _run_stages(
         scratch.mark(stage)
 
 
-def _write_final(
-    scratch: _Scratch, out_path: Path, ordered: list[tuple[str, Take]], config: dict
-) -> None:
-    """Assemble the final database from the scratch file; atomic rename at the end."""
-    h5 = scratch.h5
+@dataclass(frozen=True)
+class _CodeTables:
+    """Per-take code tables and the matching database's rows (training takes only)."""
+
+    codes: list[np.ndarray]  # per take, int16
+    n_codes: np.ndarray  # (n,) per take
+    n_frames: np.ndarray  # (n,) 60 fps frames per take
+    code_start: np.ndarray  # (n,) where each take's codes start in takes/codes
+    db_start: np.ndarray  # (n,) first database row of each training take, -1 otherwise
+    train_codes: np.ndarray  # (N,) the database rows' codes
+    take_of_code: np.ndarray  # (N,) take index of each row
+    position: np.ndarray  # (N,) code index within its take
+    candidates: np.ndarray  # rows with 4 codes of their take from there on
+
+
+def _code_tables(h5: h5py.File, ordered: list[tuple[str, Take]]) -> _CodeTables:
     n = len(ordered)
     codes = [h5[f"work/codes/{i}"][()].astype(np.int16) for i in range(n)]
     n_codes = np.array([len(c) for c in codes], dtype=np.int64)
     n_frames = np.array([len(h5[f"work/features/{i}"]) for i in range(n)], dtype=np.int64)
     code_start = np.concatenate([[0], np.cumsum(n_codes)[:-1]]).astype(np.int64)
-    is_train = np.array([s == "train" for s, _ in ordered])
+    train = [i for i, (s, _) in enumerate(ordered) if s == "train"]
     db_start = np.full(n, -1, dtype=np.int64)
-    running = 0
-    take_of_code, position = [], []
-    for i in range(n):
-        if is_train[i]:
-            db_start[i] = running
-            running += n_codes[i]
-            take_of_code.append(np.full(n_codes[i], i, dtype=np.int32))
-            position.append(np.arange(n_codes[i], dtype=np.int32))
-    take_of_code = np.concatenate(take_of_code)
-    position = np.concatenate(position)
-    lengths = n_codes[take_of_code]
-    candidates = np.flatnonzero(position + 4 <= lengths).astype(np.int64)
-    train_codes = np.concatenate([codes[i] for i in range(n) if is_train[i]])
+    db_start[train] = np.concatenate([[0], np.cumsum(n_codes[train])[:-1]])
+    take_of_code = np.concatenate([np.full(n_codes[i], i, dtype=np.int32) for i in train])
+    position = np.concatenate([np.arange(n_codes[i], dtype=np.int32) for i in train])
+    candidates = np.flatnonzero(position + 4 <= n_codes[take_of_code]).astype(np.int64)
+    return _CodeTables(
+        codes=codes,
+        n_codes=n_codes,
+        n_frames=n_frames,
+        code_start=code_start,
+        db_start=db_start,
+        train_codes=np.concatenate([codes[i] for i in train]),
+        take_of_code=take_of_code,
+        position=position,
+        candidates=candidates,
+    )
 
+
+def _write_final(
+    scratch: _Scratch, out_path: Path, ordered: list[tuple[str, Take]], config: dict
+) -> None:
+    """Assemble the final database from the scratch file; atomic rename at the end."""
+    h5 = scratch.h5
+    tables = _code_tables(h5, ordered)
     first_train = next(t for s, t in ordered if s == "train")
     template = read_bvh(first_train.bvh)
 
     with atomic_path(out_path) as tmp:
         with h5py.File(tmp, "w") as out:
-            _write_tables(
-                out,
-                h5,
-                ordered,
-                config,
-                template,
-                first_train.stem,
-                codes,
-                n_codes,
-                n_frames,
-                code_start,
-                db_start,
-                train_codes,
-                take_of_code,
-                position,
-                candidates,
-            )
+            out.attrs["schema_version"] = SCHEMA_VERSION
+            out.attrs["qpg_version"] = __version__
+            out.attrs["config"] = json.dumps(config, sort_keys=True)
+            _write_takes(out, ordered, tables)
+            _write_gesture(out, h5, tables)
+            for group in ("phase", "audio", "text", "models"):
+                h5.copy(h5[group], out, group)
+            _write_skeleton(out, template, source=first_train.stem)
         # Validate before the rename: a database that does not open is never left behind.
         with open_database(tmp):
             pass
 
 
-def _write_tables(
-    out: h5py.File,
-    h5: h5py.File,
-    ordered: list[tuple[str, Take]],
-    config: dict,
-    template,
-    source: str,
-    codes: list[np.ndarray],
-    n_codes: np.ndarray,
-    n_frames: np.ndarray,
-    code_start: np.ndarray,
-    db_start: np.ndarray,
-    train_codes: np.ndarray,
-    take_of_code: np.ndarray,
-    position: np.ndarray,
-    candidates: np.ndarray,
-) -> None:
-    """Write every group of the final database (layout: docs/db-format.md)."""
-    out.attrs["schema_version"] = SCHEMA_VERSION
-    out.attrs["qpg_version"] = __version__
-    out.attrs["config"] = json.dumps(config, sort_keys=True)
+def _write_takes(out: h5py.File, ordered: list[tuple[str, Take]], tables: _CodeTables) -> None:
+    """``/takes``: every take of the build, its split and its codes (docs/db-format.md)."""
     tg = out.create_group("takes")
     tg.create_dataset(
         "stem", data=np.array([t.stem for _, t in ordered], dtype=h5py.string_dtype())
@@ -774,20 +766,29 @@ def _write_tables(
     tg.create_dataset("split", data=np.array([s for s, _ in ordered], dtype=h5py.string_dtype()))
     speakers = [t.name.speaker if t.name is not None else -1 for _, t in ordered]
     tg.create_dataset("speaker", data=np.array(speakers, dtype=np.int64))
-    tg.create_dataset("n_frames", data=n_frames)
-    tg.create_dataset("n_codes", data=n_codes)
-    tg.create_dataset("code_start", data=code_start)
-    tg.create_dataset("db_start", data=db_start)
-    tg.create_dataset("codes", data=np.concatenate(codes), compression="gzip", shuffle=True)
+    tg.create_dataset("n_frames", data=tables.n_frames)
+    tg.create_dataset("n_codes", data=tables.n_codes)
+    tg.create_dataset("code_start", data=tables.code_start)
+    tg.create_dataset("db_start", data=tables.db_start)
+    tg.create_dataset("codes", data=np.concatenate(tables.codes), compression="gzip", shuffle=True)
+
+
+def _write_gesture(out: h5py.File, h5: h5py.File, tables: _CodeTables) -> None:
+    """``/gesture``: the code tables of the search, over the training takes' rows."""
     gg = out.create_group("gesture")
     for name in ("norm_mean", "norm_std", "signatures", "code_distance", "usage"):
         h5.copy(h5[f"gesture/{name}"], gg, name)
-    gg.create_dataset("codes", data=train_codes, compression="gzip", shuffle=True)
-    gg.create_dataset("take", data=take_of_code, compression="gzip", shuffle=True)
-    gg.create_dataset("position", data=position, compression="gzip", shuffle=True)
-    gg.create_dataset("candidates", data=candidates, compression="gzip", shuffle=True)
-    for group in ("phase", "audio", "text", "models"):
-        h5.copy(h5[group], out, group)
+    for name, data in (
+        ("codes", tables.train_codes),
+        ("take", tables.take_of_code),
+        ("position", tables.position),
+        ("candidates", tables.candidates),
+    ):
+        gg.create_dataset(name, data=data, compression="gzip", shuffle=True)
+
+
+def _write_skeleton(out: h5py.File, template: BvhMotion, *, source: str) -> None:
+    """``/skeleton``: the output skeleton, its rest pose and where it came from."""
     sk = out.create_group("skeleton")
     sk.create_dataset("hierarchy", data="\n".join(format_hierarchy(template.skeleton)))
     sk.create_dataset("rest", data=template.values[0].astype(np.float32))
