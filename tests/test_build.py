@@ -140,6 +140,15 @@ def test_takes_without_transcript_build_with_empty_text_and_a_warning(tmp_path, 
         assert len(db.text_vectors) == 1  # the empty context, embedded once
 
 
+def test_same_corpus_and_seed_give_a_byte_identical_database(tmp_path, small_corpus):
+    paths = [tmp_path / "a.h5", tmp_path / "b.h5", tmp_path / "seed1.h5"]
+    for path, seed in zip(paths, (0, 0, 1), strict=True):
+        build_database(small_corpus, out=path, preset="tiny", epochs=1, seed=seed, progress=False)
+    a, b, other = (p.read_bytes() for p in paths)
+    assert a == b
+    assert a != other
+
+
 def test_interrupted_build_keeps_the_old_database_and_resumes(tmp_path, small_corpus, monkeypatch):
     out = tmp_path / "db.h5"
     out.write_bytes(b"old database")

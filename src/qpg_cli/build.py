@@ -447,7 +447,10 @@ def _store_model(h5: h5py.File, name: str, model: torch.nn.Module, history: list
         del models[name]
     group = models.create_group(name)
     save_module(group, model, config=model.config)
-    group.attrs["history"] = json.dumps(history)
+    # without the epochs' wall-clock seconds (they are logged), so that the same corpus and seed
+    # give a byte-identical database file
+    timeless = [{k: v for k, v in entry.items() if k != "seconds"} for entry in history]
+    group.attrs["history"] = json.dumps(timeless)
     return group
 
 
