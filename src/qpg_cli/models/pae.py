@@ -25,16 +25,15 @@ CPU for inference and training alike.
 
 from __future__ import annotations
 
-import copy
 import math
-import time
 from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
 from torch import nn
 
-from ..errors import CorpusError, QpgError
+from ..errors import CorpusError
+from .training import ProgressFn, fit_epochs
 
 __all__ = [
     "LOSS_SCALE",
@@ -49,8 +48,6 @@ __all__ = [
 #: Weight of the velocity-window MSE (the reference's 300). Adam is nearly blind to it; it keeps
 #: the gradients well above Adam's epsilon and the logged losses comparable with the reference's.
 LOSS_SCALE = 300.0
-
-ProgressFn = Callable[[int, int, int], None]
 
 
 def _fast_length(n: int) -> int:
@@ -400,60 +397,42 @@ def train_pae(
     schedule = torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(
         optimiser, T_0=restart_period, T_mult=restart_mult
     )
-    generator = torch.Generator().manual_seed(seed)
-    n = len(train_set)
-    # Drop the last partial batch (BatchNorm statistics of a tiny batch are noise) unless it is
-    # the only one.
-    n_steps = max(n // batch_size, 1)
-    selection = "lowest validation loss" if has_val else "last epoch (no validation)"
-    history: list[dict] = []
-    best_loss, best_state, best_epoch = math.inf, None, 0
-    for epoch in range(1, epochs + 1):
-        started = time.perf_counter()
-        model.train()
-        order = torch.randperm(n, generator=generator).numpy()
-        current_lr = optimiser.param_groups[0]["lr"]
-        total = 0.0
-        for step in range(n_steps):
-            x = train_set.batch(order[step * batch_size : (step + 1) * batch_size]).to(device)
-            recon, _ = model(x)
-            loss = LOSS_SCALE * torch.mean((recon - x) ** 2)
-            if not torch.isfinite(loss):
-                raise QpgError(
-                    f"PAE training diverged (non-finite loss) at epoch {epoch}, step {step + 1}",
-                    hint="lower the learning rate",
-                )
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            optimiser.step()
-            schedule.step(epoch - 1 + (step + 1) / n_steps)
-            total += float(loss.detach())
-            if progress is not None:
-                progress(epoch, step + 1, n_steps)
-        entry = {"epoch": epoch, "loss": total / n_steps, "lr": current_lr}
-        if has_val:
-            entry["val_loss"] = _evaluate(model, val_set, batch_size=batch_size, device=device)
-            improved = entry["val_loss"] < best_loss
-        else:
-            entry["val_loss"] = None
-            improved = True
-        if improved:
-            best_loss = entry["val_loss"] if has_val else math.inf
-            best_epoch = epoch
-            best_state = copy.deepcopy(model.state_dict())
-        entry["seconds"] = time.perf_counter() - started
-        entry["selection"] = selection
-        history.append(entry)
-        if log is not None:
-            val = "" if not has_val else f" val {entry['val_loss']:.4f}"
-            log(
-                f"pae epoch {epoch}/{epochs}: loss {entry['loss']:.4f}{val} "
-                f"({entry['seconds']:.1f} s)"
-            )
-    for entry in history:
-        entry["best"] = entry["epoch"] == best_epoch
-    model.load_state_dict(best_state)
-    model.eval()
+
+    def batch_loss(idx: np.ndarray) -> torch.Tensor:
+        x = train_set.batch(idx).to(device)
+        recon, _ = model(x)
+        return LOSS_SCALE * torch.mean((recon - x) ** 2)
+
+    def after_step(epoch: int, step: int, n_steps: int) -> None:
+        schedule.step(epoch - 1 + step / n_steps)  # warm restarts advance every batch
+
+    def validate() -> dict:
+        if not has_val:
+            return {"val_loss": None}
+        return {"val_loss": _evaluate(model, val_set, batch_size=batch_size, device=device)}
+
+    def summary(entry: dict) -> str:
+        val = "" if not has_val else f" val {entry['val_loss']:.4f}"
+        return f"loss {entry['loss']:.4f}{val}"
+
+    history = fit_epochs(
+        model,
+        optimiser,
+        label="pae",
+        title="PAE",
+        epochs=epochs,
+        n_items=len(train_set),
+        batch_size=batch_size,
+        generator=torch.Generator().manual_seed(seed),
+        batch_loss=batch_loss,
+        after_step=after_step,
+        validate=validate,
+        score="val_loss",
+        selection="lowest validation loss" if has_val else "last epoch (no validation)",
+        summary=summary,
+        progress=progress,
+        log=log,
+    )
     return model, history
 
 

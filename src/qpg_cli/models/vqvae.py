@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import copy
 import math
-import time
 import warnings
 from collections.abc import Callable, Sequence
 
@@ -33,7 +32,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..errors import CorpusError, QpgError
+from ..errors import CorpusError
+from .training import ProgressFn, fit_epochs
 
 __all__ = [
     "Decoder",
@@ -49,8 +49,6 @@ __all__ = [
     "rotation_error",
     "train_vqvae",
 ]
-
-ProgressFn = Callable[[int, int, int], None]
 
 
 class _ResUnit(nn.Module):
@@ -715,69 +713,60 @@ def train_vqvae(
     schedule = torch.optim.lr_scheduler.MultiStepLR(
         optimiser, milestones=list(milestones), gamma=gamma
     )
-    generator = torch.Generator().manual_seed(seed)
-    n = len(train_windows)
-    n_steps = max(n // batch_size, 1)
-    selection = "lowest validation rotation error" if has_val else "last epoch (no validation)"
-    history: list[dict] = []
-    best_error, best_state, best_epoch = math.inf, None, 0
-    for epoch in range(1, epochs + 1):
-        started = time.perf_counter()
-        model.train()
-        order = torch.randperm(n, generator=generator)
-        sums = dict.fromkeys(("total", "recon", "commit", "velocity", "acceleration"), 0.0)
-        usage = torch.zeros(codebook_size, dtype=torch.int64)
-        current_lr = optimiser.param_groups[0]["lr"]
-        for step in range(n_steps):
-            idx = order[step * batch_size : (step + 1) * batch_size]
-            x = torch.from_numpy(np.asarray(train_windows[idx.numpy()])).to(device)
-            _, indices, losses = model(x, beta=beta, alpha_vel=alpha_vel, alpha_acc=alpha_acc)
-            if not torch.isfinite(losses["total"]):
-                raise QpgError(
-                    f"VQ-VAE training diverged (non-finite loss) at epoch {epoch}, step {step + 1}",
-                    hint="lower the learning rate",
-                )
-            optimiser.zero_grad(set_to_none=True)
-            losses["total"].backward()
-            optimiser.step()
-            for key in sums:
-                sums[key] += float(losses[key].detach())
-            usage += torch.bincount(indices.flatten().cpu(), minlength=codebook_size)
-            if progress is not None:
-                progress(epoch, step + 1, n_steps)
+    sums = dict.fromkeys(("recon", "commit", "velocity", "acceleration"), 0.0)
+    usage = torch.zeros(codebook_size, dtype=torch.int64)
+
+    def batch_loss(idx: np.ndarray) -> torch.Tensor:
+        x = torch.from_numpy(np.asarray(train_windows[idx])).to(device)
+        _, indices, losses = model(x, beta=beta, alpha_vel=alpha_vel, alpha_acc=alpha_acc)
+        for key in sums:
+            sums[key] += float(losses[key].detach())
+        usage.add_(torch.bincount(indices.flatten().cpu(), minlength=codebook_size))
+        return losses["total"]
+
+    def epoch_stats() -> dict:
         schedule.step()
-        entry = {"epoch": epoch, "loss": sums.pop("total") / n_steps}
-        entry.update({key: value / n_steps for key, value in sums.items()})
-        entry["codes_used"] = int((usage > 0).sum())
-        entry["perplexity"] = _perplexity(usage)
-        entry["alive"] = int((model.quantizer.ema_count >= model.quantizer.dead_threshold).sum())
-        entry["lr"] = current_lr
-        if has_val:
-            scores = evaluate_vqvae(model, val_windows, batch_size=batch_size, device=device)
-            entry["val_error"] = scores["rotation_error"]
-            entry["val_codes_used"] = scores["codes_used"]
-            improved = entry["val_error"] < best_error
-        else:
-            entry["val_error"] = entry["val_codes_used"] = None
-            improved = True
-        if improved:
-            best_error = entry["val_error"] if has_val else math.inf
-            best_epoch = epoch
-            best_state = copy.deepcopy(model.state_dict())
-        entry["seconds"] = time.perf_counter() - started
-        entry["selection"] = selection
-        history.append(entry)
-        if log is not None:
-            val = "" if not has_val else f" val {entry['val_error']:.4f}"
-            log(
-                f"vqvae epoch {epoch}/{epochs}: loss {entry['loss']:.4f}{val} "
-                f"codes {entry['codes_used']}/{codebook_size} "
-                f"perplexity {entry['perplexity']:.1f} ({entry['seconds']:.1f} s)"
-            )
-    for entry in history:
-        entry["best"] = entry["epoch"] == best_epoch
-    model.load_state_dict(best_state)
-    model.eval()
+        n_steps = max(len(train_windows) // batch_size, 1)
+        stats = {key: value / n_steps for key, value in sums.items()}
+        stats["codes_used"] = int((usage > 0).sum())
+        stats["perplexity"] = _perplexity(usage)
+        stats["alive"] = int((model.quantizer.ema_count >= model.quantizer.dead_threshold).sum())
+        for key in sums:
+            sums[key] = 0.0
+        usage.zero_()
+        return stats
+
+    def validate() -> dict:
+        if not has_val:
+            return {"val_error": None, "val_codes_used": None}
+        scores = evaluate_vqvae(model, val_windows, batch_size=batch_size, device=device)
+        return {"val_error": scores["rotation_error"], "val_codes_used": scores["codes_used"]}
+
+    def summary(entry: dict) -> str:
+        val = "" if not has_val else f" val {entry['val_error']:.4f}"
+        return (
+            f"loss {entry['loss']:.4f}{val} codes {entry['codes_used']}/{codebook_size} "
+            f"perplexity {entry['perplexity']:.1f}"
+        )
+
+    history = fit_epochs(
+        model,
+        optimiser,
+        label="vqvae",
+        title="VQ-VAE",
+        epochs=epochs,
+        n_items=len(train_windows),
+        batch_size=batch_size,
+        generator=torch.Generator().manual_seed(seed),
+        batch_loss=batch_loss,
+        epoch_stats=epoch_stats,
+        validate=validate,
+        score="val_error",
+        selection="lowest validation rotation error" if has_val else "last epoch (no validation)",
+        summary=summary,
+        progress=progress,
+        log=log,
+    )
     return model, history
 
 
