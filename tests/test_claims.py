@@ -18,10 +18,11 @@ stressed onsets of the pitch-accented words, which the audio reveals and the tra
   71 words against 11 (18 words only with text, 7 only without; sign test p = 0.02);
 * with audio, strokes do **not** land better than with text alone: 0.427 against 0.451,
   −0.024 ± 0.023, ahead on 4 of 12 takes, p = 0.85. That test is an expected failure. Audio-only
-  matching (``--no-text``) scores 0.396: the audio branch finds speech and pauses, but it does
+  matching (``--no-text``) scores 0.396 (printed): the audio branch finds speech and pauses, but it does
   not tell accented words from unaccented ones (steps without semantic words: the chosen
   database step holds a stroke 45 % of the time when the query step holds an accent, 52 % when
-  it holds only unaccented words; text-only, which cannot know, 39 % and 38 %). The full
+  it holds only unaccented words; text-only, which cannot know, 39 % and 38 %; counted once from
+  the matches' traces and the database takes' plans). The full
   model picks, step by step, between the audio winner and the text winner by the smoothness of
   the phase at the seam, which knows nothing of which is right, so it lands between the two. A
   corpus three times larger (48 minutes of training) gave 0.451 against 0.442, p = 0.37; plain
@@ -137,11 +138,12 @@ def random_segments(db_path: Path, duration: float, seed: int) -> BvhMotion:
 def stroke_scores(claims_db, held_out, tmp_path_factory) -> dict[str, np.ndarray]:
     """Alignment of wrist-speed peaks with stressed-syllable onsets, per system and take."""
     tmp = tmp_path_factory.mktemp("strokes")
-    scores: dict[str, list[float]] = {"full": [], "no-audio": [], "random": [], "ceiling": []}
+    systems = {"full": {}, "no-audio": {"use_audio": False}, "no-text": {"use_text": False}}
+    scores: dict[str, list[float]] = {name: [] for name in (*systems, "random", "ceiling")}
     for i, stem in enumerate(held_out):
         wav, grid = stem.with_suffix(".wav"), stem.with_suffix(".TextGrid")
         onsets = beat_onsets(stem)
-        for system, kw in (("full", {}), ("no-audio", {"use_audio": False})):
+        for system, kw in systems.items():
             out = tmp / f"{system}{i}.bvh"
             match_speech(wav, grid, out=out, db=claims_db, seed=i, **kw)
             scores[system].append(onset_alignment(*wrist_speed(out), onsets))
@@ -180,6 +182,7 @@ def test_gesture_strokes_follow_stressed_syllables_better_than_random_segments(s
 def test_gesture_strokes_follow_stressed_syllables_better_with_audio(stroke_scores):
     p, summary = paired(stroke_scores["full"], stroke_scores["no-audio"])
     print("full vs no-audio:", summary)
+    print(f"audio only (--no-text): {stroke_scores['no-text'].mean():.3f}")
     assert p < ALPHA, summary
 
 
