@@ -17,16 +17,16 @@ stressed onsets of the pitch-accented words, which the audio reveals and the tra
 * the planted "big" and "small" gestures appear at their words more often with text: at 22 of
   71 words against 11 (18 words only with text, 7 only without; sign test p = 0.02);
 * with audio, strokes do **not** land better than with text alone: 0.427 against 0.451,
-  −0.024 ± 0.023, ahead on 4 of 12 takes, p = 0.85. That test is an expected failure. Audio-only
-  matching (``--no-text``) scores 0.396 (printed): the audio branch finds speech and pauses, but it does
-  not tell accented words from unaccented ones (steps without semantic words: the chosen
-  database step holds a stroke 45 % of the time when the query step holds an accent, 52 % when
-  it holds only unaccented words; text-only, which cannot know, 39 % and 38 %; counted once from
-  the matches' traces and the database takes' plans). The full
-  model picks, step by step, between the audio winner and the text winner by the smoothness of
-  the phase at the seam, which knows nothing of which is right, so it lands between the two. A
-  corpus three times larger (48 minutes of training) gave 0.451 against 0.442, p = 0.37; plain
-  text transcripts (aligned to the speech) instead of TextGrids, 0.433 against 0.456.
+  −0.024 ± 0.023, ahead on 4 of 12 takes, p = 0.85. That test is an expected failure.
+  Audio-only matching (``--no-text``) scores 0.396 (printed): the audio branch finds speech and
+  pauses, but it does not tell accented words from unaccented ones (steps without semantic
+  words: the chosen database step holds a stroke 45 % of the time when the query step holds an
+  accent, 52 % when it holds only unaccented words; text-only, which cannot know, 39 % and 38 %;
+  counted once from the matches' traces and the database takes' plans). The full model picks,
+  step by step, between the audio winner and the text winner by the smoothness of the phase at
+  the seam, which knows nothing of which is right, so it lands between the two. A corpus three
+  times larger (48 minutes of training) gave 0.451 against 0.442, p = 0.37; plain text
+  transcripts (aligned to the speech) instead of TextGrids, 0.433 against 0.456.
 """
 
 from __future__ import annotations
