@@ -48,7 +48,9 @@ from qpg_cli.search import (
     CODES_PER_STEP,
     Query,
     SearchTables,
+    SymbolIndex,
     audio_minima_bulk,
+    candidate_windows,
     search_codes,
     text_minima_bulk,
     text_products_bulk,
@@ -71,6 +73,7 @@ TABLE_FIELDS = (
     "text_vectors",
     "text_index",
 )
+INDEX_FIELDS = ("symbols", "offsets", "cells", "width")
 
 
 def parse_size(text: str) -> int:
@@ -261,12 +264,11 @@ def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
     base_mb = rss_mb("VmRSS")
     arrays = read_arrays(folder, (*TABLE_FIELDS, "q_audio", "q_text"))
     t0 = time.perf_counter()
-    tables = SearchTables(**{k: arrays.pop(k) for k in TABLE_FIELDS})
+    # what qpg match does with a database: read the stored symbol index, prepare the tables
+    stored = read_arrays(folder, [f"index_{k}" for k in INDEX_FIELDS])
+    index = SymbolIndex.from_arrays({k: stored[f"index_{k}"] for k in INDEX_FIELDS})
+    tables = SearchTables(**{k: arrays.pop(k) for k in TABLE_FIELDS}, index=index)
     prepare = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    strings = tables.sorted_strings
-    tables.symbol_index  # noqa: B018 (built on first use: timed as preparation)
-    strings_s = time.perf_counter() - t0
     query = _query(arrays, len(arrays["q_audio"]))
     steps = np.arange(-(-query.n_codes // CODES_PER_STEP)) * CODES_PER_STEP
 
@@ -297,9 +299,12 @@ def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
         for v in vars(tables).values()
         if isinstance(v, np.ndarray) and not isinstance(v, np.memmap)
     )
-    table_bytes += sum(sys.getsizeof(s) for s in strings)
-    index = tables.symbol_index
+    table_bytes += sum(sys.getsizeof(s) for s in tables.strings() if s is not None)
     table_bytes += index.symbols.nbytes + index.offsets.nbytes + index.cells.nbytes
+    # what preparing would cost without the stored index (after the peak: not part of it)
+    t0 = time.perf_counter()
+    SymbolIndex.build(candidate_windows(tables.codes, tables.candidates, tables.audio_windows))
+    index_build_s = time.perf_counter() - t0
 
     out = {
         "windows": len(tables.candidates),
@@ -307,7 +312,7 @@ def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
         "contexts": len(tables.text_vectors),
         "steps": len(steps),
         "prepare_s": prepare,
-        "strings_s": strings_s,
+        "index_build_s": index_build_s,
         "first_s": first_s,
         "search_s": search_s,
         "audio_s": audio_s,
@@ -342,7 +347,14 @@ def measure_size(
     with tempfile.TemporaryDirectory(prefix="qpg-bench-match-") as work:
         folder = Path(work)
         t0 = time.perf_counter()
-        write_arrays(folder, synthetic_tables(windows, rng=rng))
+        tables = synthetic_tables(windows, rng=rng)
+        # the symbol index is built with the database (qpg build-db stores it in /audio/index)
+        index = SymbolIndex.build(
+            candidate_windows(tables["codes"], tables["candidates"], tables["audio_windows"])
+        )
+        write_arrays(folder, tables)
+        write_arrays(folder, {f"index_{k}": v for k, v in index.to_arrays().items()})
+        del tables, index
         write_arrays(folder, synthetic_query(seconds, rng=rng))
         generate_s = time.perf_counter() - t0
         cmd = [
@@ -535,7 +547,7 @@ def print_size_table(reports: list[dict], seconds: float) -> None:
     )
     header = (
         f"{'windows':>8} {'hours':>6} {'contexts':>9} {'share':>6} {'comp':>5} {'prepare':>8} "
-        f"{'first':>7} "
+        f"{'index':>6} {'first':>7} "
         f"{'search':>7} {'audio':>7} {'text':>7} {'loop':>6} {'tables':>7} {'work':>6} "
         f"{'base':>5} {'peak':>6}"
     )
@@ -546,17 +558,19 @@ def print_size_table(reports: list[dict], seconds: float) -> None:
         print(
             f"{format_size(r['windows']):>8} {hours:6.1f} {r['contexts']:9d} "
             f"{100 * r['share']:5.1f}% {100 * r['compared']:4.1f}% "
-            f"{r['prepare_s'] + r['strings_s']:8.2f} {r['first_s']:7.3f} {r['search_s']:7.3f} "
+            f"{r['prepare_s']:8.2f} {r['index_build_s']:6.2f} {r['first_s']:7.3f} "
+            f"{r['search_s']:7.3f} "
             f"{r['audio_s']:7.3f} {r['text_s']:7.3f} {loop:6.3f} {r['tables_mb']:7.0f} "
             f"{r['work_mb']:6.0f} {r['base_mb']:5.0f} {r['peak_mb']:6.0f}"
         )
     print(
         "  share: windows sharing an audio symbol with a query; comp: those compared (2+ equal "
         "pairs);\n  "
-        "prepare: SearchTables() + window strings + symbol index;\n"
+        "prepare: reading the stored symbol index + SearchTables(); index: building that index\n"
+        "  instead (what a database without /audio/index costs, not counted in prepare);\n"
         "  first: first search (cold caches); search: warm; loop = search - audio - text;\n"
-        "  tables: arrays + strings held; work: tracemalloc peak of one search; base: resident "
-        "after the imports (numpy, rapidfuzz, torch);\n"
+        "  tables: arrays, index and the window strings converted; work: tracemalloc peak of\n"
+        "  one search; base: resident after the imports (numpy, rapidfuzz, torch);\n"
         "  peak: peak resident memory of the measuring process (imports, tables, searches)"
     )
     if not all(r["deterministic"] for r in reports):

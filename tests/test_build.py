@@ -18,7 +18,8 @@ from qpg_cli.cli import main
 from qpg_cli.database import GROUPS, SCHEMA_VERSION, open_database
 from qpg_cli.demo_corpus import write_demo_corpus
 from qpg_cli.errors import CorpusError, DatabaseError, OutputError
-from qpg_cli.match import load_tokenizer
+from qpg_cli.match import load_search_tables, load_tokenizer
+from qpg_cli.search import SymbolIndex, candidate_windows
 from qpg_cli.transcript import read_transcript
 
 
@@ -64,6 +65,33 @@ def test_reopening_gives_identical_tables(demo_db):
         for name in ("codes", "candidates", "code_distance", "phase", "audio_windows"):
             assert np.array_equal(getattr(a, name), getattr(b, name))
         assert a.template.skeleton == b.template.skeleton
+
+
+def test_database_stores_the_symbol_index_of_its_search(demo_db, tmp_path):
+    with open_database(demo_db) as db:
+        stored = SymbolIndex.from_arrays(db.audio_index)
+        built = load_search_tables(db).symbol_index
+        windows = candidate_windows(db.codes, db.candidates, db.audio_windows)
+    fresh = SymbolIndex.build(windows)
+    for name in ("symbols", "offsets", "cells"):
+        assert np.array_equal(getattr(stored, name), getattr(fresh, name))
+        assert np.array_equal(getattr(built, name), getattr(fresh, name))
+    # a database without it (written before it was stored) is indexed when loaded
+    older = tmp_path / "older.h5"
+    shutil.copy(demo_db, older)
+    with h5py.File(older, "a") as f:
+        del f["audio/index"]
+    with open_database(older) as db:
+        assert db.audio_index is None
+        rebuilt = load_search_tables(db).symbol_index
+        assert np.array_equal(rebuilt.cells, fresh.cells)
+    broken = tmp_path / "broken.h5"
+    shutil.copy(demo_db, broken)
+    with h5py.File(broken, "a") as f:
+        del f["audio/index/offsets"]
+        f["audio/index/offsets"] = np.arange(3)
+    with open_database(broken) as db, pytest.raises(DatabaseError, match="malformed audio index"):
+        load_search_tables(db)
 
 
 def test_tokenizer_hears_the_same_word_as_closer_than_different_words(demo_db, demo_corpus):

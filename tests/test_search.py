@@ -16,6 +16,7 @@ from qpg_cli.search import (
     Query,
     SearchTables,
     SymbolIndex,
+    candidate_windows,
     phase_distance,
     search_codes,
     stable_rank,
@@ -189,6 +190,48 @@ def test_symbol_index_leaves_only_multiple_matches_to_compare(rng, vocab):
         assert (truth[near] == 10).all()  # one equal pair, same position: W - 1
         rest = np.setdiff1d(np.arange(300), np.concatenate([compare, near]))
         assert (truth[rest] == 11).all()  # no pair, or one pair at another position: W
+
+
+def test_a_stored_symbol_index_gives_the_same_search(rng):
+    built = make_tables(rng)
+    query = make_query(rng, built, 40)
+    windows = candidate_windows(built.codes, built.candidates, built.audio_windows)
+    arrays = SymbolIndex.build(windows).to_arrays()
+    stored = SymbolIndex.from_arrays({k: v.copy() for k, v in arrays.items()})
+    fields = ("codes", "candidates", "code_distance", "usage", "phase")
+    kept = {k: getattr(built, k) for k in (*fields, "audio_windows", "text_vectors", "text_index")}
+    with_index = SearchTables(**kept, index=stored)
+    assert with_index.symbol_index is stored
+    a, b = search_codes(built, query), search_codes(with_index, query)
+    assert np.array_equal(a.codes, b.codes)
+    assert [s.audio_distance for s in a.steps] == [s.audio_distance for s in b.steps]
+    # an index of other windows is refused
+    with pytest.raises(ValueError, match="symbol index"):
+        SearchTables(**{**kept, "audio_windows": kept["audio_windows"][:, :9]}, index=stored)
+
+
+def test_malformed_symbol_index_arrays_are_refused(rng):
+    arrays = SymbolIndex.build(rng.integers(0, 30, size=(50, 11))).to_arrays()
+    for broken in (
+        {**arrays, "offsets": arrays["offsets"][:-1]},
+        {**arrays, "symbols": arrays["symbols"][::-1]},
+        {**arrays, "cells": arrays["cells"][:-1]},
+        {**arrays, "width": np.int64(0)},
+    ):
+        with pytest.raises(ValueError, match="malformed"):
+            SymbolIndex.from_arrays(broken)
+
+
+def test_window_strings_are_converted_on_demand_and_match_the_table(rng):
+    tables = make_tables(rng)
+    rows = np.array([5, 0, 17, 5])
+    some = tables.strings(rows)
+    expected = windows_to_strings(
+        candidate_windows(tables.codes, tables.candidates, tables.audio_windows)
+    )
+    assert list(some) == [expected[i] for i in rows]
+    assert sum(x is not None for x in tables._strings) == 3  # only those converted
+    assert list(tables.strings()) == expected
 
 
 def test_phase_may_be_any_sliceable_table(rng, tmp_path):

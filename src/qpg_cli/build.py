@@ -49,7 +49,7 @@ from .models import pae, vqvae
 from .models.audio_tokens import KMeansAudioTokenizer, audio_windows, frame_features
 from .models.weights import save_module
 from .rotations import rotation_angle, rotation_project
-from .search import to_text_grid
+from .search import SymbolIndex, candidate_windows, to_text_grid
 from .text import MODEL_NAME, SentenceEmbedder, code_contexts, embed_unique
 from .transcript import read_transcript, words_within
 
@@ -754,6 +754,7 @@ def _write_final(
             _write_gesture(out, h5, tables)
             for group in ("phase", "audio", "text", "models"):
                 h5.copy(h5[group], out, group)
+            _write_audio_index(out, tables)
             _write_skeleton(out, template, source=first_train.stem)
         # Validate before the rename: a database that does not open is never left behind.
         with open_database(tmp):
@@ -788,6 +789,15 @@ def _write_gesture(out: h5py.File, h5: h5py.File, tables: _CodeTables) -> None:
         ("candidates", tables.candidates),
     ):
         gg.create_dataset(name, data=data, compression="gzip", shuffle=True)
+
+
+def _write_audio_index(out: h5py.File, tables: _CodeTables) -> None:
+    """``/audio/index``: the symbol index of the search, so ``qpg match`` need not build it
+    (one sort of every window cell: about 1 s at full-BEAT scale)."""
+    windows = candidate_windows(tables.train_codes, tables.candidates, out["audio/windows"][()])
+    group = out.create_group("audio/index")
+    for name, data in SymbolIndex.build(windows).to_arrays().items():
+        group.create_dataset(name, data=data)
 
 
 def _write_skeleton(out: h5py.File, template: BvhMotion, *, source: str) -> None:

@@ -179,6 +179,15 @@ class GestureDatabase:
         return self._array("audio/windows").astype(np.int32)
 
     @cached_property
+    def audio_index(self) -> dict[str, np.ndarray] | None:
+        """The stored symbol index of the candidates' audio windows, as its arrays (see
+        ``search.SymbolIndex.from_arrays``); None in files written before it was stored."""
+        if "audio/index" not in self._h5:
+            return None
+        g = self._h5["audio/index"]
+        return {k: g[k][()] for k in g}
+
+    @cached_property
     def text_vectors(self) -> np.ndarray:
         """Distinct context embeddings, shape (U, E), int16 grid units (``search.to_text_grid``)."""
         return self._array("text/vectors")

@@ -26,9 +26,18 @@ from .audio import SAMPLE_RATE, load_audio
 from .bvh import write_bvh
 from .database import FRAMES_PER_CODE, GestureDatabase, locate_database, open_database
 from .decode import decode_motion
+from .errors import DatabaseError
 from .features import FEATURE_FPS
 from .models.audio_tokens import audio_windows, tokenizer_from_arrays
-from .search import ENGINES, Query, SearchResult, SearchTables, search_codes, to_text_grid
+from .search import (
+    ENGINES,
+    Query,
+    SearchResult,
+    SearchTables,
+    SymbolIndex,
+    search_codes,
+    to_text_grid,
+)
 from .text import SentenceEmbedder, code_contexts, embed_unique
 from .transcript import Transcript, read_transcript
 
@@ -58,6 +67,14 @@ def load_search_tables(db: GestureDatabase) -> SearchTables:
     The phase table is read from the file as the search needs it (two 8-row slices per step), so
     keep the database open while searching.
     """
+    index = None
+    if db.audio_index is not None:
+        try:
+            index = SymbolIndex.from_arrays(db.audio_index)
+        except (KeyError, ValueError):
+            raise DatabaseError(
+                "has a malformed audio index", path=db.path, hint="rebuild it with qpg build-db"
+            ) from None
     return SearchTables(
         codes=db.codes,
         candidates=db.candidates,
@@ -67,6 +84,7 @@ def load_search_tables(db: GestureDatabase) -> SearchTables:
         audio_windows=db.audio_windows,
         text_vectors=db.text_vectors,
         text_index=db.text_index,
+        index=index,
     )
 
 

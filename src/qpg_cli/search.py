@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import InitVar, dataclass, field
 
 import numpy as np
 from rapidfuzz.distance import Levenshtein
@@ -76,6 +76,32 @@ def to_text_grid(vectors: np.ndarray) -> np.ndarray:
     return np.clip(scaled, -TEXT_GRID, TEXT_GRID).astype(np.int16)
 
 
+def candidate_order(codes: np.ndarray, candidates: np.ndarray) -> np.ndarray:
+    """The candidates grouped by code, in database order within a code (a stable sort).
+
+    Parameters
+    ----------
+    codes : (P,) int
+        Code of every database position.
+    candidates : (N,) int
+        Positions that can start a continuation.
+
+    Returns
+    -------
+    (N,) int64
+        Indices into ``candidates``.
+    """
+    return np.argsort(np.asarray(codes)[np.asarray(candidates)], kind="stable")
+
+
+def candidate_windows(
+    codes: np.ndarray, candidates: np.ndarray, audio_windows: np.ndarray
+) -> np.ndarray:
+    """The candidates' audio windows (N, W) in :func:`candidate_order`: what the index covers."""
+    candidates = np.asarray(candidates)
+    return np.asarray(audio_windows)[candidates[candidate_order(codes, candidates)]]
+
+
 @dataclass
 class SearchTables:
     """Path-independent tables of one database, prepared once per ``qpg match``.
@@ -98,6 +124,9 @@ class SearchTables:
     text_vectors : (U, E) int16
         Distinct context vectors on the text grid (:func:`to_text_grid`); ``text_index`` (P,)
         maps positions to rows.
+    index : SymbolIndex, optional
+        The candidates' audio windows indexed in code order (:func:`candidate_windows`), as the
+        database stores it; built on first use when not given.
     """
 
     codes: np.ndarray
@@ -108,6 +137,7 @@ class SearchTables:
     audio_windows: np.ndarray
     text_vectors: np.ndarray
     text_index: np.ndarray
+    index: InitVar[SymbolIndex | None] = None
     cand_code: np.ndarray = field(init=False)
     order: np.ndarray = field(init=False)
     present: np.ndarray = field(init=False)
@@ -118,14 +148,13 @@ class SearchTables:
     _rows: np.ndarray | None = field(init=False, default=None)
     _index: SymbolIndex | None = field(init=False, default=None)
 
-    def __post_init__(self) -> None:
+    def __post_init__(self, index: SymbolIndex | None) -> None:
         self.codes = np.asarray(self.codes, dtype=np.int64)
         self.candidates = np.asarray(self.candidates, dtype=np.int64)
         if self.candidates.size == 0:
             raise ValueError("the database has no position with a 4-code continuation")
         self.cand_code = self.codes[self.candidates]
-        # Candidates grouped by code; within a code, database order (stable sort).
-        self.order = np.argsort(self.cand_code, kind="stable")
+        self.order = candidate_order(self.codes, self.candidates)
         self.present, self.seg_start = np.unique(self.cand_code[self.order], return_index=True)
         sizes = np.diff(np.append(self.seg_start, len(self.order)))
         self.seg_of = np.repeat(np.arange(len(self.present), dtype=np.int32), sizes)
@@ -134,24 +163,40 @@ class SearchTables:
         g = 1.0 - usage / max(usage.sum(), 1.0)
         self.freq_rank = np.full(k, k, dtype=np.int64)
         self.freq_rank[self.present] = stable_rank(g[self.present])
+        if index is not None:
+            n, width = len(self.candidates), np.asarray(self.audio_windows).shape[1]
+            if index.width != width or len(index.cells) != n * width:
+                raise ValueError(
+                    f"the symbol index covers {len(index.cells)} cells of width {index.width}, "
+                    f"the candidates' windows are {n} × {width}"
+                )
+            self._index = index
 
-    @property
-    def sorted_strings(self) -> np.ndarray:
-        """Candidate audio windows as rapidfuzz strings (an object array), in code order.
+    def strings(self, rows: np.ndarray | None = None) -> np.ndarray:
+        """Candidate audio windows as rapidfuzz strings (object array), in code order.
 
-        Built on first use, like the other code-ordered tables.
+        ``rows`` (code-ordered candidate indices) picks some; only windows a search compares are
+        ever converted, once each (a query compares a few per cent of them).
         """
         if self._strings is None:
-            strings = windows_to_strings(self.audio_windows[self.candidates[self.order]])
-            self._strings = np.empty(len(strings), dtype=object)
-            self._strings[:] = strings
-        return self._strings
+            self._strings = np.full(len(self.order), None, dtype=object)
+        chosen = self._strings if rows is None else self._strings[rows]
+        missing = np.flatnonzero(np.equal(chosen, None))
+        if len(missing):
+            cells = missing if rows is None else rows[missing]
+            self._strings[cells] = windows_to_strings(
+                self.audio_windows[self.candidates[self.order[cells]]]
+            )
+            chosen = self._strings if rows is None else self._strings[rows]
+        return chosen
 
     @property
     def symbol_index(self) -> SymbolIndex:
         """Inverted index of the candidates' audio windows, in code order (built on first use)."""
         if self._index is None:
-            self._index = SymbolIndex.build(self.audio_windows[self.candidates[self.order]])
+            self._index = SymbolIndex.build(
+                candidate_windows(self.codes, self.candidates, self.audio_windows)
+            )
         return self._index
 
     @property
@@ -214,6 +259,35 @@ class SymbolIndex:
         key %= max(n, 1)  # flat position
         cells = key.astype(np.int32) if n < 2**31 else key
         return cls(symbols=symbols, offsets=offsets, cells=cells, width=int(windows.shape[1]))
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The index as plain arrays (``symbols``, ``offsets``, ``cells``, ``width``)."""
+        return {
+            "symbols": self.symbols,
+            "offsets": self.offsets,
+            "cells": self.cells,
+            "width": np.int64(self.width),
+        }
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> SymbolIndex:
+        """Rebuild an index from :meth:`to_arrays` output, checking that it is well formed."""
+        symbols = np.asarray(arrays["symbols"])
+        offsets = np.asarray(arrays["offsets"], dtype=np.int64)
+        cells = np.asarray(arrays["cells"])
+        width = int(np.asarray(arrays["width"]))
+        if (
+            width < 1
+            or symbols.ndim != 1
+            or offsets.shape != (len(symbols) + 1,)
+            or offsets[0] != 0
+            or offsets[-1] != len(cells)
+            or len(cells) % width
+            or np.any(np.diff(offsets) < 1)
+            or np.any(np.diff(symbols) < 1)
+        ):
+            raise ValueError("malformed symbol index")
+        return cls(symbols=symbols, offsets=offsets, cells=cells, width=width)
 
     def _pairs(self, window: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Every equal pair of symbols of a query window (W,) and the table, sorted by window:
@@ -410,7 +484,6 @@ def audio_minima_bulk(
     if windows.ndim != 2 or windows.shape[1] != width:
         raise ValueError(f"query windows must have shape (S, {width}), got {windows.shape}")
     n = len(tables.order)
-    strings = tables.sorted_strings
     queries = windows_to_strings(windows)
     every = np.arange(n, dtype=np.int32)
     nothing = (np.empty(0, np.int32), np.empty(0, np.uint8))
@@ -427,7 +500,7 @@ def audio_minima_bulk(
         if len(rows):
             d = cdist(
                 [queries[j] for j in group],
-                strings if rows is every else strings[rows],
+                tables.strings(None if rows is every else rows),
                 scorer=Levenshtein.distance,
                 dtype=np.uint8,
                 workers=-1,
