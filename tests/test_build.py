@@ -125,7 +125,7 @@ def test_info_describes_the_database(demo_db):
     assert result.exit_code == 0, result.output
     out = result.output
     needles = ("train", "test", "codebook", "perplexity", "reconstruction error", "°", "PAE loss")
-    for needle in (*needles, "tokenizer", "contexts"):
+    for needle in (*needles, "tokenizer", "contexts", "symbol index stored"):
         assert needle in out
     assert f"schema    {SCHEMA_VERSION}" in out
 

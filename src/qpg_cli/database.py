@@ -326,7 +326,10 @@ def describe_database(db: GestureDatabase) -> list[str]:
     windows = db.audio_windows
     tok = db.h5["audio/tokenizer"].attrs.get("name", "?")
     distinct = len(np.unique(windows))
-    lines.append(f"audio     tokenizer {tok}, {distinct} distinct window symbols")
+    index = "stored" if "audio/index" in db.h5 else "built when loaded (older file)"
+    lines.append(
+        f"audio     tokenizer {tok}, {distinct} distinct window symbols, symbol index {index}"
+    )
     share = float(db.code_has_text.mean()) if len(db.code_has_text) else 0.0
     lines.append(
         f"text      {len(db.text_vectors)} distinct contexts, "
