@@ -267,7 +267,8 @@ def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
     # what qpg match does with a database: read the stored symbol index, prepare the tables
     stored = read_arrays(folder, [f"index_{k}" for k in INDEX_FIELDS])
     index = SymbolIndex.from_arrays({k: stored[f"index_{k}"] for k in INDEX_FIELDS})
-    tables = SearchTables(**{k: arrays.pop(k) for k in TABLE_FIELDS}, index=index)
+    tables = SearchTables(**{k: arrays.pop(k) for k in TABLE_FIELDS})
+    tables.use_index(index)
     prepare = time.perf_counter() - t0
     query = _query(arrays, len(arrays["q_audio"]))
     steps = np.arange(-(-query.n_codes // CODES_PER_STEP)) * CODES_PER_STEP

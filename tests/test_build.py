@@ -90,7 +90,7 @@ def test_database_stores_the_symbol_index_of_its_search(demo_db, tmp_path):
     with h5py.File(broken, "a") as f:
         del f["audio/index/offsets"]
         f["audio/index/offsets"] = np.arange(3)
-    with open_database(broken) as db, pytest.raises(DatabaseError, match="malformed audio index"):
+    with open_database(broken) as db, pytest.raises(DatabaseError, match="audio index"):
         load_search_tables(db)
 
 

@@ -198,16 +198,21 @@ def test_a_stored_symbol_index_gives_the_same_search(rng):
     windows = candidate_windows(built.codes, built.candidates, built.audio_windows)
     arrays = SymbolIndex.build(windows).to_arrays()
     stored = SymbolIndex.from_arrays({k: v.copy() for k, v in arrays.items()})
-    fields = ("codes", "candidates", "code_distance", "usage", "phase")
-    kept = {k: getattr(built, k) for k in (*fields, "audio_windows", "text_vectors", "text_index")}
-    with_index = SearchTables(**kept, index=stored)
+    names = ("codes", "candidates", "code_distance", "usage", "phase", "audio_windows")
+    kept = {k: getattr(built, k) for k in (*names, "text_vectors", "text_index")}
+    with_index = SearchTables(**kept)
+    with_index.use_index(stored)
     assert with_index.symbol_index is stored
     a, b = search_codes(built, query), search_codes(with_index, query)
     assert np.array_equal(a.codes, b.codes)
     assert [s.audio_distance for s in a.steps] == [s.audio_distance for s in b.steps]
-    # an index of other windows is refused
-    with pytest.raises(ValueError, match="symbol index"):
-        SearchTables(**{**kept, "audio_windows": kept["audio_windows"][:, :9]}, index=stored)
+    # an index of other windows is refused: another shape, or the same shape, other symbols
+    narrow = SearchTables(**{**kept, "audio_windows": kept["audio_windows"][:, :9]})
+    with pytest.raises(ValueError, match="cells of width"):
+        narrow.use_index(stored)
+    other = SearchTables(**{**kept, "audio_windows": kept["audio_windows"][::-1].copy()})
+    with pytest.raises(ValueError, match="does not describe"):
+        other.use_index(stored)
 
 
 def test_malformed_symbol_index_arrays_are_refused(rng):

@@ -67,15 +67,7 @@ def load_search_tables(db: GestureDatabase) -> SearchTables:
     The phase table is read from the file as the search needs it (two 8-row slices per step), so
     keep the database open while searching.
     """
-    index = None
-    if db.audio_index is not None:
-        try:
-            index = SymbolIndex.from_arrays(db.audio_index)
-        except (KeyError, ValueError):
-            raise DatabaseError(
-                "has a malformed audio index", path=db.path, hint="rebuild it with qpg build-db"
-            ) from None
-    return SearchTables(
+    tables = SearchTables(
         codes=db.codes,
         candidates=db.candidates,
         code_distance=db.code_distance,
@@ -84,8 +76,17 @@ def load_search_tables(db: GestureDatabase) -> SearchTables:
         audio_windows=db.audio_windows,
         text_vectors=db.text_vectors,
         text_index=db.text_index,
-        index=index,
     )
+    if db.audio_index is not None:  # stored by build-db; older files are indexed on first use
+        try:
+            tables.use_index(SymbolIndex.from_arrays(db.audio_index))
+        except (KeyError, ValueError) as exc:
+            raise DatabaseError(
+                f"has an audio index that does not fit its tables ({exc})",
+                path=db.path,
+                hint="rebuild it with qpg build-db",
+            ) from None
+    return tables
 
 
 def load_tokenizer(db: GestureDatabase):

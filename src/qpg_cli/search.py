@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Callable
-from dataclasses import InitVar, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 from rapidfuzz.distance import Levenshtein
@@ -124,9 +124,9 @@ class SearchTables:
     text_vectors : (U, E) int16
         Distinct context vectors on the text grid (:func:`to_text_grid`); ``text_index`` (P,)
         maps positions to rows.
-    index : SymbolIndex, optional
-        The candidates' audio windows indexed in code order (:func:`candidate_windows`), as the
-        database stores it; built on first use when not given.
+
+    The audio symbol index (:attr:`symbol_index`) is built on first use, unless one stored with
+    the database is handed over with :meth:`use_index`.
     """
 
     codes: np.ndarray
@@ -137,7 +137,6 @@ class SearchTables:
     audio_windows: np.ndarray
     text_vectors: np.ndarray
     text_index: np.ndarray
-    index: InitVar[SymbolIndex | None] = None
     cand_code: np.ndarray = field(init=False)
     order: np.ndarray = field(init=False)
     present: np.ndarray = field(init=False)
@@ -148,7 +147,7 @@ class SearchTables:
     _rows: np.ndarray | None = field(init=False, default=None)
     _index: SymbolIndex | None = field(init=False, default=None)
 
-    def __post_init__(self, index: SymbolIndex | None) -> None:
+    def __post_init__(self) -> None:
         self.codes = np.asarray(self.codes, dtype=np.int64)
         self.candidates = np.asarray(self.candidates, dtype=np.int64)
         if self.candidates.size == 0:
@@ -163,14 +162,32 @@ class SearchTables:
         g = 1.0 - usage / max(usage.sum(), 1.0)
         self.freq_rank = np.full(k, k, dtype=np.int64)
         self.freq_rank[self.present] = stable_rank(g[self.present])
-        if index is not None:
-            n, width = len(self.candidates), np.asarray(self.audio_windows).shape[1]
-            if index.width != width or len(index.cells) != n * width:
-                raise ValueError(
-                    f"the symbol index covers {len(index.cells)} cells of width {index.width}, "
-                    f"the candidates' windows are {n} × {width}"
-                )
-            self._index = index
+
+    def use_index(self, index: SymbolIndex) -> None:
+        """Use a stored symbol index of the candidates' windows (:func:`candidate_windows`).
+
+        Raises
+        ------
+        ValueError
+            If it does not have their shape, or a spot check of 64 of its symbols against the
+            windows fails (an index of other windows would silently change every audio distance).
+        """
+        windows = np.asarray(self.audio_windows)
+        n, width = len(self.candidates), windows.shape[1]
+        if index.width != width or len(index.cells) != n * width:
+            raise ValueError(
+                f"the symbol index covers {len(index.cells)} cells of width {index.width}, "
+                f"the candidates' windows are {n} × {width}"
+            )
+        if len(index.symbols):
+            picks = np.unique(np.linspace(0, len(index.symbols) - 1, 64).astype(np.int64))
+            lo, hi = index.offsets[picks], index.offsets[picks + 1]
+            cells = np.concatenate([index.cells[a:b] for a, b in zip(lo, hi, strict=True)])
+            rows, cols = np.divmod(cells.astype(np.int64), width)
+            found = windows[self.candidates[self.order[rows]], cols]
+            if not np.array_equal(found, np.repeat(index.symbols[picks], hi - lo)):
+                raise ValueError("the symbol index does not describe these audio windows")
+        self._index = index
 
     def strings(self, rows: np.ndarray | None = None) -> np.ndarray:
         """Candidate audio windows as rapidfuzz strings (object array), in code order.
@@ -285,6 +302,7 @@ class SymbolIndex:
             or len(cells) % width
             or np.any(np.diff(offsets) < 1)
             or np.any(np.diff(symbols) < 1)
+            or (len(cells) and (cells.min() < 0 or cells.max() >= len(cells)))
         ):
             raise ValueError("malformed symbol index")
         return cls(symbols=symbols, offsets=offsets, cells=cells, width=width)
