@@ -32,7 +32,7 @@ def fit_epochs(
     generator: torch.Generator,
     batch_loss: Callable[[np.ndarray], torch.Tensor],
     after_step: Callable[[int, int, int], None] | None = None,
-    epoch_stats: Callable[[], dict] | None = None,
+    epoch_stats: Callable[[int], dict] | None = None,
     validate: Callable[[], dict] | None = None,
     score: str | None = None,
     selection: str = "",
@@ -60,9 +60,9 @@ def fit_epochs(
         The loss of the batch of items ``indices`` (int64, shape (B,)); it may record statistics.
     after_step : callable(epoch, step, n_steps), optional
         Called after each optimiser step (e.g. a per-batch schedule); epoch and step from 1.
-    epoch_stats : callable() -> dict, optional
-        Called after an epoch's last step: training statistics for its history entry (and the
-        place to step a per-epoch schedule).
+    epoch_stats : callable(n_steps) -> dict, optional
+        Called after an epoch's last step with the number of steps: training statistics for its
+        history entry (and the place to step a per-epoch schedule).
     validate : callable() -> dict, optional
         Validation statistics of the model after an epoch, for its history entry.
     score : str, optional
@@ -107,7 +107,7 @@ def fit_epochs(
             if progress is not None:
                 progress(epoch, step + 1, n_steps)
         entry: dict = {"epoch": epoch, "loss": total / n_steps}
-        entry.update(epoch_stats() if epoch_stats is not None else {})
+        entry.update(epoch_stats(n_steps) if epoch_stats is not None else {})
         entry["lr"] = current_lr
         entry.update(validate() if validate is not None else {})
         value = entry.get(score) if score is not None else None

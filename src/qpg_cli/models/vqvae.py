@@ -724,9 +724,8 @@ def train_vqvae(
         usage.add_(torch.bincount(indices.flatten().cpu(), minlength=codebook_size))
         return losses["total"]
 
-    def epoch_stats() -> dict:
+    def epoch_stats(n_steps: int) -> dict:
         schedule.step()
-        n_steps = max(len(train_windows) // batch_size, 1)
         stats = {key: value / n_steps for key, value in sums.items()}
         stats["codes_used"] = int((usage > 0).sum())
         stats["perplexity"] = _perplexity(usage)
