@@ -49,7 +49,7 @@ from .models import pae, vqvae
 from .models.audio_tokens import KMeansAudioTokenizer, audio_windows, frame_features
 from .models.weights import save_module
 from .rotations import rotation_angle, rotation_project
-from .search import SymbolIndex, candidate_windows, to_text_grid
+from .search import CODES_PER_STEP, SymbolIndex, candidate_windows, to_text_grid
 from .text import MODEL_NAME, SentenceEmbedder, code_contexts, embed_unique
 from .transcript import read_transcript, words_within
 
@@ -708,7 +708,7 @@ class _CodeTables:
     train_codes: np.ndarray  # (N,) the database rows' codes
     take_of_code: np.ndarray  # (N,) take index of each row
     position: np.ndarray  # (N,) code index within its take
-    candidates: np.ndarray  # rows with 4 codes of their take from there on
+    candidates: np.ndarray  # rows with a whole step (4 codes) of their take from there on
 
 
 def _code_tables(h5: h5py.File, ordered: list[tuple[str, Take]]) -> _CodeTables:
@@ -722,7 +722,7 @@ def _code_tables(h5: h5py.File, ordered: list[tuple[str, Take]]) -> _CodeTables:
     db_start[train] = np.concatenate([[0], np.cumsum(n_codes[train])[:-1]])
     take_of_code = np.concatenate([np.full(n_codes[i], i, dtype=np.int32) for i in train])
     position = np.concatenate([np.arange(n_codes[i], dtype=np.int32) for i in train])
-    candidates = np.flatnonzero(position + 4 <= n_codes[take_of_code]).astype(np.int64)
+    candidates = np.flatnonzero(position + CODES_PER_STEP <= n_codes[take_of_code]).astype(np.int64)
     return _CodeTables(
         codes=codes,
         n_codes=n_codes,
