@@ -15,7 +15,7 @@ from qpg_cli.bvh import read_bvh
 from qpg_cli.cli import main
 from qpg_cli.database import open_database
 from qpg_cli.errors import DatabaseError, OutputError
-from qpg_cli.match import match_speech
+from qpg_cli.match import Matcher, match_speech
 from qpg_cli.transcript import read_transcript
 
 
@@ -42,6 +42,26 @@ def test_fast_engine_equals_reference_engine(demo_db, test_take, tmp_path):
         )
     assert np.array_equal(out["fast"].result.codes, out["reference"].result.codes)
     assert (tmp_path / "fast.bvh").read_bytes() == (tmp_path / "reference.bvh").read_bytes()
+
+
+def test_one_matcher_for_many_recordings_writes_what_match_speech_writes(
+    demo_db, test_take, tmp_path
+):
+    wav, grid = test_take.with_suffix(".wav"), test_take.with_suffix(".TextGrid")
+    short = tmp_path / "short.wav"
+    sf.write(short, load_audio(wav)[: 16000 * 5], 16000)
+    jobs = [  # a transcript, none, an ablation, another length: the cached parts must not leak
+        (wav, grid, {}),
+        (short, None, {}),
+        (wav, grid, {"use_audio": False, "seed": 3}),
+        (short, grid, {"fps": 30.0}),
+    ]
+    with Matcher(demo_db) as matcher:
+        for i, (speech, words, kw) in enumerate(jobs):
+            matcher.match(speech, words, out=tmp_path / f"batch{i}.bvh", **kw)
+    for i, (speech, words, kw) in enumerate(jobs):
+        alone = match_speech(speech, words, out=tmp_path / f"alone{i}.bvh", db=demo_db, **kw)
+        assert (tmp_path / f"batch{i}.bvh").read_bytes() == alone.out.read_bytes()
 
 
 def test_same_seed_gives_a_byte_identical_bvh_and_other_seeds_differ(demo_db, test_take, tmp_path):

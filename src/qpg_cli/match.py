@@ -25,7 +25,7 @@ from .atomic import atomic_text, check_writable
 from .audio import SAMPLE_RATE, load_audio
 from .bvh import write_bvh
 from .database import FRAMES_PER_CODE, GestureDatabase, locate_database, open_database
-from .decode import decode_motion
+from .decode import decode_motion, load_vqvae
 from .errors import DatabaseError
 from .features import FEATURE_FPS
 from .models.audio_tokens import audio_windows, tokenizer_from_arrays
@@ -101,11 +101,12 @@ def speech_query(
     transcript: Transcript | None,
     *,
     embedder: SentenceEmbedder | None = None,
+    tokenizer=None,
 ) -> Query:
     """Per-code query features of an utterance: audio windows and text context vectors."""
     duration = len(wav) / SAMPLE_RATE
     n_codes = max(1, -(-max(1, int(round(duration * FEATURE_FPS))) // FRAMES_PER_CODE))
-    tokenizer = load_tokenizer(db)
+    tokenizer = tokenizer if tokenizer is not None else load_tokenizer(db)
     windows = audio_windows(tokenizer.tokenize(wav), n_codes=n_codes, entries=tokenizer.entries)
     vectors = None
     if transcript is not None:
@@ -196,19 +197,99 @@ def match_speech(
     Returns
     -------
     MatchReport
+
+    See Also
+    --------
+    Matcher : the same for many recordings, with the database and models loaded once.
     """
-    warn = warn or (lambda msg: log.warning(msg))
+    _check_options(engine, fps)
+    out = check_writable(out)
+    if trace is not None:
+        trace = check_writable(trace)
+    with Matcher(db) as matcher:
+        return matcher.match(
+            speech,
+            transcript,
+            out=out,
+            seed=seed,
+            use_audio=use_audio,
+            use_text=use_text,
+            use_phase=use_phase,
+            engine=engine,
+            fps=fps,
+            trace=trace,
+            warn=warn,
+        )
+
+
+def _check_options(engine: str, fps: float) -> None:
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}")
     if not fps > 0:
         raise ValueError("fps must be positive")
-    out = check_writable(out)
-    if trace is not None:
-        trace = check_writable(trace)
-    t0 = time.perf_counter()
-    seconds: dict[str, float] = {}
-    database = open_database(locate_database(db))
-    with database:
+
+
+class Matcher:
+    """A database held open for matching many recordings.
+
+    :func:`match_speech` opens the database, prepares its search tables and loads the models
+    for one recording. A ``Matcher`` does that once, on first need, and keeps them for every
+    :meth:`match`; each output is byte-identical to what :func:`match_speech` writes for the
+    same arguments.
+
+    Parameters
+    ----------
+    db : path, optional
+        The database; else ``$QPG_DB``, else the only ``*.h5`` in ``./db/``.
+
+    Examples
+    --------
+    >>> with Matcher("db/demo.h5") as matcher:  # doctest: +SKIP
+    ...     for wav in sorted(Path("clips").glob("*.wav")):
+    ...         matcher.match(wav, wav.with_suffix(".TextGrid"), out=wav.with_suffix(".bvh"))
+    """
+
+    def __init__(self, db: str | os.PathLike[str] | None = None) -> None:
+        self.database = open_database(locate_database(db))
+        self._tables: SearchTables | None = None
+        self._tokenizer = None
+        self._embedder: SentenceEmbedder | None = None
+        self._model = None
+
+    def close(self) -> None:
+        """Close the database file."""
+        self.database.close()
+
+    def __enter__(self) -> Matcher:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def match(
+        self,
+        speech: str | os.PathLike[str],
+        transcript: str | os.PathLike[str] | None = None,
+        *,
+        out: str | os.PathLike[str],
+        seed: int = 0,
+        use_audio: bool = True,
+        use_text: bool = True,
+        use_phase: bool = True,
+        engine: str = "fast",
+        fps: float = FEATURE_FPS,
+        trace: str | os.PathLike[str] | None = None,
+        warn: Callable[[str], None] | None = None,
+    ) -> MatchReport:
+        """Generate gestures for one recording; the arguments are those of :func:`match_speech`."""
+        warn = warn or (lambda msg: log.warning(msg))
+        _check_options(engine, fps)
+        out = check_writable(out)
+        if trace is not None:
+            trace = check_writable(trace)
+        database = self.database
+        t0 = time.perf_counter()
+        seconds: dict[str, float] = {}
         wav = load_audio(speech, sr=SAMPLE_RATE)
         duration = len(wav) / SAMPLE_RATE
         seconds["load"] = time.perf_counter() - t0
@@ -229,14 +310,21 @@ def match_speech(
         elif use_text:
             log.info("no transcript: text branch off, phase chooses between audio candidates")
         t1 = time.perf_counter()
-        query = speech_query(database, wav, words)
+        if self._tokenizer is None:
+            self._tokenizer = load_tokenizer(database)
+        if words is not None and self._embedder is None:
+            self._embedder = SentenceEmbedder()
+        query = speech_query(
+            database, wav, words, embedder=self._embedder, tokenizer=self._tokenizer
+        )
         seconds["features"] = time.perf_counter() - t1
         t1 = time.perf_counter()
-        tables = load_search_tables(database)
+        if self._tables is None:
+            self._tables = load_search_tables(database)
         seconds["tables"] = time.perf_counter() - t1
         t1 = time.perf_counter()
         result = search_codes(
-            tables,
+            self._tables,
             query,
             seed=seed,
             use_audio=use_audio,
@@ -246,7 +334,11 @@ def match_speech(
         )
         seconds["search"] = time.perf_counter() - t1
         t1 = time.perf_counter()
-        motion = decode_motion(database, result.codes, duration=duration, fps=fps)
+        if self._model is None:
+            self._model = load_vqvae(database)
+        motion = decode_motion(
+            database, result.codes, duration=duration, fps=fps, model=self._model
+        )
         write_bvh(out, motion)
         seconds["decode"] = time.perf_counter() - t1
         report = MatchReport(
@@ -265,5 +357,5 @@ def match_speech(
             with atomic_text(trace) as fh:
                 json.dump(_trace(report, database, seed, flags, engine), fh, indent=1)
                 fh.write("\n")
-    seconds["total"] = time.perf_counter() - t0
-    return report
+        seconds["total"] = time.perf_counter() - t0
+        return report
