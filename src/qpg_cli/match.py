@@ -28,7 +28,7 @@ from .database import FRAMES_PER_CODE, GestureDatabase, locate_database, open_da
 from .decode import decode_motion, load_vqvae
 from .errors import DatabaseError
 from .features import FEATURE_FPS
-from .models.audio_tokens import audio_windows, tokenizer_from_arrays
+from .models.audio_tokens import AudioTokenizer, audio_windows, tokenizer_from_arrays
 from .search import (
     ENGINES,
     Query,
@@ -89,7 +89,7 @@ def load_search_tables(db: GestureDatabase) -> SearchTables:
     return tables
 
 
-def load_tokenizer(db: GestureDatabase):
+def load_tokenizer(db: GestureDatabase) -> AudioTokenizer:
     """The database's audio tokenizer."""
     g = db.h5["audio/tokenizer"]
     return tokenizer_from_arrays(str(g.attrs["name"]), {k: g[k][()] for k in g})
@@ -101,7 +101,7 @@ def speech_query(
     transcript: Transcript | None,
     *,
     embedder: SentenceEmbedder | None = None,
-    tokenizer=None,
+    tokenizer: AudioTokenizer | None = None,
 ) -> Query:
     """Per-code query features of an utterance: audio windows and text context vectors."""
     duration = len(wav) / SAMPLE_RATE
@@ -252,9 +252,9 @@ class Matcher:
     def __init__(self, db: str | os.PathLike[str] | None = None) -> None:
         self.database = open_database(locate_database(db))
         self._tables: SearchTables | None = None
-        self._tokenizer = None
+        self._tokenizer: AudioTokenizer | None = None
         self._embedder: SentenceEmbedder | None = None
-        self._model = None
+        self._model = None  # the VQ-VAE, loaded (with torch) at the first decode
 
     def close(self) -> None:
         """Close the database file."""
