@@ -64,6 +64,37 @@ def test_one_matcher_for_many_recordings_writes_what_match_speech_writes(
         assert (tmp_path / f"batch{i}.bvh").read_bytes() == alone.out.read_bytes()
 
 
+def test_match_many_writes_what_match_writes_and_reports_the_failures(demo_db, test_take, tmp_path):
+    clips = tmp_path / "clips"
+    clips.mkdir()
+    audio = load_audio(test_take.with_suffix(".wav"))
+    sf.write(clips / "with_words.wav", audio[: 16000 * 6], 16000)
+    words = read_transcript(test_take.with_suffix(".TextGrid")).clip(6.0)[0]
+    (clips / "with_words.tsv").write_text(
+        "".join(f"{w.start}\t{w.end}\t{w.text}\n" for w in words.words)
+    )
+    sf.write(clips / "audio_only.wav", audio[16000 * 6 : 16000 * 9], 16000)
+    (clips / "broken.wav").write_bytes(b"not audio")
+    inputs = [clips / n for n in ("with_words.wav", "broken.wav", "audio_only.wav")]
+    out = tmp_path / "out"
+    result = run(["match-many", *map(str, inputs), "-d", str(out), "--db", str(demo_db)])
+    assert result.exit_code == 2
+    assert "1 of 3 recordings failed" in result.output and "broken.wav" in result.output
+    assert "transcript with_words.tsv" in result.output and "transcript none" in result.output
+    assert sorted(p.name for p in out.iterdir()) == ["audio_only.bvh", "with_words.bvh"]
+    for stem, grid in (("with_words", clips / "with_words.tsv"), ("audio_only", None)):
+        alone = match_speech(clips / f"{stem}.wav", grid, out=tmp_path / "alone.bvh", db=demo_db)
+        assert (out / f"{stem}.bvh").read_bytes() == alone.out.read_bytes()
+    # two recordings that would write one output are refused before any work
+    other = tmp_path / "other"
+    other.mkdir()
+    sf.write(other / "with_words.wav", audio[:16000], 16000)
+    again = run(["match-many", str(inputs[0]), str(other / "with_words.wav"), "-d",
+                 str(tmp_path / "out2"), "--db", str(demo_db)])  # fmt: skip
+    assert again.exit_code == 2 and "would both write" in again.output
+    assert not (tmp_path / "out2").exists()
+
+
 def test_same_seed_gives_a_byte_identical_bvh_and_other_seeds_differ(demo_db, test_take, tmp_path):
     wav, grid = test_take.with_suffix(".wav"), test_take.with_suffix(".TextGrid")
     paths = [tmp_path / f"{i}.bvh" for i in range(3)]

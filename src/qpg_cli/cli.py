@@ -245,6 +245,95 @@ def match(
         click.echo(f"wrote {video.path}: {video.frames} frames, {video.duration:.2f} s")
 
 
+#: Transcript suffixes ``match-many`` looks for beside each recording, in this order.
+TRANSCRIPT_SUFFIXES = (".TextGrid", ".tsv", ".json", ".txt")
+
+
+@main.command("match-many")
+@click.argument("speech", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option(
+    "-d", "--out-dir", required=True, type=click.Path(path_type=Path), help="Folder for the BVHs."
+)
+@click.option("--db", type=click.Path(path_type=Path), help="Database [$QPG_DB or db/*.h5].")
+@click.option("--seed", default=0, show_default=True, help="Initial database position.")
+@click.option("--no-audio", is_flag=True, help="Ablation: no audio matching.")
+@click.option("--no-text", is_flag=True, help="Ablation: no text matching (transcripts unread).")
+@click.option("--no-phase", is_flag=True, help="Ablation: no phase guidance.")
+@click.option("--fps", default=60.0, show_default=True, help="Output frame rate.")
+@click.option("--traces", is_flag=True, help="Also write OUT_DIR/<stem>.json for each.")
+def match_many(
+    speech: tuple[Path, ...],
+    out_dir: Path,
+    db: Path | None,
+    seed: int,
+    no_audio: bool,
+    no_text: bool,
+    no_phase: bool,
+    fps: float,
+    traces: bool,
+) -> None:
+    """Generate gestures for every SPEECH file, loading the database and models once.
+
+    Each recording's transcript is the file beside it with the same stem and the first of the
+    suffixes .TextGrid, .tsv, .json, .txt that exists (none: audio only). OUT_DIR/<stem>.bvh is
+    exactly what `qpg match` writes for the same arguments. A recording that fails is reported
+    and the others go on; the exit code is then 2.
+    """
+    from .errors import InputError
+    from .match import Matcher
+
+    if fps <= 0:
+        raise InputError(f"--fps must be positive, not {fps}")
+    stems: dict[str, Path] = {}
+    for path in speech:
+        if path.stem in stems:
+            raise InputError(
+                f"{stems[path.stem]} and {path} would both write {out_dir / path.stem}.bvh",
+                hint="give recordings with distinct names, or run them in separate folders",
+            )
+        stems[path.stem] = path
+    from .atomic import check_writable
+
+    for stem in stems:  # every output checked (and OUT_DIR made) before any work
+        check_writable(out_dir / f"{stem}.bvh")
+        if traces:
+            check_writable(out_dir / f"{stem}.json")
+    failed: list[str] = []
+    with Matcher(db) as matcher:
+        for path in speech:
+            words = None
+            if not no_text:
+                found = (path.with_suffix(s) for s in TRANSCRIPT_SUFFIXES)
+                words = next((t for t in found if t.is_file()), None)
+            out = out_dir / f"{path.stem}.bvh"
+            try:
+                report = matcher.match(
+                    path,
+                    words,
+                    out=out,
+                    seed=seed,
+                    use_audio=not no_audio,
+                    use_text=not no_text,
+                    use_phase=not no_phase,
+                    fps=fps,
+                    trace=out_dir / f"{path.stem}.json" if traces else None,
+                )
+            except QpgError as exc:
+                click.echo(f"error: {exc}", err=True)
+                failed.append(str(path))
+                continue
+            click.echo(
+                f"wrote {report.out}: {report.n_frames} frames ({report.duration:.2f} s), "
+                f"transcript {words.name if words is not None else 'none'}, "
+                f"{report.seconds['total']:.2f} s"
+            )
+    if failed:
+        raise InputError(
+            f"{len(failed)} of {len(speech)} recordings failed: {', '.join(failed)}",
+            hint="see the error lines above",
+        )
+
+
 def _words(path: Path | None):
     if path is None:
         return None
