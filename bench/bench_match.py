@@ -300,7 +300,10 @@ def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
         for v in vars(tables).values()
         if isinstance(v, np.ndarray) and not isinstance(v, np.memmap)
     )
-    table_bytes += sum(sys.getsizeof(s) for s in tables.strings() if s is not None)
+    # the strings made so far (the searches convert only what they compare; strings() with no
+    # rows would convert them all)
+    made = tables.strings(tables.converted())
+    table_bytes += sum(sys.getsizeof(s) for s in made)
     table_bytes += index.symbols.nbytes + index.offsets.nbytes + index.cells.nbytes
     # what preparing would cost without the stored index (after the peak: not part of it)
     t0 = time.perf_counter()

@@ -179,19 +179,31 @@ def info(db: Path) -> None:
             click.echo(line)
 
 
+def _matching_options(command):
+    """The options ``match`` and ``match-many`` share: database, seed, ablations, frame rate."""
+    options = (
+        click.option(
+            "--db", type=click.Path(path_type=Path), help="Database [$QPG_DB or db/*.h5]."
+        ),
+        click.option("--seed", default=0, show_default=True, help="Initial database position."),
+        click.option("--no-audio", is_flag=True, help="Ablation: no audio matching."),
+        click.option("--no-text", is_flag=True, help="Ablation: no text matching."),
+        click.option("--no-phase", is_flag=True, help="Ablation: no phase guidance."),
+        click.option("--fps", default=60.0, show_default=True, help="Output frame rate."),
+    )
+    for option in reversed(options):  # listed in --help in this order
+        command = option(command)
+    return command
+
+
 @main.command()
 @click.argument("speech", type=click.Path(path_type=Path))
 @click.argument("transcript", required=False, type=click.Path(path_type=Path))
 @click.option("-o", "--out", required=True, type=click.Path(path_type=Path), help="BVH to write.")
-@click.option("--db", type=click.Path(path_type=Path), help="Database [$QPG_DB or db/*.h5].")
-@click.option("--seed", default=0, show_default=True, help="Initial database position.")
-@click.option("--no-audio", is_flag=True, help="Ablation: no audio matching.")
-@click.option("--no-text", is_flag=True, help="Ablation: no text matching.")
-@click.option("--no-phase", is_flag=True, help="Ablation: no phase guidance.")
+@_matching_options
 @click.option(
     "--engine", type=click.Choice(["fast", "reference"]), default="fast", show_default=True
 )
-@click.option("--fps", default=60.0, show_default=True, help="Output frame rate.")
 @click.option("--trace", type=click.Path(path_type=Path), help="JSON saying why each step won.")
 @click.option("--render", "render_to", type=click.Path(path_type=Path), help="Also render a video.")
 def match(
@@ -254,12 +266,7 @@ TRANSCRIPT_SUFFIXES = (".TextGrid", ".tsv", ".json", ".txt")
 @click.option(
     "-d", "--out-dir", required=True, type=click.Path(path_type=Path), help="Folder for the BVHs."
 )
-@click.option("--db", type=click.Path(path_type=Path), help="Database [$QPG_DB or db/*.h5].")
-@click.option("--seed", default=0, show_default=True, help="Initial database position.")
-@click.option("--no-audio", is_flag=True, help="Ablation: no audio matching.")
-@click.option("--no-text", is_flag=True, help="Ablation: no text matching (transcripts unread).")
-@click.option("--no-phase", is_flag=True, help="Ablation: no phase guidance.")
-@click.option("--fps", default=60.0, show_default=True, help="Output frame rate.")
+@_matching_options
 @click.option("--traces", is_flag=True, help="Also write OUT_DIR/<stem>.json for each.")
 def match_many(
     speech: tuple[Path, ...],
@@ -279,6 +286,7 @@ def match_many(
     exactly what `qpg match` writes for the same arguments. A recording that fails is reported
     and the others go on; the exit code is then 2.
     """
+    from .atomic import check_writable
     from .errors import InputError
     from .match import Matcher
 
@@ -292,8 +300,6 @@ def match_many(
                 hint="give recordings with distinct names, or run them in separate folders",
             )
         stems[path.stem] = path
-    from .atomic import check_writable
-
     for stem in stems:  # every output checked (and OUT_DIR made) before any work
         check_writable(out_dir / f"{stem}.bvh")
         if traces:

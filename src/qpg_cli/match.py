@@ -202,6 +202,7 @@ def match_speech(
     --------
     Matcher : the same for many recordings, with the database and models loaded once.
     """
+    # checked before the database is opened (Matcher.match checks again, for its own callers)
     _check_options(engine, fps)
     out = check_writable(out)
     if trace is not None:

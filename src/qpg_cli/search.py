@@ -201,20 +201,30 @@ class SearchTables:
         missing = np.flatnonzero(np.equal(chosen, None))
         if len(missing):
             cells = missing if rows is None else rows[missing]
-            self._strings[cells] = windows_to_strings(
-                self.audio_windows[self.candidates[self.order[cells]]]
-            )
+            self._strings[cells] = windows_to_strings(self._sorted_windows(cells))
             chosen = self._strings if rows is None else self._strings[rows]
         return chosen
+
+    def converted(self) -> np.ndarray:
+        """The code-ordered rows whose window strings :meth:`strings` has made so far."""
+        if self._strings is None:
+            return np.empty(0, dtype=np.int64)
+        return np.flatnonzero(np.not_equal(self._strings, None))
 
     @property
     def symbol_index(self) -> SymbolIndex:
         """Inverted index of the candidates' audio windows, in code order (built on first use)."""
         if self._index is None:
-            self._index = SymbolIndex.build(
-                candidate_windows(self.codes, self.candidates, self.audio_windows)
-            )
+            self._index = SymbolIndex.build(self._sorted_windows())
         return self._index
+
+    def _sorted_windows(self, rows: np.ndarray | None = None) -> np.ndarray:
+        """Audio windows of the code-ordered candidates (those ``rows`` of them), (R, W).
+
+        The same table as :func:`candidate_windows`, from the order already computed.
+        """
+        order = self.order if rows is None else self.order[rows]
+        return np.asarray(self.audio_windows)[self.candidates[order]]
 
     @property
     def sorted_rows(self) -> np.ndarray:
