@@ -18,20 +18,31 @@ stressed onsets of the pitch-accented words, which the audio reveals and the tra
   71 words against 11 (18 words only with text, 7 only without; sign test p = 0.02);
 * with audio, strokes do **not** land better than with text alone: 0.427 against 0.451,
   −0.024 ± 0.023, ahead on 4 of 12 takes, p = 0.85. That test is an expected failure.
-  Audio-only matching (``--no-text``) scores 0.396 (printed): the audio branch finds speech and
-  pauses, but it does not tell accented words from unaccented ones (steps without semantic
-  words: the chosen database step holds a stroke 45 % of the time when the query step holds an
-  accent, 52 % when it holds only unaccented words; text-only, which cannot know, 39 % and 38 %;
-  counted once from the matches' traces and the database takes' plans). The full model picks,
-  step by step, between the audio winner and the text winner by the smoothness of the phase at
-  the seam, which knows nothing of which is right, so it lands between the two. A corpus three
-  times larger (48 minutes of training) gave 0.451 against 0.442, p = 0.37; plain text
-  transcripts (aligned to the speech) instead of TextGrids, 0.433 against 0.456.
+  Audio-only matching (``--no-text``) scores 0.396 (printed): the learned tokens find speech and
+  pauses, but they do not single out the accented syllables (steps without semantic words: the
+  chosen database step holds a stroke 45 % of the time when the query step holds an accent, 52 %
+  when it holds only unaccented words; text-only, which cannot know, 39 % and 38 %; counted once
+  from the matches' traces and the database takes' plans);
+* the search itself does use the audio: with tokens that mark the planted accents exactly
+  (:func:`planted_tokens`, on the database and the query side, everything else the database's
+  own), strokes land better than with text alone, 0.493 against 0.444, +0.049 ± 0.017, ahead on
+  10 of 12 takes, p = 0.007 (3 seeds per take), and audio-only matching scores 0.548. So the
+  failure above is the tokenizer's, not the fusion's. It is a narrow margin, though: the same
+  planted tokens with a fifth of the accents missed and a tenth of the unaccented content words
+  marked, independently on each side, gave 0.459 against 0.446 (p = 0.32, 2 seeds; measured
+  once, not kept as a test): the edit distance counts only exact symbol matches, so a missed
+  accent on either side is a mismatch. Combining the planted accent group with the learned spectral group (320 entries)
+  lost it all (full 0.427): a match then needs the phones to agree too. Also measured and not a
+  win: a corpus three times larger (48 minutes of training) gave 0.451 against 0.442, p = 0.37;
+  plain text transcripts (aligned to the speech) instead of TextGrids, 0.433 against 0.456; a
+  thresholded prominence detector on the tokenizer's frame features (local energy and pitch; it marks 14
+  to 51 % of the accented syllables' frames), full 0.395 to 0.430.
 """
 
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -42,10 +53,19 @@ from qpg_cli.audio import load_audio
 from qpg_cli.bvh import BvhMotion, read_bvh, write_bvh
 from qpg_cli.database import open_database
 from qpg_cli.decode import decode_motion, load_vqvae
-from qpg_cli.demo_corpus import SEMANTIC_GESTURES, SPEAKERS, plan_take, write_demo_corpus
+from qpg_cli.demo_corpus import (
+    SEMANTIC_GESTURES,
+    SPEAKERS,
+    TakePlan,
+    plan_take,
+    write_demo_corpus,
+)
 from qpg_cli.features import joint_positions, motion_features
-from qpg_cli.match import match_speech
+from qpg_cli.match import load_search_tables, match_speech, speech_query
+from qpg_cli.models.audio_tokens import HOP_LENGTH, audio_windows
 from qpg_cli.models.vqvae import encode_sequence
+from qpg_cli.search import search_codes
+from qpg_cli.text import SentenceEmbedder
 from qpg_cli.transcript import read_transcript
 
 HELD_OUT_TAKES = 12  # 8 minutes of held-out speech: enough for a paired comparison
@@ -177,12 +197,102 @@ def test_gesture_strokes_follow_stressed_syllables_better_than_random_segments(s
 
 
 @pytest.mark.xfail(
-    strict=True, reason="audio's effect on stroke timing is within noise: see the module docstring"
+    strict=True, reason="the learned audio tokens do not single out accents: see the docstring"
 )
 def test_gesture_strokes_follow_stressed_syllables_better_with_audio(stroke_scores):
     p, summary = paired(stroke_scores["full"], stroke_scores["no-audio"])
     print("full vs no-audio:", summary)
     print(f"audio only (--no-text): {stroke_scores['no-text'].mean():.3f}")
+    assert p < ALPHA, summary
+
+
+PLANTED_ENTRIES = 3  # pause, word, accented word's stressed syllable
+PLANTED_SYSTEMS = {"full": {}, "no-audio": {"use_audio": False}, "no-text": {"use_text": False}}
+#: Initial positions per take (seeds i, i + 1000, ...), averaged: the paired test then compares
+#: systems rather than starting points.
+PLANTED_SEEDS = 3
+
+
+def planted_tokens(plan: TakePlan, n_tokens: int) -> np.ndarray:
+    """Tokens that hear exactly what the demo corpus plants, shape (n_tokens, 2).
+
+    Group 0 is constant; group 1 is 0 in pauses, 1 during words and 2 during the stressed
+    syllable of an accented word. No tokenizer can do this from audio alone: it isolates what the
+    search does with audio codes that carry the accents.
+    """
+    t = np.arange(n_tokens) * HOP_LENGTH / 16000
+    label = np.zeros(n_tokens, dtype=np.int32)
+    for w in plan.words:
+        label[(t >= w.start) & (t < w.end)] = 1
+    for w in plan.words:
+        if w.accented:
+            label[(t >= w.stress_onset) & (t < w.stress_end)] = 2
+    return np.stack([np.zeros_like(label), label], axis=1)
+
+
+class PlantedTokenizer:
+    """The query side of :func:`planted_tokens` (``speech_query`` calls ``tokenize(wav)``)."""
+
+    entries = PLANTED_ENTRIES
+
+    def __init__(self, plan: TakePlan) -> None:
+        self.plan = plan
+
+    def tokenize(self, wav: np.ndarray) -> np.ndarray:
+        return planted_tokens(self.plan, len(wav) // HOP_LENGTH)
+
+
+@pytest.fixture(scope="module")
+def planted_audio_scores(claims_db, held_out, tmp_path_factory) -> dict[str, np.ndarray]:
+    """Stroke alignment when database and query audio windows come from planted tokens.
+
+    The search, text, phase and decoder are the database's own; only the audio windows are
+    replaced, on both sides (the database's training takes are re-planned from their stems).
+    """
+    tmp = tmp_path_factory.mktemp("planted")
+    scores: dict[str, list[float]] = {name: [] for name in PLANTED_SYSTEMS}
+    embedder = SentenceEmbedder()
+    with open_database(claims_db) as db:
+        windows = np.array(db.audio_windows)
+        for take in db.takes:
+            if take.db_start < 0:
+                continue
+            speaker, _, _, number, _ = take.stem.split("_")
+            plan = plan_take(int(speaker), int(number), seconds=60.0, seed=0)
+            tokens = planted_tokens(plan, plan.num_samples // HOP_LENGTH)
+            rows = slice(take.db_start, take.db_start + take.n_codes)
+            windows[rows] = audio_windows(tokens, n_codes=take.n_codes, entries=PLANTED_ENTRIES)
+        tables = replace(load_search_tables(db), audio_windows=windows)
+        model = load_vqvae(db)
+        for i, stem in enumerate(held_out):
+            take = int(stem.name.split("_")[3])
+            plan = plan_take(SPEAKERS[0], take, seconds=HELD_OUT_SECONDS, seed=HELD_OUT_SEED)
+            wav = load_audio(stem.with_suffix(".wav"))
+            words = read_transcript(stem.with_suffix(".TextGrid"))
+            query = speech_query(
+                db, wav, words, embedder=embedder, tokenizer=PlantedTokenizer(plan)
+            )
+            for system, kw in PLANTED_SYSTEMS.items():
+                per_seed = []
+                for seed in range(i, i + 1000 * PLANTED_SEEDS, 1000):
+                    result = search_codes(tables, query, seed=seed, **kw)
+                    duration = len(wav) / 16000
+                    out = tmp / f"{system}{i}.bvh"
+                    write_bvh(out, decode_motion(db, result.codes, duration=duration, model=model))
+                    per_seed.append(onset_alignment(*wrist_speed(out), beat_onsets(stem)))
+                scores[system].append(float(np.mean(per_seed)))
+    return {k: np.asarray(v) for k, v in scores.items()}
+
+
+def test_gesture_strokes_follow_accents_with_audio_tokens_that_carry_them(planted_audio_scores):
+    """The search uses the input's own audio: with accent-bearing tokens, audio beats text alone.
+
+    This is the claim of the test above with the tokenizer taken out of the question; it fails
+    if the audio branch is ignored, as the reference's "own audio" path did (algorithm.md §6.7).
+    """
+    p, summary = paired(planted_audio_scores["full"], planted_audio_scores["no-audio"])
+    print("planted audio tokens, full vs no-audio:", summary)
+    print(f"planted audio tokens, audio only: {planted_audio_scores['no-text'].mean():.3f}")
     assert p < ALPHA, summary
 
 
