@@ -145,6 +145,18 @@ def test_interrupted_batch_resumes_to_the_same_table(
     assert ev.stale_outputs(moved) == [(s, STEM) for s in moved.systems]
 
 
+def test_a_take_run_alone_equals_the_batch_with_one_matcher(
+    evaluated, demo_corpus, demo_db, tmp_path
+):
+    """``run_plan`` shares one Matcher across takes; ``qpg eval-take`` opens its own."""
+    plan_a, _ = evaluated
+    plan = ev.plan_evaluation(demo_db, demo_corpus, systems=SYSTEMS, out_dir=tmp_path / "out")
+    ev.write_plan(plan)
+    ev.run_take(plan.path, "gt", STEM)
+    alone = ev.run_take(plan.path, "full", STEM)
+    assert alone.read_bytes() == plan_a.output("full", STEM).read_bytes()
+
+
 def test_score_identical_folders_gives_zero_and_reuses_its_extractor(evaluated, tmp_path):
     plan, _ = evaluated
     ref = tmp_path / "ref"

@@ -52,6 +52,7 @@ from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import h5py
 import numpy as np
@@ -77,6 +78,9 @@ from .metrics import (
     pose_stats,
     speed_histogram,
 )
+
+if TYPE_CHECKING:
+    from .match import Matcher
 
 log = logging.getLogger("qpg")
 
@@ -524,15 +528,22 @@ def write_plan(plan: EvalPlan) -> tuple[Path, Path]:
 # running the systems
 
 
-def _open_plan_database(plan: EvalPlan) -> GestureDatabase:
-    database = open_database(plan.database)
+def _check_fingerprint(plan: EvalPlan, database: GestureDatabase) -> None:
     if database.fingerprint != plan.fingerprint:
-        database.close()
         raise DatabaseError(
             f"has fingerprint {database.fingerprint}, the plan was made for {plan.fingerprint}",
             path=plan.database,
             hint=f"run qpg eval-plan again (it rewrites {plan.path})",
         )
+
+
+def _open_plan_database(plan: EvalPlan) -> GestureDatabase:
+    database = open_database(plan.database)
+    try:
+        _check_fingerprint(plan, database)
+    except DatabaseError:
+        database.close()
+        raise
     return database
 
 
@@ -708,6 +719,7 @@ def run_take(
     stem: str,
     *,
     warn: Callable[[str], None] | None = None,
+    matcher: Matcher | None = None,
 ) -> Path:
     """Run one system on one take of a plan (``qpg eval-take``).
 
@@ -718,6 +730,9 @@ def run_take(
         One of the plan's systems.
     stem : str
         One of the plan's takes.
+    matcher : Matcher, optional
+        Open on the plan's database, for the matched systems: its tables and models are then
+        loaded once for many takes (:func:`run_plan` does this). The outputs are the same.
 
     Returns
     -------
@@ -738,20 +753,26 @@ def run_take(
     if system == "gt":
         _run_gt(plan, take, out)
     elif system in MATCH_SYSTEMS:
-        from .match import match_speech
+        from .match import Matcher
 
         wav, transcript = _gt_inputs(plan, take)
-        _open_plan_database(plan).close()
-        match_speech(
-            wav,
-            transcript,
-            out=out,
-            db=plan.database,
-            seed=plan.seed,
-            trace=out.with_suffix(".json"),
-            warn=warn,
-            **MATCH_SYSTEMS[system],
-        )
+        own = matcher is None
+        if own:
+            matcher = Matcher(plan.database)
+        try:
+            _check_fingerprint(plan, matcher.database)
+            matcher.match(
+                wav,
+                transcript,
+                out=out,
+                seed=plan.seed,
+                trace=out.with_suffix(".json"),
+                warn=warn,
+                **MATCH_SYSTEMS[system],
+            )
+        finally:
+            if own:
+                matcher.close()
     else:
         _run_decoded(plan, system, take, out)
     return out
@@ -809,12 +830,21 @@ def run_plan(
     list of Path
         The outputs that were (re)made, in run order (:func:`stale_outputs`).
     """
+    from .match import Matcher
+
     write_plan(plan)
     done = []
-    for system, stem in stale_outputs(plan):
-        if progress is not None:
-            progress(system, stem)
-        done.append(run_take(plan, system, stem, warn=warn))
+    matcher = None  # opened at the first matched system: tables and models loaded once
+    try:
+        for system, stem in stale_outputs(plan):
+            if progress is not None:
+                progress(system, stem)
+            if system in MATCH_SYSTEMS and matcher is None:
+                matcher = Matcher(plan.database)
+            done.append(run_take(plan, system, stem, warn=warn, matcher=matcher))
+    finally:
+        if matcher is not None:
+            matcher.close()
     return done
 
 
