@@ -25,18 +25,21 @@ stressed onsets of the pitch-accented words, which the audio reveals and the tra
   from the matches' traces and the database takes' plans);
 * the search itself does use the audio: with tokens that mark the planted accents exactly
   (:func:`planted_tokens`, on the database and the query side, everything else the database's
-  own), strokes land better than with text alone, 0.493 against 0.444, +0.049 ± 0.017, ahead on
-  10 of 12 takes, p = 0.007 (3 seeds per take), and audio-only matching scores 0.548. So the
-  failure above is the tokenizer's, not the fusion's. It is a narrow margin, though: the same
-  planted tokens with a fifth of the accents missed and a tenth of the unaccented content words
-  marked, independently on each side, gave 0.459 against 0.446 (p = 0.32, 2 seeds; measured
-  once, not kept as a test): the edit distance counts only exact symbol matches, so a missed
-  accent on either side is a mismatch. Combining the planted accent group with the learned spectral group (320 entries)
-  lost it all (full 0.427): a match then needs the phones to agree too. Also measured and not a
-  win: a corpus three times larger (48 minutes of training) gave 0.451 against 0.442, p = 0.37;
-  plain text transcripts (aligned to the speech) instead of TextGrids, 0.433 against 0.456; a
-  thresholded prominence detector on the tokenizer's frame features (local energy and pitch; it marks 14
-  to 51 % of the accented syllables' frames), full 0.395 to 0.430.
+  own), strokes land better than with text alone, 0.493 against 0.444, +0.049 ± 0.017, ahead on 10
+  of 12 takes, p = 0.007 (3 seeds per take), and audio-only matching scores 0.548. So the failure
+  above is the tokenizer's, not the fusion's. It is a narrow margin, though: the same planted
+  tokens with a fifth of the accents missed and a tenth of the unaccented content words marked,
+  independently on each side, gave 0.459 against 0.446 (p = 0.32, 2 seeds; measured once, not kept
+  as a test): the edit distance counts only exact symbol matches, so a missed accent on either
+  side is a mismatch. Combining the planted accent group with the learned spectral group (320
+  entries) lost it all (full 0.427): a match then needs the phones to agree too. Also measured and
+  not a win: a corpus three times larger (48 minutes of training) gave 0.451 against 0.442, p =
+  0.37; plain text transcripts (aligned to the speech) instead of TextGrids, 0.433 against 0.456;
+  a thresholded prominence detector on the tokenizer's frame features (local energy and pitch; it
+  marks 14 to 51 % of the accented syllables' frames), full 0.395 to 0.430. Nor can a better
+  detector be had from this audio: the stressed syllable's pitch peak over a local 10th-percentile
+  baseline tells accented from unaccented content words at best at 85 % hits and 17 % false
+  alarms, more false alarms than the 10 % (with 80 % hits) that already lost the margin.
 """
 
 from __future__ import annotations
