@@ -275,11 +275,11 @@ def planted_audio_scores(claims_db, held_out, tmp_path_factory) -> dict[str, np.
             query = speech_query(
                 db, wav, words, embedder=embedder, tokenizer=PlantedTokenizer(plan)
             )
+            duration = len(wav) / 16000
             for system, kw in PLANTED_SYSTEMS.items():
                 per_seed = []
                 for seed in range(i, i + 1000 * PLANTED_SEEDS, 1000):
                     result = search_codes(tables, query, seed=seed, **kw)
-                    duration = len(wav) / 16000
                     out = tmp / f"{system}{i}.bvh"
                     write_bvh(out, decode_motion(db, result.codes, duration=duration, model=model))
                     per_seed.append(onset_alignment(*wrist_speed(out), beat_onsets(stem)))

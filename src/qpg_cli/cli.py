@@ -179,6 +179,14 @@ def info(db: Path) -> None:
             click.echo(line)
 
 
+def _positive_fps(ctx: click.Context, param: click.Parameter, value: float) -> float:
+    if not value > 0:
+        from .errors import InputError
+
+        raise InputError(f"--fps must be positive, not {value}")
+    return value
+
+
 def _matching_options(command):
     """The options ``match`` and ``match-many`` share: database, seed, ablations, frame rate."""
     options = (
@@ -189,7 +197,13 @@ def _matching_options(command):
         click.option("--no-audio", is_flag=True, help="Ablation: no audio matching."),
         click.option("--no-text", is_flag=True, help="Ablation: no text matching."),
         click.option("--no-phase", is_flag=True, help="Ablation: no phase guidance."),
-        click.option("--fps", default=60.0, show_default=True, help="Output frame rate."),
+        click.option(
+            "--fps",
+            default=60.0,
+            show_default=True,
+            callback=_positive_fps,
+            help="Output frame rate.",
+        ),
     )
     for option in reversed(options):  # listed in --help in this order
         command = option(command)
@@ -221,11 +235,8 @@ def match(
     render_to: Path | None,
 ) -> None:
     """Generate gestures for SPEECH (and its TRANSCRIPT) as a BVH file."""
-    from .errors import InputError
     from .match import match_speech
 
-    if fps <= 0:
-        raise InputError(f"--fps must be positive, not {fps}")
     if render_to is not None:
         from .atomic import check_writable
 
@@ -290,8 +301,6 @@ def match_many(
     from .errors import InputError
     from .match import Matcher
 
-    if fps <= 0:
-        raise InputError(f"--fps must be positive, not {fps}")
     stems: dict[str, Path] = {}
     for path in speech:
         if path.stem in stems:

@@ -830,8 +830,6 @@ def run_plan(
     list of Path
         The outputs that were (re)made, in run order (:func:`stale_outputs`).
     """
-    from .match import Matcher
-
     write_plan(plan)
     done = []
     matcher = None  # opened at the first matched system: tables and models loaded once
@@ -840,6 +838,8 @@ def run_plan(
             if progress is not None:
                 progress(system, stem)
             if system in MATCH_SYSTEMS and matcher is None:
+                from .match import Matcher  # imports torch: only when a system needs it
+
                 matcher = Matcher(plan.database)
             done.append(run_take(plan, system, stem, warn=warn, matcher=matcher))
     finally:
@@ -1992,9 +1992,10 @@ def summarize_runs(
         return {"takes": data["reference"]["takes"], "parameters": data["parameters"]}
 
     first_path, first = runs[0]
+    reference = scoring(first)
     for path, data in runs[1:]:
         for part, value in scoring(data).items():
-            if value != scoring(first)[part]:
+            if value != reference[part]:
                 raise InputError(
                     f"{path} and {first_path} were scored with different {part}",
                     hint="summarise runs of one evaluation that differ only in their seed",

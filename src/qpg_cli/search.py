@@ -197,13 +197,12 @@ class SearchTables:
         """
         if self._strings is None:
             self._strings = np.full(len(self.order), None, dtype=object)
-        chosen = self._strings if rows is None else self._strings[rows]
-        missing = np.flatnonzero(np.equal(chosen, None))
+        picked = slice(None) if rows is None else rows  # all of them: a view, not a copy
+        missing = np.flatnonzero(np.equal(self._strings[picked], None))
         if len(missing):
             cells = missing if rows is None else rows[missing]
             self._strings[cells] = windows_to_strings(self._sorted_windows(cells))
-            chosen = self._strings if rows is None else self._strings[rows]
-        return chosen
+        return self._strings[picked]
 
     def converted(self) -> np.ndarray:
         """The code-ordered rows whose window strings :meth:`strings` has made so far."""
