@@ -193,8 +193,9 @@ def test_symbol_index_leaves_only_multiple_matches_to_compare(rng, vocab):
 
 
 def test_a_stored_symbol_index_gives_the_same_search(rng):
-    built = make_tables(rng)
-    query = make_query(rng, built, 40)
+    built = make_tables(rng, vocab=300)  # a large alphabet: the index is the fast path
+    assert built.distinct_windows is None
+    query = make_query(rng, built, 40, vocab=300)
     windows = candidate_windows(built.codes, built.candidates, built.audio_windows)
     arrays = SymbolIndex.build(windows).to_arrays()
     stored = SymbolIndex.from_arrays({k: v.copy() for k, v in arrays.items()})
@@ -213,6 +214,29 @@ def test_a_stored_symbol_index_gives_the_same_search(rng):
     other = SearchTables(**{**kept, "audio_windows": kept["audio_windows"][::-1].copy()})
     with pytest.raises(ValueError, match="does not describe"):
         other.use_index(stored)
+
+
+@pytest.mark.parametrize(("vocab", "packs"), [(4, True), (12, True), (52, True), (53, False)])
+def test_small_alphabets_compare_each_distinct_window_once(rng, vocab, packs):
+    """Windows that pack into an int64 (52 ** 11 < 2 ** 63 < 53 ** 11) are deduplicated: each
+    candidate maps to its own window, and the search gives the reference engine's distances
+    without building the symbol index."""
+    tables = make_tables(rng, vocab=vocab)
+    distinct = tables.distinct_windows
+    assert (distinct is not None) == packs
+    if not packs:
+        return
+    strings, inverse = distinct
+    expected = windows_to_strings(
+        candidate_windows(tables.codes, tables.candidates, tables.audio_windows)
+    )
+    assert [strings[i] for i in inverse] == expected
+    assert len(set(strings)) == len(strings) <= len(expected)
+    query = make_query(rng, tables, 41, vocab=vocab)
+    fast, ref = search_codes(tables, query), search_codes(tables, query, engine="reference")
+    assert np.array_equal(fast.codes, ref.codes)
+    assert [s.audio_distance for s in fast.steps] == [s.audio_distance for s in ref.steps]
+    assert tables._index is None  # the index was never needed
 
 
 def test_malformed_symbol_index_arrays_are_refused(rng):

@@ -40,7 +40,7 @@ import numpy as np
 from rapidfuzz.distance import Levenshtein
 from rapidfuzz.process import cdist
 
-from .models.audio_tokens import windows_to_strings
+from .models.audio_tokens import windows_pack, windows_to_strings
 
 CODES_PER_STEP = 4
 FREQ_WEIGHT_DEN = 20  # frequency weight 0.05 = 1 / 20
@@ -146,6 +146,8 @@ class SearchTables:
     _strings: np.ndarray | None = field(init=False, default=None)
     _rows: np.ndarray | None = field(init=False, default=None)
     _index: SymbolIndex | None = field(init=False, default=None)
+    _distinct: tuple[np.ndarray, np.ndarray] | None = field(init=False, default=None)
+    _packs: bool | None = field(init=False, default=None)
 
     def __post_init__(self) -> None:
         self.codes = np.asarray(self.codes, dtype=np.int64)
@@ -209,6 +211,31 @@ class SearchTables:
         if self._strings is None:
             return np.empty(0, dtype=np.int64)
         return np.flatnonzero(np.not_equal(self._strings, None))
+
+    @property
+    def distinct_windows(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The candidates' distinct audio windows as strings, and which one each candidate has.
+
+        Returns ``(strings, inverse)``: ``strings`` (D,) object, ascending by packed value;
+        ``inverse`` (N,) int32 in code order, so that candidate ``r`` has ``strings[inverse[r]]``.
+        Only when a window packs into one int64 (``base ** W < 2 ** 63``, ``base`` one past the
+        largest symbol): a small alphabet, such as the stroke tokenizer's 4 symbols and padding.
+        Its windows repeat so much that comparing each distinct one once is the fast path, while
+        nearly every window shares symbols with every query, which defeats the symbol index.
+        Otherwise None (large alphabets: the symbol index is the fast path). Built on first use.
+        """
+        if self._packs is None:
+            windows = np.asarray(self.audio_windows)
+            self._packs = windows_pack(windows)
+            if self._packs:
+                sorted_windows = self._sorted_windows()
+                base = int(windows.max(initial=0)) + 1
+                powers = base ** np.arange(windows.shape[1], dtype=np.int64)
+                packed = sorted_windows.astype(np.int64) @ powers
+                _, first, inverse = np.unique(packed, return_index=True, return_inverse=True)
+                strings = np.array(windows_to_strings(sorted_windows[first]), dtype=object)
+                self._distinct = (strings, inverse.astype(np.int32).ravel())
+        return self._distinct if self._packs else None
 
     @property
     def symbol_index(self) -> SymbolIndex:
@@ -486,7 +513,9 @@ def audio_minima_bulk(
 ) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
     """Per-code minimum Levenshtein distance of every query window, in bulk.
 
-    Only the candidates with two or more symbols equal to a query's need comparing; the others
+    With a small alphabet (:attr:`SearchTables.distinct_windows`), each distinct window is
+    compared once and every candidate takes its window's distance. Otherwise only the
+    candidates with two or more symbols equal to a query's need comparing; the others
     are ``W`` or ``W − 1`` edits away, known from :class:`SymbolIndex` alone. Queries go to
     ``rapidfuzz.process.cdist`` in groups of ``AUDIO_GROUP`` with the union of the candidates
     they need compared (many queries per call is its fast path: measured here, a pair costs about
@@ -515,35 +544,51 @@ def audio_minima_bulk(
     every = np.arange(n, dtype=np.int32)
     nothing = (np.empty(0, np.int32), np.empty(0, np.uint8))
     matches: list[tuple[np.ndarray, np.ndarray]] = [nothing] * len(windows)
-    for lo in range(0, len(windows), AUDIO_GROUP):
-        group = range(lo, min(lo + AUDIO_GROUP, len(windows)))
-        found = [tables.symbol_index.matches(windows[j]) for j in group]
-        rows = np.concatenate([compare for compare, _ in found])
-        rows.sort()
-        rows = rows[np.r_[True, rows[1:] != rows[:-1]]] if len(rows) else rows
-        if len(rows) > DENSE_SHARE * n:
-            rows = every
-        d = np.empty((len(group), 0), np.uint8)
-        if len(rows):
+    distinct = tables.distinct_windows
+    if distinct is not None:
+        strings, inverse = distinct
+        for lo in range(0, len(windows), AUDIO_GROUP):
+            # a small alphabet: every distinct window once, then every candidate by lookup
+            group = range(lo, min(lo + AUDIO_GROUP, len(windows)))
             d = cdist(
                 [queries[j] for j in group],
-                tables.strings(None if rows is every else rows),
+                strings,
                 scorer=Levenshtein.distance,
                 dtype=np.uint8,
                 workers=-1,
             )
-        for k, (j, (_, near)) in enumerate(zip(group, found, strict=True)):
-            if rows is every:  # every distance computed, the near windows' included
-                matches[j] = (every, d[k])
-                continue
-            near = near[~np.isin(near, rows, assume_unique=True)]  # W − 1, not compared
-            if len(near):
-                all_rows = np.concatenate([rows, near])
-                order = np.argsort(all_rows, kind="stable")
-                dist = np.concatenate([d[k], np.full(len(near), width - 1, np.uint8)])
-                matches[j] = (all_rows[order], dist[order])
-            elif len(rows):
-                matches[j] = (rows, d[k])
+            for k, j in enumerate(group):
+                matches[j] = (every, d[k][inverse])
+    else:
+        for lo in range(0, len(windows), AUDIO_GROUP):
+            group = range(lo, min(lo + AUDIO_GROUP, len(windows)))
+            found = [tables.symbol_index.matches(windows[j]) for j in group]
+            rows = np.concatenate([compare for compare, _ in found])
+            rows.sort()
+            rows = rows[np.r_[True, rows[1:] != rows[:-1]]] if len(rows) else rows
+            if len(rows) > DENSE_SHARE * n:
+                rows = every
+            d = np.empty((len(group), 0), np.uint8)
+            if len(rows):
+                d = cdist(
+                    [queries[j] for j in group],
+                    tables.strings(None if rows is every else rows),
+                    scorer=Levenshtein.distance,
+                    dtype=np.uint8,
+                    workers=-1,
+                )
+            for k, (j, (_, near)) in enumerate(zip(group, found, strict=True)):
+                if rows is every:  # every distance computed, the near windows' included
+                    matches[j] = (every, d[k])
+                    continue
+                near = near[~np.isin(near, rows, assume_unique=True)]  # W − 1, not compared
+                if len(near):
+                    all_rows = np.concatenate([rows, near])
+                    order = np.argsort(all_rows, kind="stable")
+                    dist = np.concatenate([d[k], np.full(len(near), width - 1, np.uint8)])
+                    matches[j] = (all_rows[order], dist[order])
+                elif len(rows):
+                    matches[j] = (rows, d[k])
     minimum = np.full((len(windows), len(tables.present)), width, dtype=np.uint8)
     for j, (rows, d) in enumerate(matches):
         if rows is every:

@@ -615,3 +615,14 @@ def windows_to_strings(windows: np.ndarray) -> list[str]:
     width = windows.shape[1]
     text = codes.tobytes().decode("utf-32-le")
     return [text[i * width : (i + 1) * width] for i in range(windows.shape[0])]
+
+
+def windows_pack(windows: np.ndarray) -> bool:
+    """Whether every window of ``windows`` (N, W) packs into one int64: ``base ** W < 2 ** 63``
+    with ``base`` one past the largest symbol (at most 52 symbols for 11-symbol windows).
+
+    Then the search compares each distinct window once
+    (:attr:`qpg_cli.search.SearchTables.distinct_windows`) and needs no symbol index.
+    """
+    windows = np.asarray(windows)
+    return (int(windows.max(initial=0)) + 1) ** windows.shape[1] < 2**63
