@@ -11,8 +11,10 @@ Writes a demo corpus (2 speakers × ``--takes`` takes of ``--seconds``) to a tem
    (decoding the wav, the frame features, tokenizing with a tokenizer fitted beforehand, the
    per-code windows) and the text (reading the TextGrid, per-code contexts, the sentence
    embedding of the distinct contexts on 1 thread, as the build runs it, and on every core).
-   librosa's first-use imports, fitting the audio tokenizer (k-means) and loading the sentence
-   model are printed apart: they do not grow with the corpus.
+   Both audio tokenizers are timed: the default stroke tokenizer and the k-means one.
+   librosa's first-use imports, fitting the audio tokenizers and loading the sentence model are
+   printed apart: they do not grow with the corpus (the stroke tokenizer's fit does, up to its
+   frame cap).
 2. **Training** of the gesture VQ-VAE and the phase autoencoder of every preset, on the same
    windows cut from that corpus, the way ``build_database`` trains: one torch thread,
    flush-to-zero on. A few steps are timed after one warm-up epoch and extrapolated to an epoch
@@ -39,13 +41,25 @@ import numpy as np
 import torch
 
 from qpg_cli.audio import SAMPLE_RATE, load_audio
-from qpg_cli.build import PRESETS, Preset
+from qpg_cli.build import HAND_JOINTS, PRESETS, Preset
 from qpg_cli.bvh import read_bvh
 from qpg_cli.database import FRAMES_PER_CODE
 from qpg_cli.demo_corpus import write_demo_corpus
-from qpg_cli.features import FEATURE_FPS, mirror_features, motion_features, normalization_stats
+from qpg_cli.features import (
+    FEATURE_FPS,
+    joint_positions,
+    mirror_features,
+    motion_features,
+    normalization_stats,
+)
 from qpg_cli.models import pae, vqvae
 from qpg_cli.models.audio_tokens import KMeansAudioTokenizer, audio_windows, frame_features
+from qpg_cli.models.stroke_tokens import (
+    StrokeAudioTokenizer,
+    hand_speed_peaks,
+    stroke_labels,
+    words_speech,
+)
 from qpg_cli.text import SentenceEmbedder, code_contexts, embed_unique
 from qpg_cli.transcript import read_transcript
 
@@ -113,10 +127,35 @@ def bench_features(stems: list[Path], corpus_s: float, *, repeat: int) -> list[n
     print(rate_line("tokenize (features + 2x320 assignment)", corpus_s, dt_tok))
     print(rate_line("audio_windows (11 symbols per code)", corpus_s, dt_win))
     print(
-        rate_line("audio tokens (load + tokenize + windows)", corpus_s, dt_load + dt_tok + dt_win)
+        rate_line("k-means tokens (load + tokenize + windows)", corpus_s, dt_load + dt_tok + dt_win)
     )
     print(f"  {'(librosa first-use imports)':>42}: {dt_librosa:6.2f} s  (once per process)")
     print(f"  {'(tokenizer k-means fit, 20k frames)':>42}: {dt_fit:6.2f} s  (once per build)")
+
+    # the default tokenizer: taught by the takes' hand strokes, then a small MLP per frame
+    frames = [frame_features(w) for w in audio]
+    teach = []
+    for x, motion, grid in zip(frames, motions, grids, strict=True):
+        hands = joint_positions(motion, joints=HAND_JOINTS, fps=FEATURE_FPS)
+        speed = np.linalg.norm(np.diff(hands, axis=0), axis=-1).max(axis=1) * FEATURE_FPS
+        speech = words_speech(read_transcript(grid).words, len(x))
+        peaks = hand_speed_peaks(speed, fps=FEATURE_FPS)
+        teach.append((x, stroke_labels(len(x), speech=speech, peaks=peaks)))
+    epochs = PRESETS["cpu"].stroke_epochs
+    dt_sfit, stroke = timed(lambda: StrokeAudioTokenizer.fit(teach, epochs=epochs, seed=0))
+    dt_stok, stokens = timed(lambda: [stroke.tokenize(w) for w in audio], repeat)
+    dt_swin, _ = timed(
+        lambda: [
+            audio_windows(t, n_codes=n, entries=stroke.entries)
+            for t, n in zip(stokens, n_codes, strict=True)
+        ],
+        repeat,
+    )
+    print(rate_line("tokenize (stroke: features + MLP)", corpus_s, dt_stok))
+    dt_stroke = dt_load + dt_stok + dt_swin
+    print(rate_line("stroke tokens (load + tokenize + windows)", corpus_s, dt_stroke))
+    fit_label = f"(stroke tokenizer fit, {epochs} epochs)"
+    print(f"  {fit_label:>42}: {dt_sfit:6.2f} s  (once per build)")
 
     def contexts() -> list[str]:
         out = []

@@ -1,12 +1,13 @@
 """Time the search and ``qpg match`` (targets: 24 s of speech on 100,000 windows in under 0.5 s).
 
 Usage: .venv/bin/python bench/bench_match.py [--sizes 10k,100k,500k,2M] [--quick] [--db DB.h5]
-       [--reference-steps N] [--repeat 3] [--seconds 24] [--no-match]
+       [--reference-steps N] [--repeat 3] [--seconds 24] [--no-match] [--tokens stroke|kmeans]
 
 1. **Search against database size.** For every size, search tables with the shapes of a real
    database are generated (``size`` candidate windows in 60-s takes of 450 codes, 512 codes with
-   Zipf-like use, 11-symbol audio windows cut by ``audio_windows`` from a stream of 2 × 320 tokens
-   at 100 Hz, one distinct 384-d context vector per two codes on the text grid (int16), phase
+   Zipf-like use, 11-symbol audio windows cut by ``audio_windows`` from a stream of tokens at
+   100 Hz — the default stroke tokenizer's 4 symbols, or with ``--tokens kmeans`` 2 × 320
+   k-means entries — one distinct 384-d context vector per two codes on the text grid (int16), phase
    (8P, 16) float32 memory-mapped from its file as ``qpg match`` reads it from the database),
    written to a temporary folder, and searched for a 24-s utterance (180 codes, 45 steps) by a
    fresh subprocess that loads them. It prints the time to prepare the tables, the first search
@@ -43,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qpg_cli.models.audio_tokens import ENTRIES, GROUPS, audio_windows, code_token
+from qpg_cli.models.audio_tokens import ENTRIES, GROUPS, audio_windows, code_token, windows_pack
 from qpg_cli.search import (
     CODES_PER_STEP,
     Query,
@@ -142,6 +143,35 @@ def token_stream(n: int, *, rng: np.random.Generator) -> np.ndarray:
     return out
 
 
+# The default (stroke) tokens as a semi-Markov chain over their 4 symbols, measured on the demo
+# database's training audio: pause (0, 0), then speech at stroke level 0, 1, 2 ((1, 0) .. (1, 2)).
+STROKE_TOKENS = np.array([[0, 0], [1, 0], [1, 1], [1, 2]], dtype=np.int32)
+STROKE_MEAN_RUN = np.array([80.0, 21.0, 1.6, 8.9])  # frames of 10 ms
+STROKE_NEXT = np.array(  # transition counts between runs (from row to column)
+    [[0, 114, 4, 50], [164, 0, 508, 112], [1, 576, 0, 358], [3, 94, 423, 0]], dtype=np.float64
+)
+STROKE_NEXT /= STROKE_NEXT.sum(axis=1, keepdims=True)
+
+
+def stroke_token_stream(n: int, *, rng: np.random.Generator) -> np.ndarray:
+    """Stroke-tokenizer tokens (n, 2): runs of the 4 symbols with the demo database's lengths
+    and transitions. The number of distinct windows sets the cost of the audio search: 7152
+    windows cut from these streams hold 56 % distinct ones, more than the demo database's 46 %,
+    so the benchmark errs on the slow side (99k windows: 29 %, 2M: 9 %)."""
+    states, total, state = [], 0, int(rng.integers(0, 4))
+    while total < n:
+        length = int(rng.geometric(1.0 / STROKE_MEAN_RUN[state]))
+        states.append((state, length))
+        total += length
+        state = int(rng.choice(4, p=STROKE_NEXT[state]))
+    values = np.array([st for st, _ in states])
+    runs = np.array([ln for _, ln in states])
+    return STROKE_TOKENS[np.repeat(values, runs)[:n]]
+
+
+TOKEN_KINDS = {"stroke": (stroke_token_stream, 3), "kmeans": (token_stream, ENTRIES)}
+
+
 def unit_grid_vectors(n: int, *, rng: np.random.Generator, out: np.ndarray | None = None):
     """``n`` random unit vectors of 384 dimensions on the text grid (int16), made in blocks."""
     out = np.empty((n, EMBEDDING_DIM), dtype=np.int16) if out is None else out
@@ -159,8 +189,11 @@ def context_rows(n_codes: int, *, rng: np.random.Generator, start: int = 0) -> n
     return start + np.cumsum(change) - 1
 
 
-def synthetic_tables(windows: int, *, rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """Arrays of :class:`SearchTables` for a database of ``windows`` candidate windows.
+def synthetic_tables(
+    windows: int, *, rng: np.random.Generator, tokens: str = "stroke"
+) -> dict[str, np.ndarray]:
+    """Arrays of :class:`SearchTables` for a database of ``windows`` candidate windows, with
+    audio windows of the ``tokens`` tokenizer (see :data:`TOKEN_KINDS`).
 
     Built block by block in their final dtypes, so that generating them needs little more memory
     than the tables themselves.
@@ -181,9 +214,10 @@ def synthetic_tables(windows: int, *, rng: np.random.Generator) -> dict[str, np.
     windows_out = np.empty((p, 11), dtype=np.int32)
     text_index = np.empty(p, dtype=np.int64)
     n_rows = 0
+    stream, entries = TOKEN_KINDS[tokens]
     for start, n in zip(starts, lengths, strict=True):
-        tokens = token_stream(int(code_token(int(n))) + 1, rng=rng)
-        windows_out[start : start + n] = audio_windows(tokens, n_codes=int(n))
+        take_tokens = stream(int(code_token(int(n))) + 1, rng=rng)
+        windows_out[start : start + n] = audio_windows(take_tokens, n_codes=int(n), entries=entries)
         rows = context_rows(int(n), rng=rng, start=n_rows)
         text_index[start : start + n] = rows
         n_rows = int(rows[-1]) + 1
@@ -199,13 +233,17 @@ def synthetic_tables(windows: int, *, rng: np.random.Generator) -> dict[str, np.
     }
 
 
-def synthetic_query(seconds: float, *, rng: np.random.Generator) -> dict[str, np.ndarray]:
+def synthetic_query(
+    seconds: float, *, rng: np.random.Generator, tokens: str = "stroke"
+) -> dict[str, np.ndarray]:
     """Per-code audio windows and context vectors of an utterance of ``seconds``."""
     n_codes = max(1, round(seconds / CODE_SECONDS))
-    tokens = token_stream(int(code_token(n_codes)) + 1, rng=rng)
+    stream, entries = TOKEN_KINDS[tokens]
+    query_tokens = stream(int(code_token(n_codes)) + 1, rng=rng)
     rows = context_rows(n_codes, rng=rng)
     vectors = unit_grid_vectors(int(rows[-1]) + 1, rng=rng)[rows]
-    return {"q_audio": audio_windows(tokens, n_codes=n_codes), "q_text": vectors}
+    windows = audio_windows(query_tokens, n_codes=n_codes, entries=entries)
+    return {"q_audio": windows, "q_text": vectors}
 
 
 def write_arrays(folder: Path, arrays: dict[str, np.ndarray]) -> None:
@@ -264,11 +302,16 @@ def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
     base_mb = rss_mb("VmRSS")
     arrays = read_arrays(folder, (*TABLE_FIELDS, "q_audio", "q_text"))
     t0 = time.perf_counter()
-    # what qpg match does with a database: read the stored symbol index, prepare the tables
-    stored = read_arrays(folder, [f"index_{k}" for k in INDEX_FIELDS])
-    index = SymbolIndex.from_arrays({k: stored[f"index_{k}"] for k in INDEX_FIELDS})
+    # what qpg match does with a database: prepare the tables, then read the stored symbol index
+    # (k-means tokens) or find the distinct windows (stroke tokens: no index is stored)
     tables = SearchTables(**{k: arrays.pop(k) for k in TABLE_FIELDS})
-    tables.use_index(index)
+    index = None
+    if (folder / "index_cells.npy").exists():
+        stored = read_arrays(folder, [f"index_{k}" for k in INDEX_FIELDS])
+        index = SymbolIndex.from_arrays({k: stored[f"index_{k}"] for k in INDEX_FIELDS})
+        tables.use_index(index)
+    else:
+        tables.distinct_windows  # noqa: B018 (built here, as load_search_tables does)
     prepare = time.perf_counter() - t0
     query = _query(arrays, len(arrays["q_audio"]))
     steps = np.arange(-(-query.n_codes // CODES_PER_STEP)) * CODES_PER_STEP
@@ -284,10 +327,12 @@ def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
     tracemalloc.stop()
     search_s, result = _timed(lambda: search_codes(tables, query), repeat)
     audio_s, _ = _timed(lambda: audio_minima_bulk(tables, query.audio_windows[steps]), 1)
-    share = np.mean([len(tables.symbol_index.sharing(w)) for w in query.audio_windows[steps]])
-    share /= len(tables.candidates)
-    compared = np.mean([len(tables.symbol_index.matches(w)[0]) for w in query.audio_windows[steps]])
-    compared /= len(tables.candidates)
+    n = len(tables.candidates)
+    if index is not None:
+        share = np.mean([len(index.sharing(w)) for w in query.audio_windows[steps]]) / n
+        compared = np.mean([len(index.matches(w)[0]) for w in query.audio_windows[steps]]) / n
+    else:  # every distinct window is compared once
+        share = compared = len(tables.distinct_windows[0]) / n
     text_s, _ = _timed(
         lambda: text_minima_bulk(tables, text_products_bulk(tables, query.text_vectors[steps])), 1
     )
@@ -304,11 +349,16 @@ def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
     # rows would convert them all)
     made = tables.strings(tables.converted())
     table_bytes += sum(sys.getsizeof(s) for s in made)
-    table_bytes += index.symbols.nbytes + index.offsets.nbytes + index.cells.nbytes
-    # what preparing would cost without the stored index (after the peak: not part of it)
-    t0 = time.perf_counter()
-    SymbolIndex.build(candidate_windows(tables.codes, tables.candidates, tables.audio_windows))
-    index_build_s = time.perf_counter() - t0
+    index_build_s = None
+    if index is not None:
+        table_bytes += index.symbols.nbytes + index.offsets.nbytes + index.cells.nbytes
+        # what preparing would cost without the stored index (after the peak: not part of it)
+        t0 = time.perf_counter()
+        SymbolIndex.build(candidate_windows(tables.codes, tables.candidates, tables.audio_windows))
+        index_build_s = time.perf_counter() - t0
+    else:
+        strings, inverse = tables.distinct_windows
+        table_bytes += inverse.nbytes + sum(sys.getsizeof(s) for s in strings)
 
     out = {
         "windows": len(tables.candidates),
@@ -344,22 +394,24 @@ def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
 
 
 def measure_size(
-    windows: int, *, seconds: float, repeat: int, reference_steps: int, seed: int
+    windows: int, *, seconds: float, repeat: int, reference_steps: int, seed: int, tokens: str
 ) -> dict:
     """Generate the tables of one size in a temporary folder and measure them in a subprocess."""
     rng = np.random.default_rng(seed)
     with tempfile.TemporaryDirectory(prefix="qpg-bench-match-") as work:
         folder = Path(work)
         t0 = time.perf_counter()
-        tables = synthetic_tables(windows, rng=rng)
-        # the symbol index is built with the database (qpg build-db stores it in /audio/index)
-        index = SymbolIndex.build(
-            candidate_windows(tables["codes"], tables["candidates"], tables["audio_windows"])
-        )
+        tables = synthetic_tables(windows, rng=rng, tokens=tokens)
+        if not windows_pack(tables["audio_windows"]):
+            # the symbol index is built with the database (build-db stores it in /audio/index)
+            index = SymbolIndex.build(
+                candidate_windows(tables["codes"], tables["candidates"], tables["audio_windows"])
+            )
+            write_arrays(folder, {f"index_{k}": v for k, v in index.to_arrays().items()})
+            del index
         write_arrays(folder, tables)
-        write_arrays(folder, {f"index_{k}": v for k, v in index.to_arrays().items()})
-        del tables, index
-        write_arrays(folder, synthetic_query(seconds, rng=rng))
+        del tables
+        write_arrays(folder, synthetic_query(seconds, rng=rng, tokens=tokens))
         generate_s = time.perf_counter() - t0
         cmd = [
             sys.executable,
@@ -559,19 +611,21 @@ def print_size_table(reports: list[dict], seconds: float) -> None:
     for r in reports:
         hours = r["positions"] * CODE_SECONDS / 3600
         loop = max(r["search_s"] - r["audio_s"] - r["text_s"], 0.0)
+        index_s = "-" if r["index_build_s"] is None else f"{r['index_build_s']:.2f}"
         print(
             f"{format_size(r['windows']):>8} {hours:6.1f} {r['contexts']:9d} "
             f"{100 * r['share']:5.1f}% {100 * r['compared']:4.1f}% "
-            f"{r['prepare_s']:8.2f} {r['index_build_s']:6.2f} {r['first_s']:7.3f} "
+            f"{r['prepare_s']:8.2f} {index_s:>6} {r['first_s']:7.3f} "
             f"{r['search_s']:7.3f} "
             f"{r['audio_s']:7.3f} {r['text_s']:7.3f} {loop:6.3f} {r['tables_mb']:7.0f} "
             f"{r['work_mb']:6.0f} {r['base_mb']:5.0f} {r['peak_mb']:6.0f}"
         )
     print(
         "  share: windows sharing an audio symbol with a query; comp: those compared (2+ equal "
-        "pairs);\n  "
-        "prepare: reading the stored symbol index + SearchTables(); index: building that index\n"
-        "  instead (what a database without /audio/index costs, not counted in prepare);\n"
+        "pairs);\n  with stroke tokens both are the distinct windows, each compared once;\n  "
+        "prepare: SearchTables() + reading the stored symbol index (k-means tokens) or finding\n"
+        "  the distinct windows (stroke tokens); index: building the symbol index instead\n"
+        "  (what a k-means database without /audio/index costs, not counted in prepare);\n"
         "  first: first search (cold caches); search: warm; loop = search - audio - text;\n"
         "  tables: arrays, index and the window strings converted; work: tracemalloc peak of\n"
         "  one search; base: resident after the imports (numpy, rapidfuzz, torch);\n"
@@ -605,6 +659,12 @@ def main() -> int:
     parser.add_argument("--repeat", type=int, help="warm runs per measurement [3; 1 if --quick]")
     parser.add_argument("--seconds", type=float, default=24.0, help="utterance length [24]")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--tokens",
+        choices=sorted(TOKEN_KINDS),
+        default="stroke",
+        help="audio tokens of the synthetic tables [stroke, the default tokenizer's]",
+    )
     parser.add_argument("--no-match", action="store_true", help="skip the qpg match part")
     parser.add_argument("--worker", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -644,8 +704,10 @@ def main() -> int:
                 repeat=repeat if args.repeat or size <= 200_000 else 1,
                 reference_steps=ref_steps if size == ref_size else 0,
                 seed=args.seed,
+                tokens=args.tokens,
             )
         )
+    print(f"audio tokens of the synthetic tables: {args.tokens}")
     print_size_table(reports, args.seconds)
     print()
     for r in reports:

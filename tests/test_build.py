@@ -19,6 +19,7 @@ from qpg_cli.database import GROUPS, SCHEMA_VERSION, open_database
 from qpg_cli.demo_corpus import write_demo_corpus
 from qpg_cli.errors import CorpusError, DatabaseError, OutputError
 from qpg_cli.match import load_search_tables, load_tokenizer
+from qpg_cli.models.audio_tokens import KMeansAudioTokenizer
 from qpg_cli.search import SymbolIndex, candidate_windows
 from qpg_cli.transcript import read_transcript
 
@@ -67,8 +68,28 @@ def test_reopening_gives_identical_tables(demo_db):
         assert a.template.skeleton == b.template.skeleton
 
 
-def test_database_stores_the_symbol_index_of_its_search(demo_db, tmp_path):
+@pytest.fixture(scope="module")
+def kmeans_db(small_corpus: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A quick build of :func:`small_corpus` with the k-means audio tokens (2 × 320 entries)."""
+    out = tmp_path_factory.mktemp("kmeans") / "kmeans.h5"
+    build_database(
+        small_corpus, out=out, preset="tiny", epochs=1, audio_tokens="kmeans", progress=False
+    )
+    return out
+
+
+def test_small_alphabet_databases_store_no_symbol_index(demo_db):
+    """The stroke tokens' windows are compared once per distinct window: nothing to index."""
     with open_database(demo_db) as db:
+        assert db.audio_index is None and int(np.max(db.audio_windows)) <= 9
+        tables = load_search_tables(db)
+        strings, inverse = tables.distinct_windows
+        # windows of 4 symbols repeat (measured: 68 % distinct here, 46 % in db/demo.h5)
+        assert len(strings) < 0.8 * len(inverse)
+
+
+def test_database_stores_the_symbol_index_of_its_search(kmeans_db, tmp_path):
+    with open_database(kmeans_db) as db:
         stored = SymbolIndex.from_arrays(db.audio_index)
         built = load_search_tables(db).symbol_index
         windows = candidate_windows(db.codes, db.candidates, db.audio_windows)
@@ -78,7 +99,7 @@ def test_database_stores_the_symbol_index_of_its_search(demo_db, tmp_path):
         assert np.array_equal(getattr(built, name), getattr(fresh, name))
     # a database without it (written before it was stored) is indexed when loaded
     older = tmp_path / "older.h5"
-    shutil.copy(demo_db, older)
+    shutil.copy(kmeans_db, older)
     with h5py.File(older, "a") as f:
         del f["audio/index"]
     with open_database(older) as db:
@@ -86,7 +107,7 @@ def test_database_stores_the_symbol_index_of_its_search(demo_db, tmp_path):
         rebuilt = load_search_tables(db).symbol_index
         assert np.array_equal(rebuilt.cells, fresh.cells)
     broken = tmp_path / "broken.h5"
-    shutil.copy(demo_db, broken)
+    shutil.copy(kmeans_db, broken)
     with h5py.File(broken, "a") as f:
         del f["audio/index/offsets"]
         f["audio/index/offsets"] = np.arange(3)
@@ -94,15 +115,16 @@ def test_database_stores_the_symbol_index_of_its_search(demo_db, tmp_path):
         load_search_tables(db)
 
 
-def test_tokenizer_hears_the_same_word_as_closer_than_different_words(demo_db, demo_corpus):
-    with open_database(demo_db) as db:
-        tokenizer = load_tokenizer(db)
-    takes = sorted(demo_corpus.glob("*/*.wav"))[:3]
-    occurrences: dict[str, list[list[int]]] = {}
+def test_kmeans_tokens_hear_the_same_word_as_closer_than_different_words(demo_corpus):
+    """The k-means tokenizer (``--audio-tokens kmeans``) learnt from the corpus audio is
+    phone-like: two utterances of one word are closer than two different words."""
     from qpg_cli.audio import load_audio
 
-    for wav_path in takes:
-        wav = load_audio(wav_path)
+    takes = sorted(demo_corpus.glob("*/*.wav"))[:3]
+    wavs = [load_audio(p) for p in takes]
+    tokenizer = KMeansAudioTokenizer.fit(wavs, max_frames=40_000)
+    occurrences: dict[str, list[list[int]]] = {}
+    for wav_path, wav in zip(takes, wavs, strict=True):
         tokens = tokenizer.tokenize(wav)
         symbols = (tokens[:, 0].astype(int) * 320 + tokens[:, 1]).tolist()
         for w in read_transcript(wav_path.with_suffix(".TextGrid")).words:
@@ -120,12 +142,41 @@ def test_tokenizer_hears_the_same_word_as_closer_than_different_words(demo_db, d
     assert np.mean(same) < np.mean(different) - 0.05
 
 
+def test_default_audio_tokens_single_out_the_accents_gestures_follow(demo_db, tmp_path):
+    """The default tokenizer, taught by the training takes' hand strokes, gives its top level
+    to the stressed syllables of accented words (where the demo corpus's beats fall) far more
+    often than to the other words' stressed syllables, on takes it never saw; and pauses get
+    the pause symbol. (Tiny preset, measured: 96 % against 48 %, pauses 100 %.)"""
+    from qpg_cli.audio import load_audio
+    from qpg_cli.demo_corpus import plan_take
+
+    with open_database(demo_db) as db:
+        tokenizer = load_tokenizer(db)
+        assert db.config["hyper_parameters"]["audio_tokens"] == "stroke"
+    assert tokenizer.name == "stroke-prosody-v1" and tokenizer.entries == 3
+    stems = write_demo_corpus(tmp_path, speakers=1, takes=2, seconds=30.0, seed=7)
+    accented, other, pause = [], [], []
+    for stem in stems:
+        tokens = tokenizer.tokenize(load_audio(Path(stem).with_suffix(".wav")))
+        plan = plan_take(1, int(Path(stem).name.split("_")[3]), seconds=30.0, seed=7)
+        top = tokens[:, 1] == tokenizer.entries - 1
+        in_word = np.zeros(len(tokens), dtype=bool)
+        for w in plan.words:
+            in_word[int(w.start * 100) : int(w.end * 100)] = True
+            syllable = top[int(w.stress_onset * 100) : int(w.stress_end * 100)]
+            (accented if w.accented else other).append(syllable.any())
+        pause.append(tokens[~in_word, 0] == 0)
+    hit, false_alarm = np.mean(accented), np.mean(other)
+    assert hit > 0.8 and hit > 1.5 * false_alarm, (hit, false_alarm)
+    assert np.concatenate(pause).mean() > 0.9
+
+
 def test_info_describes_the_database(demo_db):
     result = CliRunner().invoke(main, ["info", str(demo_db)])
     assert result.exit_code == 0, result.output
     out = result.output
     needles = ("train", "test", "codebook", "perplexity", "reconstruction error", "°", "PAE loss")
-    for needle in (*needles, "tokenizer", "contexts", "symbol index stored"):
+    for needle in (*needles, "stroke-prosody-v1", "contexts", "each distinct window compared"):
         assert needle in out
     assert f"schema    {SCHEMA_VERSION}" in out
 
@@ -162,10 +213,25 @@ def test_takes_without_transcript_build_with_empty_text_and_a_warning(tmp_path, 
         corpus, out=out, preset="tiny", epochs=1, progress=False, warn=warnings.append
     )
     assert any("without a timed transcript" in w for w in warnings)
+    # the stroke tokenizer then learns speech from the audio level, and says so
+    assert any("no word times" in w and "audio level" in w for w in warnings)
     assert report.path == out
     with open_database(out) as db:
         assert not db.code_has_text.any()
         assert len(db.text_vectors) == 1  # the empty context, embedded once
+
+
+def test_kmeans_audio_tokens_build_a_database_the_matcher_reads(tmp_path, small_corpus, kmeans_db):
+    with open_database(kmeans_db) as db:
+        tokenizer = load_tokenizer(db)
+        assert isinstance(tokenizer, KMeansAudioTokenizer) and tokenizer.entries == 320
+        assert db.config["hyper_parameters"]["audio_tokens"] == "kmeans"
+        assert int(np.max(db.audio_windows)) <= 320 * 320  # real symbols and padding
+    result = CliRunner().invoke(
+        main, ["build-db", str(small_corpus), "-o", str(tmp_path / "x.h5"), "--audio-tokens", "x"]
+    )
+    assert result.exit_code == 2 and "--audio-tokens" in result.output
+    assert not (tmp_path / "x.h5").exists()
 
 
 def test_same_corpus_and_seed_give_a_byte_identical_database(tmp_path, small_corpus):

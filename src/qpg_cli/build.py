@@ -7,7 +7,8 @@ Stages (algorithm.md §1–§5, §6.1), each resumable after an interruption:
 2. ``vqvae`` — the gesture VQ-VAE (validation-selected), every take encoded to codes; code
    signatures, the code-distance matrix and code usage.
 3. ``phase`` — the periodic autoencoder; per-frame phase and amplitude of every training frame.
-4. ``audio`` — the audio tokenizer learnt from the training audio; per-code token windows.
+4. ``audio`` — the audio tokenizer learnt from the training audio (by default taught by the
+   training takes' hand strokes, :mod:`~qpg_cli.models.stroke_tokens`); per-code token windows.
 5. ``text`` — per-code word contexts from the transcripts, embedded once per distinct string.
 
 Only training takes become searchable; validation takes select models; test takes are recorded
@@ -44,9 +45,27 @@ from .bvh import BvhMotion, format_hierarchy, read_bvh
 from .corpus import Take, discover_takes, split_takes
 from .database import FRAMES_PER_CODE, SCHEMA_VERSION, open_database
 from .errors import CorpusError, InputError, QpgError
-from .features import FEATURE_FPS, mirror_features, motion_features, normalization_stats
+from .features import (
+    FEATURE_FPS,
+    joint_positions,
+    mirror_features,
+    motion_features,
+    normalization_stats,
+)
 from .models import pae, vqvae
-from .models.audio_tokens import KMeansAudioTokenizer, audio_windows, frame_features
+from .models.audio_tokens import (
+    KMeansAudioTokenizer,
+    audio_windows,
+    frame_features,
+    windows_pack,
+)
+from .models.stroke_tokens import (
+    StrokeAudioTokenizer,
+    energy_speech,
+    hand_speed_peaks,
+    stroke_labels,
+    words_speech,
+)
 from .models.weights import save_module
 from .rotations import rotation_angle, rotation_project
 from .search import CODES_PER_STEP, SymbolIndex, candidate_windows, to_text_grid
@@ -56,6 +75,9 @@ from .transcript import read_transcript, words_within
 log = logging.getLogger("qpg")
 
 STAGES = ("features", "vqvae", "phase", "audio", "text")
+AUDIO_TOKENS = ("stroke", "kmeans")
+#: The wrists whose speed marks the strokes the stroke tokenizer learns from.
+HAND_JOINTS = ("RightHand", "LeftHand")
 SPLITS = ("train", "val", "test")
 
 
@@ -78,8 +100,10 @@ class Preset:
     pae_stride: int
     pae_lr: float = 1e-4
     pae_weight_decay: float = 1e-4
-    audio_entries: int = 320
+    audio_tokens: str = "stroke"
+    audio_entries: int = 320  # k-means tokens only
     audio_max_frames: int = 200_000
+    stroke_epochs: int = 40
     mirror: bool = True
 
     def vqvae_kwargs(self) -> dict:
@@ -126,6 +150,7 @@ PRESETS: dict[str, Preset] = {
         pae_stride=8,
         pae_lr=1e-3,
         audio_max_frames=40_000,
+        stroke_epochs=10,
         mirror=False,
     ),
     # The default: the demo corpus at its defaults builds in a few minutes on 2 cores.
@@ -196,12 +221,17 @@ def corpus_fingerprint(takes: list[Take]) -> str:
     return h.hexdigest()[:16]
 
 
-def _take_features(args: tuple[Take, bool]) -> tuple[np.ndarray, float]:
-    """Features of one take cropped to its audio (and span). Runs in a worker process."""
+def _take_features(args: tuple[Take, bool]) -> tuple[np.ndarray, np.ndarray, float]:
+    """Features and hand speed of one take cropped to its audio (and span). Runs in a worker.
+
+    The hand speed, shape (n - 1,), is the faster wrist's speed between consecutive feature
+    frames (file units per second): the stroke tokenizer's teacher.
+    """
     take, compat_euler = args
     torch.set_num_threads(1)
     motion = read_bvh(take.bvh)
     feats = motion_features(motion, fps=FEATURE_FPS, compat_euler=compat_euler, path=take.bvh)
+    hands = joint_positions(motion, joints=HAND_JOINTS, fps=FEATURE_FPS, path=take.bvh)
     wav = load_audio(take.wav, sr=SAMPLE_RATE)
     audio_seconds = len(wav) / SAMPLE_RATE
     n = min(len(feats), int(audio_seconds * FEATURE_FPS))
@@ -210,7 +240,8 @@ def _take_features(args: tuple[Take, bool]) -> tuple[np.ndarray, float]:
         start = int(round(take.span[0] * FEATURE_FPS))
         if math.isfinite(take.span[1]):  # (start, inf) means "to the end of the take"
             n = min(n, int(round(take.span[1] * FEATURE_FPS)))
-    return feats[start:n], audio_seconds
+    speed = np.linalg.norm(np.diff(hands[start:n], axis=0), axis=-1).max(axis=1) * FEATURE_FPS
+    return feats[start:n], speed.astype(np.float32), audio_seconds
 
 
 def _take_audio(take: Take, n_frames: int) -> np.ndarray:
@@ -298,6 +329,7 @@ def build_database(
     split: str = "beat",
     preset: str = "cpu",
     epochs: int | None = None,
+    audio_tokens: str | None = None,
     device: str = "cpu",
     seed: int = 0,
     resume: bool = False,
@@ -319,6 +351,9 @@ def build_database(
     preset : {"tiny", "cpu", "paper"}
     epochs : int, optional
         Overrides the preset's VQ-VAE epochs (the PAE gets half as many, at least 1).
+    audio_tokens : {"stroke", "kmeans"}, optional
+        Overrides the preset's audio tokenizer (default ``"stroke"``): see
+        :mod:`qpg_cli.models.stroke_tokens` and :mod:`qpg_cli.models.audio_tokens`.
     device : {"cpu", "cuda"}
     seed : int
         Seeds every random choice of the build.
@@ -339,6 +374,12 @@ def build_database(
         if epochs < 1:
             raise InputError(f"--epochs must be at least 1, not {epochs}")
         cfg = replace(cfg, vq_epochs=epochs, pae_epochs=max(1, epochs // 2))
+    if audio_tokens is not None:
+        if audio_tokens not in AUDIO_TOKENS:
+            raise InputError(
+                f"unknown audio tokenizer {audio_tokens!r}", hint=f"use {' or '.join(AUDIO_TOKENS)}"
+            )
+        cfg = replace(cfg, audio_tokens=audio_tokens)
     if device == "cuda" and not torch.cuda.is_available():
         raise InputError("--device cuda was asked for but no CUDA device is available")
     if device not in ("cpu", "cuda"):
@@ -481,19 +522,23 @@ def _run_stages(
     # 1. features --------------------------------------------------------------------------
     def stage_features() -> str:
         g = h5.require_group("work/features")
-        todo = [i for i in range(len(ordered)) if str(i) not in g]
+        speeds = h5.require_group("work/hand_speed")
+        todo = [i for i in range(len(ordered)) if str(i) not in g or str(i) not in speeds]
         n_workers = workers or min(2, os.cpu_count() or 1)
         bar = _progress(len(todo), "features", progress)
         jobs = [(ordered[i][1], bool(config["compat_euler"])) for i in todo]
         if n_workers > 1 and len(todo) > 1:
             with ProcessPoolExecutor(max_workers=n_workers) as pool:
                 results: Iterator = pool.map(_take_features, jobs)
-                for i, (f, _) in zip(todo, results, strict=True):
-                    g.create_dataset(str(i), data=f)
+                for i, (f, speed, _) in zip(todo, results, strict=True):
+                    _replace_dataset(g, str(i), f)
+                    _replace_dataset(speeds, str(i), speed)
                     bar.update()
         else:
             for i, job in zip(todo, jobs, strict=True):
-                g.create_dataset(str(i), data=_take_features(job)[0])
+                f, speed, _ = _take_features(job)
+                _replace_dataset(g, str(i), f)
+                _replace_dataset(speeds, str(i), speed)
                 bar.update()
         bar.close()
         short = [ordered[i][1].stem for i in range(len(ordered)) if len(g[str(i)]) < 8 * 5]
@@ -627,9 +672,46 @@ def _run_stages(
                 cache.create_dataset(str(i), data=x)
                 yield x
 
-        tokenizer = KMeansAudioTokenizer.fit_features(
-            train_features(), entries=cfg.audio_entries, seed=seed, max_frames=cfg.audio_max_frames
-        )
+        untimed: list[str] = []
+
+        def train_takes() -> Iterator[tuple[np.ndarray, np.ndarray]]:
+            """(features, stroke labels) of each training take, for the stroke tokenizer."""
+            for i, x in zip(train_ids, train_features(), strict=True):
+                take = ordered[i][1]
+                words = _take_words(take, n_frames(i))
+                if words is None:
+                    untimed.append(take.stem)
+                    speech = energy_speech(x)
+                else:
+                    speech = words_speech(words, len(x))
+                peaks = hand_speed_peaks(h5[f"work/hand_speed/{i}"][()], fps=FEATURE_FPS)
+                yield x, stroke_labels(len(x), speech=speech, peaks=peaks)
+
+        tokenizer: KMeansAudioTokenizer | StrokeAudioTokenizer
+        if cfg.audio_tokens == "stroke":
+            bar = _TrainingBar("stroke tokens", cfg.stroke_epochs, progress)
+            tokenizer = StrokeAudioTokenizer.fit(
+                train_takes(),
+                epochs=cfg.stroke_epochs,
+                seed=seed,
+                max_frames=2 * cfg.audio_max_frames,
+                progress=bar,
+                log=log.debug,
+            )
+            bar.close()
+            if untimed:
+                warn(
+                    f"{len(untimed)} training takes have no word times ({', '.join(untimed[:3])}"
+                    f"{', ...' if len(untimed) > 3 else ''}): their speech was taken from the "
+                    "audio level to teach the stroke tokenizer"
+                )
+        else:
+            tokenizer = KMeansAudioTokenizer.fit_features(
+                train_features(),
+                entries=cfg.audio_entries,
+                seed=seed,
+                max_frames=cfg.audio_max_frames,
+            )
         ag = h5.require_group("audio")
         for name in ("tokenizer", "windows"):
             if name in ag:
@@ -638,12 +720,12 @@ def _run_stages(
         tk.attrs["name"] = tokenizer.name
         for name, arr in tokenizer.to_arrays().items():
             tk.create_dataset(name, data=arr)
-        windows, used = [], np.zeros((2, cfg.audio_entries), dtype=bool)
+        windows, counts = [], np.zeros((2, tokenizer.entries), dtype=np.int64)
         bar = _progress(len(train_ids), "audio", progress)
         for i in train_ids:
             tokens = tokenizer.tokenize_features(cache[str(i)][()])
             for g in range(2):
-                used[g, tokens[:, g]] = True
+                counts[g] += np.bincount(tokens[:, g], minlength=tokenizer.entries)
             windows.append(
                 audio_windows(tokens, n_codes=len(h5[f"work/codes/{i}"]), entries=tokenizer.entries)
             )
@@ -656,7 +738,15 @@ def _run_stages(
             shuffle=True,
         )
         del h5["work/audio_features"]
-        return f"tokens used per group {used[0].sum()}/{cfg.audio_entries}, {used[1].sum()}"
+        if cfg.audio_tokens == "stroke":
+            speech = counts[0, 1] / max(counts[0].sum(), 1)
+            # group 1 counts pauses as level 0: take them out to describe the speech frames
+            levels = counts[1].copy()
+            levels[0] -= counts[0, 0]
+            shares = "/".join(f"{100 * c / max(levels.sum(), 1):.0f}" for c in levels)
+            return f"stroke tokens: speech {100 * speech:.0f} % of frames, levels {shares} %"
+        used = (counts > 0).sum(axis=1)
+        return f"tokens used per group {used[0]}/{cfg.audio_entries}, {used[1]}"
 
     # 5. text ------------------------------------------------------------------------------
     def stage_text() -> str:
@@ -793,8 +883,11 @@ def _write_gesture(out: h5py.File, h5: h5py.File, tables: _CodeTables) -> None:
 
 def _write_audio_index(out: h5py.File, tables: _CodeTables) -> None:
     """``/audio/index``: the symbol index of the search, so ``qpg match`` need not build it
-    (one sort of every window cell: about 1 s at full-BEAT scale)."""
+    (one sort of every window cell: about 1 s at full-BEAT scale). Not written for windows of
+    a small alphabet (the stroke tokenizer's), which the search never indexes."""
     windows = candidate_windows(tables.train_codes, tables.candidates, out["audio/windows"][()])
+    if windows_pack(windows):
+        return
     group = out.create_group("audio/index")
     for name, data in SymbolIndex.build(windows).to_arrays().items():
         group.create_dataset(name, data=data)

@@ -122,6 +122,14 @@ def demo_corpus(root: Path, speakers: int, takes: int, seconds: float, seed: int
     help="Model sizes and training length.",
 )
 @click.option("--epochs", type=int, help="Override the preset's VQ-VAE epochs.")
+@click.option(
+    "--audio-tokens",
+    type=click.Choice(["stroke", "kmeans"]),
+    default="stroke",
+    show_default=True,
+    help="Audio tokenizer: a prosody classifier taught by the corpus's hand strokes, or "
+    "k-means codes shaped like vq-wav2vec's (2 x 320).",
+)
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
 @click.option("--seed", default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="Reuse the finished stages of an interrupted build.")
@@ -139,6 +147,7 @@ def build_db(
     split: str,
     preset: str,
     epochs: int | None,
+    audio_tokens: str,
     device: str,
     seed: int,
     resume: bool,
@@ -157,6 +166,7 @@ def build_db(
         split=split,
         preset=preset,
         epochs=epochs,
+        audio_tokens=audio_tokens,
         device=device,
         seed=seed,
         resume=resume,

@@ -22,6 +22,7 @@ import numpy as np
 from . import __version__
 from .bvh import BvhMotion, parse_hierarchy
 from .errors import DatabaseError
+from .models.audio_tokens import windows_pack
 
 SCHEMA_VERSION = 2
 FRAMES_PER_CODE = 8
@@ -326,10 +327,13 @@ def describe_database(db: GestureDatabase) -> list[str]:
     windows = db.audio_windows
     tok = db.h5["audio/tokenizer"].attrs.get("name", "?")
     distinct = len(np.unique(windows))
-    index = "stored" if "audio/index" in db.h5 else "built when loaded (older file)"
-    lines.append(
-        f"audio     tokenizer {tok}, {distinct} distinct window symbols, symbol index {index}"
-    )
+    if "audio/index" in db.h5:
+        index = "symbol index stored"
+    elif windows_pack(db.audio_windows):
+        index = "each distinct window compared once (small alphabet, no symbol index)"
+    else:
+        index = "symbol index built when loaded (older file)"
+    lines.append(f"audio     tokenizer {tok}, {distinct} distinct window symbols, {index}")
     share = float(db.code_has_text.mean()) if len(db.code_has_text) else 0.0
     lines.append(
         f"text      {len(db.text_vectors)} distinct contexts, "

@@ -4,8 +4,12 @@
   one-pass decoding, per-code signatures;
 - :mod:`.pae`: per-frame phase, frequency, amplitude and offset of motion;
 - :mod:`.weights`: every parameter and buffer as a plain array in an HDF5 group;
-- :mod:`.audio_tokens`, :mod:`.motion_ae`: the audio tokenizer and the FGD feature extractor.
+- :mod:`.stroke_tokens`: the default audio tokenizer, a prosody classifier taught by the
+  corpus's hand strokes;
+- :mod:`.audio_tokens`: audio frame features, the k-means tokenizer and the per-code token
+  windows;
+- :mod:`.motion_ae`: the FGD feature extractor.
 
 Import the submodules themselves: this package imports nothing, so that code needing only the
-audio tokenizer (the search, ``qpg match``'s start-up) does not load torch.
+token windows (the search) does not load torch.
 """

@@ -2,9 +2,12 @@
 
 QPGesture describes speech by vq-wav2vec tokens: two groups of 320 entries per 10-ms frame, a
 frame's symbol being ``g0 · 320 + g1``. Those weights cannot be had offline, so qpg learns its own
-tokenizer from the corpus audio with the same shape (2 groups × 320 entries, 100 Hz), behind the
-:class:`AudioTokenizer` protocol so that a pretrained tokenizer can be added later without touching
-the matcher.
+tokenizer from the corpus audio, behind the :class:`AudioTokenizer` protocol so that a pretrained
+tokenizer can be added later without touching the matcher. Two kinds exist: the default,
+:class:`~qpg_cli.models.stroke_tokens.StrokeAudioTokenizer` (2 groups × 3 entries, taught by the
+corpus's hand strokes; see that module for why), and the one below, with vq-wav2vec's shape
+(2 groups × 320 entries, 100 Hz), built with ``qpg build-db --audio-tokens kmeans``. This module
+also holds what both share: the frame features and the per-code windows.
 
 :class:`KMeansAudioTokenizer` quantises two complementary views of each 10-ms frame:
 
@@ -504,7 +507,11 @@ def _kmeans(x: np.ndarray, *, entries: int, seed: int) -> np.ndarray:
     return km.cluster_centers_.astype(np.float32)
 
 
-TOKENIZERS: dict[str, type] = {KMeansAudioTokenizer.name: KMeansAudioTokenizer}
+def tokenizer_kinds() -> dict[str, type]:
+    """Every tokenizer kind this version reads, by its ``name`` (a database's config)."""
+    from .stroke_tokens import StrokeAudioTokenizer  # it builds on this module's features
+
+    return {cls.name: cls for cls in (KMeansAudioTokenizer, StrokeAudioTokenizer)}
 
 
 def tokenizer_from_arrays(name: str, arrays: dict[str, np.ndarray]) -> AudioTokenizer:
@@ -515,11 +522,12 @@ def tokenizer_from_arrays(name: str, arrays: dict[str, np.ndarray]) -> AudioToke
     DatabaseError
         For an unknown tokenizer kind.
     """
+    kinds = tokenizer_kinds()
     try:
-        kind = TOKENIZERS[name]
+        kind = kinds[name]
     except KeyError:
         raise DatabaseError(
-            f"audio tokenizer {name!r} is unknown to this version (knows {sorted(TOKENIZERS)})",
+            f"audio tokenizer {name!r} is unknown to this version (knows {sorted(kinds)})",
             hint="rebuild the database with this version's qpg build-db",
         ) from None
     return kind.from_arrays(arrays)

@@ -1,0 +1,414 @@
+"""Audio tokens that hear where gesture strokes fall: a prosody classifier taught by the motion.
+
+The matcher compares audio only through symbol *equality* (an edit distance over 11 sparse
+tokens, algorithm.md §3.3), so a token helps gesture timing only if equal tokens mean "a stroke
+is likely here" on both sides. The unsupervised :class:`~qpg_cli.models.audio_tokens.
+KMeansAudioTokenizer` (2 × 320 entries, shaped like vq-wav2vec) tells speech from pauses, but
+its phone-like symbols almost never repeat across speakers' syllables, and on the demo corpus
+its tokens did not make strokes land on the accented syllables any better than text alone
+(measured in ``tests/test_claims.py``). This tokenizer instead learns from the database's own
+takes, where audio and motion are aligned, *which* sounds gestures follow:
+
+- input: per 10-ms frame, the prosody columns of :func:`~qpg_cli.models.audio_tokens.
+  frame_features` (energy, pitch and their deltas, voicing, flatness) plus four local
+  contrasts (energy under its ±0.5 s maximum and mean, pitch over its ±1 s 10th percentile and
+  mean: an accent stands out from its neighbours, not from the whole recording), stacked at
+  the 9 offsets −200, −150, … +200 ms (:func:`prosody_context`);
+- target (:func:`stroke_labels`): 0 outside words, 1 inside a word, 2 inside a word and within
+  100 ms of a hand-speed peak (a local maximum of the faster wrist's speed above the take's 75th
+  percentile, :func:`hand_speed_peaks`);
+- model: :class:`StrokeNet`, one hidden layer of 64 ReLU units, trained with cross-entropy;
+- token: group 0 is 1 in speech (P(pause) < ½) and 0 in pauses; group 1 grades the stroke
+  probability in speech into 3 levels (below 0.3, below 0.6, above), 0 in pauses. So
+  ``entries = 3`` and a window symbol is one of 4 values (plus padding).
+
+Measured on the demo database (12 held-out takes, 2 seeds each, a prototype of this design
+with scikit-learn's MLP): strokes met the accented onsets at 0.496 with audio and text, against
+0.446 with text only (p = 0.004) and 0.424 with the k-means tokens; with the planted accents
+themselves as tokens (no audio involved) 0.491. Variants measured and not taken: the argmax
+class as the token (3 symbols, 0.476 to 0.478), adding the spectral columns to the input
+(0.490), a ±400 ms context (0.478), and peaks above the 90th percentile within 50 ms (0.455).
+
+On a corpus where gestures follow no audible cue, the classifier can only learn speech against
+pauses, and the tokens degrade to that; the build reports how many frames each level got.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Sequence
+from typing import ClassVar
+
+import numpy as np
+import torch
+from scipy.ndimage import maximum_filter1d, percentile_filter, uniform_filter1d
+from torch import nn
+
+from ..errors import CorpusError, DatabaseError
+from .audio_tokens import FEATURE_NAMES, SAMPLE_RATE, TOKEN_RATE, frame_features
+from .training import ProgressFn, fit_epochs
+
+__all__ = [
+    "CONTEXT_OFFSETS",
+    "StrokeAudioTokenizer",
+    "StrokeNet",
+    "hand_speed_peaks",
+    "prosody_context",
+    "stroke_labels",
+]
+
+_PROSODY = [FEATURE_NAMES.index(n) for n in FEATURE_NAMES[24:]]
+_ENERGY = FEATURE_NAMES.index("energy")
+_PITCH = FEATURE_NAMES.index("pitch")
+#: Frame offsets (10 ms each) at which the per-frame prosody is stacked: ±200 ms every 50 ms.
+CONTEXT_OFFSETS: tuple[int, ...] = tuple(range(-20, 21, 5))
+_ENERGY_REACH = 101  # frames: ±0.5 s
+_PITCH_REACH = 201  # frames: ±1 s
+#: Stroke-probability levels that separate group 1's entries (below 0.3, below 0.6, above).
+LEVELS: tuple[float, ...] = (0.3, 0.6)
+PEAK_PERCENTILE = 75.0
+PEAK_REACH_S = 0.1
+CLASSES = 3  # pause, word, word near a stroke
+WEIGHT_NAMES = ("hidden_weight", "hidden_bias", "out_weight", "out_bias")
+
+
+def prosody_context(features: np.ndarray) -> np.ndarray:
+    """The classifier's input: per-frame prosody and local contrasts, stacked over ±200 ms.
+
+    Parameters
+    ----------
+    features : np.ndarray, shape (T, len(FEATURE_NAMES))
+        A recording's :func:`~qpg_cli.models.audio_tokens.frame_features`.
+
+    Returns
+    -------
+    np.ndarray, shape (T, 10 · len(CONTEXT_OFFSETS)), float32
+        Offsets past either end repeat the first or last frame.
+    """
+    f = np.asarray(features, dtype=np.float64)
+    if f.ndim != 2 or f.shape[1] != len(FEATURE_NAMES):
+        raise ValueError(f"features must have shape (T, {len(FEATURE_NAMES)}), got {f.shape}")
+    n = f.shape[0]
+    width = 10 * len(CONTEXT_OFFSETS)
+    if n == 0:
+        return np.zeros((0, width), dtype=np.float32)
+    energy, pitch = f[:, _ENERGY], f[:, _PITCH]
+    local = np.column_stack(
+        [
+            energy - maximum_filter1d(energy, _ENERGY_REACH, mode="nearest"),
+            energy - uniform_filter1d(energy, _ENERGY_REACH, mode="nearest"),
+            pitch - percentile_filter(pitch, 10, size=_PITCH_REACH, mode="nearest"),
+            pitch - uniform_filter1d(pitch, _PITCH_REACH, mode="nearest"),
+        ]
+    )
+    x = np.column_stack([f[:, _PROSODY], local])
+    rows = np.arange(n)
+    return np.column_stack([x[np.clip(rows + o, 0, n - 1)] for o in CONTEXT_OFFSETS]).astype(
+        np.float32
+    )
+
+
+def hand_speed_peaks(
+    speed: np.ndarray, *, fps: float, percentile: float = PEAK_PERCENTILE
+) -> np.ndarray:
+    """Times of a take's strokes: local maxima of the hand speed above its ``percentile``.
+
+    Parameters
+    ----------
+    speed : np.ndarray, shape (N,)
+        Speed of the faster wrist per motion frame (any unit).
+    fps : float
+        Frame rate of ``speed``; sample ``i`` is taken at ``(i + 0.5) / fps`` (a difference of
+        frames ``i`` and ``i + 1``).
+
+    Returns
+    -------
+    np.ndarray, shape (P,), float64
+        Peak times in seconds, ascending.
+    """
+    speed = np.asarray(speed, dtype=np.float64)
+    if speed.size < 3:
+        return np.zeros(0)
+    inner = speed[1:-1]
+    level = np.percentile(speed, percentile)
+    peak = (inner > speed[:-2]) & (inner >= speed[2:]) & (inner > level)
+    return (np.flatnonzero(peak) + 1.5) / fps
+
+
+def stroke_labels(
+    n_tokens: int, *, speech: np.ndarray, peaks: np.ndarray, reach: float = PEAK_REACH_S
+) -> np.ndarray:
+    """Training targets per token frame: 0 pause, 1 speech, 2 speech within ``reach`` of a stroke.
+
+    Parameters
+    ----------
+    n_tokens : int
+        Frames of 10 ms; frame ``t`` is at ``t / 100`` s.
+    speech : np.ndarray, shape (n_tokens,), bool
+        Whether each frame lies inside a word.
+    peaks : np.ndarray, shape (P,)
+        Stroke times in seconds (:func:`hand_speed_peaks`).
+
+    Returns
+    -------
+    np.ndarray, shape (n_tokens,), int64
+    """
+    speech = np.asarray(speech, dtype=bool)
+    if speech.shape != (n_tokens,):
+        raise ValueError(f"speech must have shape ({n_tokens},), got {speech.shape}")
+    labels = speech.astype(np.int64)
+    near = np.zeros(n_tokens, dtype=bool)
+    t = np.arange(n_tokens) / TOKEN_RATE
+    for lo, hi in zip(
+        np.searchsorted(t, np.asarray(peaks) - reach, side="left"),
+        np.searchsorted(t, np.asarray(peaks) + reach, side="right"),
+        strict=True,
+    ):
+        near[lo:hi] = True
+    labels[near & speech] = 2
+    return labels
+
+
+def words_speech(words: Iterable, n_tokens: int) -> np.ndarray:
+    """Token frames inside any of the timed ``words`` (objects with ``start`` and ``end``)."""
+    t = np.arange(n_tokens) / TOKEN_RATE
+    inside = np.zeros(n_tokens, dtype=bool)
+    for w in words:
+        lo, hi = np.searchsorted(t, [w.start, w.end], side="left")
+        inside[lo:hi] = True
+    return inside
+
+
+def energy_speech(features: np.ndarray, *, above_floor_db: float = 20.0) -> np.ndarray:
+    """Speech frames of a recording without a timed transcript: energy over the floor by 20 dB.
+
+    The energy column is relative to the recording's loud level and floored at −60 dB, so this
+    is "within 40 dB of the loud level"; used only to label takes that have no word times.
+    """
+    energy = np.asarray(features)[:, _ENERGY]
+    return energy > energy.min(initial=0.0) + above_floor_db
+
+
+class StrokeNet(nn.Module):
+    """Per-frame classifier: prosody context -> logits of (pause, word, word near a stroke).
+
+    Parameters
+    ----------
+    inputs : int
+        Width of :func:`prosody_context` rows.
+    hidden : int
+        Hidden ReLU units.
+    """
+
+    def __init__(self, *, inputs: int = 10 * len(CONTEXT_OFFSETS), hidden: int = 64) -> None:
+        super().__init__()
+        self.hidden = nn.Linear(inputs, hidden)
+        self.out = nn.Linear(hidden, CLASSES)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, inputs)`` standardised contexts -> ``(B, 3)`` logits."""
+        return self.out(torch.relu(self.hidden(x)))
+
+
+def _softmax(z: np.ndarray) -> np.ndarray:
+    z = z - z.max(axis=1, keepdims=True)
+    e = np.exp(z)
+    return e / e.sum(axis=1, keepdims=True)
+
+
+class StrokeAudioTokenizer:
+    """Audio tokenizer from a stroke classifier (see the module docstring).
+
+    Build it with :meth:`fit`; persist it with :meth:`to_arrays` / :meth:`from_arrays`. Inference
+    is plain numpy in float64, so tokens do not depend on torch's thread count.
+
+    Parameters
+    ----------
+    mean, std : np.ndarray, shape (I,)
+        Standardisation of :func:`prosody_context` over the training frames.
+    weights : sequence of 4 np.ndarray
+        Hidden weight (H, I), hidden bias (H,), output weight (3, H), output bias (3,).
+    levels : sequence of float
+        Increasing stroke-probability thresholds between group 1's entries.
+    """
+
+    name: ClassVar[str] = "stroke-prosody-v1"
+    rate: ClassVar[int] = TOKEN_RATE
+    groups: ClassVar[int] = 2
+
+    def __init__(
+        self,
+        *,
+        mean: np.ndarray,
+        std: np.ndarray,
+        weights: Sequence[np.ndarray],
+        levels: Sequence[float] = LEVELS,
+    ) -> None:
+        self.mean = np.asarray(mean, dtype=np.float64)
+        self.std = np.asarray(std, dtype=np.float64)
+        if len(weights) != 4:
+            raise ValueError("need 4 weight arrays: hidden weight and bias, output weight and bias")
+        self.weights = [np.asarray(w, dtype=np.float64) for w in weights]
+        w1, b1, w2, b2 = self.weights
+        inputs = 10 * len(CONTEXT_OFFSETS)
+        if self.mean.shape != (inputs,) or self.std.shape != (inputs,):
+            raise ValueError(f"mean/std must have shape ({inputs},)")
+        if w1.ndim != 2 or w1.shape[1] != inputs or b1.shape != (w1.shape[0],):
+            raise ValueError("hidden layer weights do not match the context width")
+        if w2.shape != (CLASSES, w1.shape[0]) or b2.shape != (CLASSES,):
+            raise ValueError("output layer weights do not match the hidden layer")
+        self.levels = np.asarray(levels, dtype=np.float64)
+        if self.levels.ndim != 1 or np.any(np.diff(self.levels) <= 0):
+            raise ValueError("levels must be increasing")
+        self.entries = max(2, len(self.levels) + 1)
+
+    def probabilities(self, features: np.ndarray) -> np.ndarray:
+        """P(pause), P(word), P(word near a stroke) per frame, shape (T, 3), from frame features."""
+        x = (prosody_context(features).astype(np.float64) - self.mean) / self.std
+        w1, b1, w2, b2 = self.weights
+        return _softmax(np.maximum(x @ w1.T + b1, 0.0) @ w2.T + b2)
+
+    def tokenize_features(self, features: np.ndarray) -> np.ndarray:
+        """Tokens from a recording's :func:`frame_features` (T, F): what :meth:`tokenize` gives."""
+        p = self.probabilities(features)
+        speech = p[:, 0] < 0.5
+        level = np.searchsorted(self.levels, p[:, 2], side="right")
+        return np.column_stack([speech, np.where(speech, level, 0)]).astype(np.int32)
+
+    def tokenize(self, wav: np.ndarray) -> np.ndarray:
+        """Tokens of a 16-kHz mono recording ``(S,)``, shape ``(S // 160, 2)``, int32.
+
+        Group 0 is 1 in speech, 0 in pauses; group 1 is the stroke level in speech (0 in pauses).
+        """
+        return self.tokenize_features(frame_features(wav, sr=SAMPLE_RATE))
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Plain arrays that rebuild this tokenizer exactly (for HDF5; never pickled)."""
+        arrays = {
+            "format": np.array(1, dtype=np.int64),
+            "context_offsets": np.asarray(CONTEXT_OFFSETS, dtype=np.int64),
+            "mean": self.mean.copy(),
+            "std": self.std.copy(),
+            "levels": self.levels.copy(),
+        }
+        for name, w in zip(WEIGHT_NAMES, self.weights, strict=True):
+            arrays[name] = w.copy()
+        return arrays
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> StrokeAudioTokenizer:
+        """Rebuild a tokenizer from :meth:`to_arrays` output.
+
+        Raises
+        ------
+        DatabaseError
+            If arrays are missing or describe another design.
+        """
+        try:
+            fmt = int(np.asarray(arrays["format"]))
+            offsets = tuple(int(o) for o in np.asarray(arrays["context_offsets"]))
+            if fmt != 1 or offsets != CONTEXT_OFFSETS:
+                raise DatabaseError(
+                    f"stroke tokenizer format {fmt} with context {offsets} is not readable by "
+                    "this version",
+                    hint="rebuild the database with this version's qpg build-db",
+                )
+            return cls(
+                mean=arrays["mean"],
+                std=arrays["std"],
+                weights=[np.asarray(arrays[k]) for k in WEIGHT_NAMES],
+                levels=np.asarray(arrays["levels"]),
+            )
+        except KeyError as exc:
+            raise DatabaseError(
+                f"audio tokenizer table {exc.args[0]!r} is missing",
+                hint="rebuild the database with qpg build-db",
+            ) from None
+        except ValueError as exc:
+            raise DatabaseError(f"audio tokenizer tables are inconsistent: {exc}") from None
+
+    @classmethod
+    def fit(
+        cls,
+        takes: Iterable[tuple[np.ndarray, np.ndarray]],
+        *,
+        hidden: int = 64,
+        epochs: int = 12,
+        batch_size: int = 256,
+        lr: float = 1e-3,
+        weight_decay: float = 1e-4,
+        max_frames: int = 400_000,
+        seed: int = 0,
+        progress: ProgressFn | None = None,
+        log: Callable[[str], None] | None = None,
+    ) -> StrokeAudioTokenizer:
+        """Learn the classifier from training takes.
+
+        Parameters
+        ----------
+        takes : iterable of (features, labels)
+            Per take, its :func:`frame_features` ``(T, F)`` and :func:`stroke_labels` ``(T,)``.
+        max_frames : int
+            Frames kept for training, a uniform sample of every take's frames beyond that (the
+            contexts of 400 000 frames take 144 MB).
+        seed : int
+            Seeds the frame sample, the initial weights and the batch order.
+
+        Raises
+        ------
+        CorpusError
+            If the takes hold no speech frame, or no pause frame.
+        """
+        from .audio_tokens import _reservoir_add
+
+        rng = np.random.default_rng(seed)
+        width = 10 * len(CONTEXT_OFFSETS) + 1
+        reservoir = np.empty((max_frames, width), dtype=np.float32)
+        seen = 0
+        for features, labels in takes:
+            ctx = prosody_context(features)
+            labels = np.asarray(labels)
+            if labels.shape != (ctx.shape[0],):
+                raise ValueError("labels must have one entry per feature frame")
+            seen = _reservoir_add(reservoir, seen, np.column_stack([ctx, labels]), rng)
+        data = reservoir[: min(seen, max_frames)]
+        x, y = data[:, :-1].astype(np.float64), data[:, -1].astype(np.int64)
+        counts = np.bincount(y, minlength=CLASSES)
+        if counts[0] == 0 or counts[1:].sum() == 0:
+            raise CorpusError(
+                f"the training audio has {counts[0]} pause and {counts[1:].sum()} speech frames: "
+                "the stroke tokenizer needs both",
+                hint="check the transcripts' word times, or build with --audio-tokens kmeans",
+            )
+        mean = x.mean(axis=0)
+        std = x.std(axis=0)
+        std = np.where(std > 1e-6, std, 1.0)
+        xt = torch.from_numpy(((x - mean) / std).astype(np.float32))
+        yt = torch.from_numpy(y)
+        generator = torch.Generator().manual_seed(seed)
+        torch.manual_seed(seed)
+        model = StrokeNet(inputs=xt.shape[1], hidden=hidden)
+        optimiser = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
+        loss_fn = nn.CrossEntropyLoss()
+
+        def batch_loss(idx: np.ndarray) -> torch.Tensor:
+            index = torch.from_numpy(idx)
+            return loss_fn(model(xt[index]), yt[index])
+
+        fit_epochs(
+            model,
+            optimiser,
+            label="stroke tokens",
+            title="stroke tokenizer",
+            epochs=epochs,
+            n_items=len(y),
+            batch_size=batch_size,
+            generator=generator,
+            batch_loss=batch_loss,
+            progress=progress,
+            log=log,
+        )
+        weights = [
+            p.detach().numpy().astype(np.float64)
+            for p in (model.hidden.weight, model.hidden.bias, model.out.weight, model.out.bias)
+        ]
+        return cls(mean=mean, std=std, weights=weights)
