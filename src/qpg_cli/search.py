@@ -230,11 +230,18 @@ class SearchTables:
             if self._packs:
                 sorted_windows = self._sorted_windows()
                 base = int(windows.max(initial=0)) + 1
-                powers = base ** np.arange(windows.shape[1], dtype=np.int64)
-                packed = sorted_windows.astype(np.int64) @ powers
-                _, first, inverse = np.unique(packed, return_index=True, return_inverse=True)
-                strings = np.array(windows_to_strings(sorted_windows[first]), dtype=object)
-                self._distinct = (strings, inverse.astype(np.int32).ravel())
+                packed = sorted_windows[:, 0].astype(np.int64)
+                for column in sorted_windows.T[1:]:
+                    packed = packed * base + column
+                # equal packed values are equal windows, so any occurrence can represent its
+                # group: one unstable argsort, about twice as fast as np.unique's stable one
+                order = np.argsort(packed)
+                ranked = packed[order]
+                new = np.r_[True, ranked[1:] != ranked[:-1]]
+                inverse = np.empty(len(packed), dtype=np.int32)
+                inverse[order] = np.cumsum(new, dtype=np.int32) - 1
+                strings = np.array(windows_to_strings(sorted_windows[order[new]]), dtype=object)
+                self._distinct = (strings, inverse)
         return self._distinct if self._packs else None
 
     @property
