@@ -22,12 +22,16 @@ takes, where audio and motion are aligned, *which* sounds gestures follow:
   probability in speech into 3 levels (below 0.3, below 0.6, above), 0 in pauses. So
   ``entries = 3`` and a window symbol is one of 4 values (plus padding).
 
-Measured on the demo database (12 held-out takes, 2 seeds each, a prototype of this design
-with scikit-learn's MLP): strokes met the accented onsets at 0.496 with audio and text, against
-0.446 with text only (p = 0.004) and 0.424 with the k-means tokens; with the planted accents
-themselves as tokens (no audio involved) 0.491. Variants measured and not taken: the argmax
-class as the token (3 symbols, 0.476 to 0.478), adding the spectral columns to the input
-(0.490), a ±400 ms context (0.478), and peaks above the 90th percentile within 50 ms (0.455).
+Measured on the demo database (``make claims``: 12 held-out takes, 3 starting positions each):
+strokes met the accented onsets at 0.505 with audio and text, against 0.444 with text only
+(p = 0.028) and 0.427 against 0.451 with the k-means tokens. The margin depends on the
+tokenizer's training seed (other seeds, 2 positions per take: +0.057, +0.024, +0.023), while
+audio-only matching beat text-only with every seed. Variants measured on a prototype (2
+positions per take; this design gave 0.496 against 0.446 there, and the planted accents
+themselves as tokens 0.491) and not taken: the argmax class as the token (3 symbols, 0.476 to
+0.478), the spectral columns added to the input (0.490), a ±400 ms context (0.478), peaks above
+the 90th percentile within 50 ms (0.455), levels at P(stroke) quantiles and an ensemble of
+three nets (no better).
 
 On a corpus where gestures follow no audible cue, the classifier can only learn speech against
 pauses, and the tokens degrade to that; the build reports how many frames each level got.
@@ -44,23 +48,35 @@ from scipy.ndimage import maximum_filter1d, percentile_filter, uniform_filter1d
 from torch import nn
 
 from ..errors import CorpusError, DatabaseError
-from .audio_tokens import FEATURE_NAMES, SAMPLE_RATE, TOKEN_RATE, frame_features
+from .audio_tokens import (
+    _FLOOR_DB,
+    FEATURE_NAMES,
+    GROUP_COLUMNS,
+    SAMPLE_RATE,
+    TOKEN_RATE,
+    _reservoir_add,
+    frame_features,
+)
 from .training import ProgressFn, fit_epochs
 
 __all__ = [
     "CONTEXT_OFFSETS",
     "StrokeAudioTokenizer",
     "StrokeNet",
+    "energy_speech",
     "hand_speed_peaks",
     "prosody_context",
     "stroke_labels",
+    "words_speech",
 ]
 
-_PROSODY = [FEATURE_NAMES.index(n) for n in FEATURE_NAMES[24:]]
+_PROSODY = list(GROUP_COLUMNS[1])  # energy, pitch, their deltas, voicing, flatness
 _ENERGY = FEATURE_NAMES.index("energy")
 _PITCH = FEATURE_NAMES.index("pitch")
 #: Frame offsets (10 ms each) at which the per-frame prosody is stacked: ±200 ms every 50 ms.
 CONTEXT_OFFSETS: tuple[int, ...] = tuple(range(-20, 21, 5))
+#: Width of a :func:`prosody_context` row: 6 prosody columns and 4 local contrasts per offset.
+CONTEXT_WIDTH = 10 * len(CONTEXT_OFFSETS)
 _ENERGY_REACH = 101  # frames: ±0.5 s
 _PITCH_REACH = 201  # frames: ±1 s
 #: Stroke-probability levels that separate group 1's entries (below 0.3, below 0.6, above).
@@ -88,9 +104,8 @@ def prosody_context(features: np.ndarray) -> np.ndarray:
     if f.ndim != 2 or f.shape[1] != len(FEATURE_NAMES):
         raise ValueError(f"features must have shape (T, {len(FEATURE_NAMES)}), got {f.shape}")
     n = f.shape[0]
-    width = 10 * len(CONTEXT_OFFSETS)
     if n == 0:
-        return np.zeros((0, width), dtype=np.float32)
+        return np.zeros((0, CONTEXT_WIDTH), dtype=np.float32)
     energy, pitch = f[:, _ENERGY], f[:, _PITCH]
     local = np.column_stack(
         [
@@ -184,8 +199,7 @@ def energy_speech(features: np.ndarray, *, above_floor_db: float = 20.0) -> np.n
     The energy column is relative to the recording's loud level and floored at −60 dB, so this
     is "within 40 dB of the loud level"; used only to label takes that have no word times.
     """
-    energy = np.asarray(features)[:, _ENERGY]
-    return energy > energy.min(initial=0.0) + above_floor_db
+    return np.asarray(features)[:, _ENERGY] > _FLOOR_DB + above_floor_db
 
 
 class StrokeNet(nn.Module):
@@ -199,7 +213,7 @@ class StrokeNet(nn.Module):
         Hidden ReLU units.
     """
 
-    def __init__(self, *, inputs: int = 10 * len(CONTEXT_OFFSETS), hidden: int = 64) -> None:
+    def __init__(self, *, inputs: int = CONTEXT_WIDTH, hidden: int = 64) -> None:
         super().__init__()
         self.hidden = nn.Linear(inputs, hidden)
         self.out = nn.Linear(hidden, CLASSES)
@@ -249,10 +263,9 @@ class StrokeAudioTokenizer:
             raise ValueError("need 4 weight arrays: hidden weight and bias, output weight and bias")
         self.weights = [np.asarray(w, dtype=np.float64) for w in weights]
         w1, b1, w2, b2 = self.weights
-        inputs = 10 * len(CONTEXT_OFFSETS)
-        if self.mean.shape != (inputs,) or self.std.shape != (inputs,):
-            raise ValueError(f"mean/std must have shape ({inputs},)")
-        if w1.ndim != 2 or w1.shape[1] != inputs or b1.shape != (w1.shape[0],):
+        if self.mean.shape != (CONTEXT_WIDTH,) or self.std.shape != (CONTEXT_WIDTH,):
+            raise ValueError(f"mean/std must have shape ({CONTEXT_WIDTH},)")
+        if w1.ndim != 2 or w1.shape[1] != CONTEXT_WIDTH or b1.shape != (w1.shape[0],):
             raise ValueError("hidden layer weights do not match the context width")
         if w2.shape != (CLASSES, w1.shape[0]) or b2.shape != (CLASSES,):
             raise ValueError("output layer weights do not match the hidden layer")
@@ -358,11 +371,9 @@ class StrokeAudioTokenizer:
         CorpusError
             If the takes hold no speech frame, or no pause frame.
         """
-        from .audio_tokens import _reservoir_add
-
         rng = np.random.default_rng(seed)
-        width = 10 * len(CONTEXT_OFFSETS) + 1
-        reservoir = np.empty((max_frames, width), dtype=np.float32)
+        # one row per frame: its context, then its label
+        reservoir = np.empty((max_frames, CONTEXT_WIDTH + 1), dtype=np.float32)
         seen = 0
         for features, labels in takes:
             ctx = prosody_context(features)
