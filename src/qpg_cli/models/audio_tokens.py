@@ -42,7 +42,8 @@ dropped, and code ``q`` (8 motion frames at 60 fps, 2/15 s) starts at token ``(q
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from typing import ClassVar, Protocol, runtime_checkable
 
 import numpy as np
@@ -244,6 +245,21 @@ def _assign(x: np.ndarray, centroids: np.ndarray) -> np.ndarray:
     return out
 
 
+@contextmanager
+def stored_tokenizer_tables() -> Iterator[None]:
+    """Around a tokenizer's ``from_arrays``: a missing array (KeyError) or arrays that do not fit
+    together (ValueError) become one :class:`~qpg_cli.errors.DatabaseError`."""
+    try:
+        yield
+    except KeyError as exc:
+        raise DatabaseError(
+            f"audio tokenizer table {exc.args[0]!r} is missing",
+            hint="rebuild the database with qpg build-db",
+        ) from None
+    except ValueError as exc:
+        raise DatabaseError(f"audio tokenizer tables are inconsistent: {exc}") from None
+
+
 class KMeansAudioTokenizer:
     """Audio tokenizer learnt from corpus audio: per-group k-means over standardised features.
 
@@ -345,7 +361,7 @@ class KMeansAudioTokenizer:
         DatabaseError
             If arrays are missing or describe another feature design.
         """
-        try:
+        with stored_tokenizer_tables():
             fmt = int(np.asarray(arrays["format"]))
             groups = int(np.asarray(arrays["groups"]))
             rate = int(np.asarray(arrays["sample_rate"])), int(np.asarray(arrays["hop_length"]))
@@ -361,13 +377,6 @@ class KMeansAudioTokenizer:
                 centroids=[np.asarray(arrays[f"centroids_{g}"]) for g in range(groups)],
                 columns=[np.asarray(arrays[f"columns_{g}"]) for g in range(groups)],
             )
-        except KeyError as exc:
-            raise DatabaseError(
-                f"audio tokenizer table {exc.args[0]!r} is missing",
-                hint="rebuild the database with qpg build-db",
-            ) from None
-        except ValueError as exc:
-            raise DatabaseError(f"audio tokenizer tables are inconsistent: {exc}") from None
 
     @classmethod
     def fit(cls, wavs: Iterable[np.ndarray], **options: int) -> KMeansAudioTokenizer:

@@ -56,6 +56,7 @@ from .audio_tokens import (
     TOKEN_RATE,
     _reservoir_add,
     frame_features,
+    stored_tokenizer_tables,
 )
 from .training import ProgressFn, fit_epochs
 
@@ -316,7 +317,7 @@ class StrokeAudioTokenizer:
         DatabaseError
             If arrays are missing or describe another design.
         """
-        try:
+        with stored_tokenizer_tables():
             fmt = int(np.asarray(arrays["format"]))
             offsets = tuple(int(o) for o in np.asarray(arrays["context_offsets"]))
             if fmt != 1 or offsets != CONTEXT_OFFSETS:
@@ -331,13 +332,6 @@ class StrokeAudioTokenizer:
                 weights=[np.asarray(arrays[k]) for k in WEIGHT_NAMES],
                 levels=np.asarray(arrays["levels"]),
             )
-        except KeyError as exc:
-            raise DatabaseError(
-                f"audio tokenizer table {exc.args[0]!r} is missing",
-                hint="rebuild the database with qpg build-db",
-            ) from None
-        except ValueError as exc:
-            raise DatabaseError(f"audio tokenizer tables are inconsistent: {exc}") from None
 
     @classmethod
     def fit(
@@ -345,7 +339,7 @@ class StrokeAudioTokenizer:
         takes: Iterable[tuple[np.ndarray, np.ndarray]],
         *,
         hidden: int = 64,
-        epochs: int = 12,
+        epochs: int = 40,
         batch_size: int = 256,
         lr: float = 1e-3,
         weight_decay: float = 1e-4,
