@@ -17,10 +17,10 @@ takes' hand strokes, :mod:`qpg_cli.models.stroke_tokens`):
   ahead on 8 of 12 takes, p = 0.028; audio-only matching (``--no-text``) scores 0.492 (printed).
   The first run of this test, with one starting position per take, gave 0.493 against 0.451,
   p = 0.11; the averaging over 3 was adopted after it (as the planted-token test below already
-  did). The margin also depends on the tokenizer's training seed: with the seed of the build
-  changed for the tokenizer only (2 starting positions per take, measured once, not kept as a
-  test), +0.057, +0.024 and +0.023 (p = 0.04, 0.13, 0.17); audio-only matching beat text-only
-  in every one of them (0.485 to 0.497 against 0.446);
+  did). The margin also depends on the tokenizer's training seed: with the tokenizer alone
+  trained from seeds 1, 2 and 3 instead of 0 (this test otherwise unchanged, measured once, not
+  kept as a test), +0.018, +0.029 and +0.048 (p = 0.18, 0.13, 0.06): not significant at 12
+  takes; audio-only matching beat text-only at every seed (0.492 to 0.496 against 0.444);
 * the planted "big" and "small" gestures appear at their words more often with text: at 27 of
   71 words against 9 (23 words only with text, 5 only without; sign test p = 0.0005);
 * the search itself uses the audio: with tokens that mark the planted accents exactly

@@ -25,10 +25,10 @@ takes, where audio and motion are aligned, *which* sounds gestures follow:
 Measured on the demo database (``make claims``: 12 held-out takes, 3 starting positions each):
 strokes met the accented onsets at 0.505 with audio and text, against 0.444 with text only
 (p = 0.028) and 0.427 against 0.451 with the k-means tokens. The margin depends on the
-tokenizer's training seed (other seeds, 2 positions per take: +0.057, +0.024, +0.023), while
-audio-only matching beat text-only with every seed. Variants measured on a prototype (2
-positions per take; this design gave 0.496 against 0.446 there, and the planted accents
-themselves as tokens 0.491) and not taken: the argmax class as the token (3 symbols, 0.476 to
+tokenizer's training seed (seeds 1, 2, 3: +0.018, +0.029, +0.048, p = 0.18, 0.13, 0.06), while
+audio-only matching beat text-only at every seed (0.492 to 0.496). Variants measured on a
+prototype (2 positions per take; this design gave 0.496 against 0.446 there, and the planted
+accents themselves as tokens 0.491) and not taken: the argmax class as the token (3 symbols, 0.476 to
 0.478), the spectral columns added to the input (0.490), a ±400 ms context (0.478), peaks above
 the 90th percentile within 50 ms (0.455), levels at P(stroke) quantiles and an ensemble of
 three nets (no better).
