@@ -28,10 +28,10 @@ strokes met the accented onsets at 0.505 with audio and text, against 0.444 with
 tokenizer's training seed (seeds 1, 2, 3: +0.018, +0.029, +0.048, p = 0.18, 0.13, 0.06), while
 audio-only matching beat text-only at every seed (0.492 to 0.496). Variants measured on a
 prototype (2 positions per take; this design gave 0.496 against 0.446 there, and the planted
-accents themselves as tokens 0.491) and not taken: the argmax class as the token (3 symbols, 0.476 to
-0.478), the spectral columns added to the input (0.490), a ±400 ms context (0.478), peaks above
-the 90th percentile within 50 ms (0.455), levels at P(stroke) quantiles and an ensemble of
-three nets (no better).
+accents themselves as tokens 0.491) and not taken: the argmax class as the token (3 symbols,
+0.476 to 0.478), the spectral columns added to the input (0.490), a ±400 ms context (0.478),
+peaks above the 90th percentile within 50 ms (0.455), levels at P(stroke) quantiles and an
+ensemble of three nets (no better).
 
 On a corpus where gestures follow no audible cue, the classifier can only learn speech against
 pauses, and the tokens degrade to that; the build reports how many frames each level got.
