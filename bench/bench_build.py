@@ -41,25 +41,20 @@ import numpy as np
 import torch
 
 from qpg_cli.audio import SAMPLE_RATE, load_audio
-from qpg_cli.build import HAND_JOINTS, PRESETS, Preset
+from qpg_cli.build import PRESETS, Preset
 from qpg_cli.bvh import read_bvh
 from qpg_cli.database import FRAMES_PER_CODE
 from qpg_cli.demo_corpus import write_demo_corpus
 from qpg_cli.features import (
     FEATURE_FPS,
-    joint_positions,
+    hand_speed,
     mirror_features,
     motion_features,
     normalization_stats,
 )
 from qpg_cli.models import pae, vqvae
 from qpg_cli.models.audio_tokens import KMeansAudioTokenizer, audio_windows, frame_features
-from qpg_cli.models.stroke_tokens import (
-    StrokeAudioTokenizer,
-    hand_speed_peaks,
-    stroke_labels,
-    words_speech,
-)
+from qpg_cli.models.stroke_tokens import StrokeAudioTokenizer, stroke_targets
 from qpg_cli.text import SentenceEmbedder, code_contexts, embed_unique
 from qpg_cli.transcript import read_transcript
 
@@ -114,7 +109,7 @@ def bench_features(stems: list[Path], corpus_s: float, *, repeat: int) -> list[n
     dt_fit, tokenizer = timed(
         lambda: KMeansAudioTokenizer.fit(iter(audio), seed=0, max_frames=20_000)
     )
-    dt_ff, _ = timed(lambda: [frame_features(w) for w in audio], repeat)
+    dt_ff, frames = timed(lambda: [frame_features(w) for w in audio], repeat)
     # tokenize = frame features + nearest-entry assignment of both groups
     dt_tok, tokens = timed(lambda: [tokenizer.tokenize(w) for w in audio], repeat)
     n_codes = [len(f) // FRAMES_PER_CODE for f in feats]
@@ -133,14 +128,18 @@ def bench_features(stems: list[Path], corpus_s: float, *, repeat: int) -> list[n
     print(f"  {'(tokenizer k-means fit, 20k frames)':>42}: {dt_fit:6.2f} s  (once per build)")
 
     # the default tokenizer: taught by the takes' hand strokes, then a small MLP per frame
-    frames = [frame_features(w) for w in audio]
-    teach = []
-    for x, motion, grid in zip(frames, motions, grids, strict=True):
-        hands = joint_positions(motion, joints=HAND_JOINTS, fps=FEATURE_FPS)
-        speed = np.linalg.norm(np.diff(hands, axis=0), axis=-1).max(axis=1) * FEATURE_FPS
-        speech = words_speech(read_transcript(grid).words, len(x))
-        peaks = hand_speed_peaks(speed, fps=FEATURE_FPS)
-        teach.append((x, stroke_labels(len(x), speech=speech, peaks=peaks)))
+    teach = [
+        (
+            x,
+            stroke_targets(
+                x,
+                hand_speed=hand_speed(motion, fps=FEATURE_FPS),
+                fps=FEATURE_FPS,
+                words=read_transcript(grid).words,
+            ),
+        )
+        for x, motion, grid in zip(frames, motions, grids, strict=True)
+    ]
     epochs = PRESETS["cpu"].stroke_epochs
     dt_sfit, stroke = timed(lambda: StrokeAudioTokenizer.fit(teach, epochs=epochs, seed=0))
     dt_stok, stokens = timed(lambda: [stroke.tokenize(w) for w in audio], repeat)

@@ -63,7 +63,7 @@ from qpg_cli.demo_corpus import (
     plan_take,
     write_demo_corpus,
 )
-from qpg_cli.features import joint_positions, motion_features
+from qpg_cli.features import hand_speed, joint_positions, motion_features
 from qpg_cli.match import load_search_tables, match_speech, speech_query
 from qpg_cli.models.audio_tokens import HOP_LENGTH, audio_windows
 from qpg_cli.models.vqvae import encode_sequence
@@ -115,9 +115,7 @@ def beat_onsets(stem: Path) -> np.ndarray:
 
 def wrist_speed(path: Path) -> tuple[np.ndarray, float]:
     motion = read_bvh(path)
-    pos = joint_positions(motion, joints=("RightHand", "LeftHand"))
-    speed = np.linalg.norm(np.diff(pos, axis=0), axis=-1).max(axis=1) * motion.fps
-    return speed, motion.fps
+    return hand_speed(motion), motion.fps
 
 
 def onset_alignment(speed: np.ndarray, fps: float, onsets: np.ndarray, *, sigma=0.08) -> float:

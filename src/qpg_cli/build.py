@@ -47,7 +47,7 @@ from .database import FRAMES_PER_CODE, SCHEMA_VERSION, open_database
 from .errors import CorpusError, InputError, QpgError
 from .features import (
     FEATURE_FPS,
-    joint_positions,
+    hand_speed,
     mirror_features,
     motion_features,
     normalization_stats,
@@ -59,13 +59,7 @@ from .models.audio_tokens import (
     frame_features,
     windows_pack,
 )
-from .models.stroke_tokens import (
-    StrokeAudioTokenizer,
-    energy_speech,
-    hand_speed_peaks,
-    stroke_labels,
-    words_speech,
-)
+from .models.stroke_tokens import StrokeAudioTokenizer, stroke_targets
 from .models.weights import save_module
 from .rotations import rotation_angle, rotation_project
 from .search import CODES_PER_STEP, SymbolIndex, candidate_windows, to_text_grid
@@ -76,8 +70,6 @@ log = logging.getLogger("qpg")
 
 STAGES = ("features", "vqvae", "phase", "audio", "text")
 AUDIO_TOKENS = ("stroke", "kmeans")
-#: The wrists whose speed marks the strokes the stroke tokenizer learns from.
-HAND_JOINTS = ("RightHand", "LeftHand")
 SPLITS = ("train", "val", "test")
 
 
@@ -102,8 +94,9 @@ class Preset:
     pae_weight_decay: float = 1e-4
     audio_tokens: str = "stroke"
     audio_entries: int = 320  # k-means tokens only
-    audio_max_frames: int = 200_000
+    audio_max_frames: int = 200_000  # k-means tokens only
     stroke_epochs: int = 40
+    stroke_max_frames: int = 400_000
     mirror: bool = True
 
     def vqvae_kwargs(self) -> dict:
@@ -151,6 +144,7 @@ PRESETS: dict[str, Preset] = {
         pae_lr=1e-3,
         audio_max_frames=40_000,
         stroke_epochs=10,
+        stroke_max_frames=80_000,
         mirror=False,
     ),
     # The default: the demo corpus at its defaults builds in a few minutes on 2 cores.
@@ -231,7 +225,7 @@ def _take_features(args: tuple[Take, bool]) -> tuple[np.ndarray, np.ndarray, flo
     torch.set_num_threads(1)
     motion = read_bvh(take.bvh)
     feats = motion_features(motion, fps=FEATURE_FPS, compat_euler=compat_euler, path=take.bvh)
-    hands = joint_positions(motion, joints=HAND_JOINTS, fps=FEATURE_FPS, path=take.bvh)
+    speed = hand_speed(motion, fps=FEATURE_FPS, path=take.bvh)
     wav = load_audio(take.wav, sr=SAMPLE_RATE)
     audio_seconds = len(wav) / SAMPLE_RATE
     n = min(len(feats), int(audio_seconds * FEATURE_FPS))
@@ -240,8 +234,8 @@ def _take_features(args: tuple[Take, bool]) -> tuple[np.ndarray, np.ndarray, flo
         start = int(round(take.span[0] * FEATURE_FPS))
         if math.isfinite(take.span[1]):  # (start, inf) means "to the end of the take"
             n = min(n, int(round(take.span[1] * FEATURE_FPS)))
-    speed = np.linalg.norm(np.diff(hands[start:n], axis=0), axis=-1).max(axis=1) * FEATURE_FPS
-    return feats[start:n], speed.astype(np.float32), audio_seconds
+    # speed sample i lies between frames i and i + 1: the cropped frames start..n-1 have n-1-start
+    return feats[start:n], speed[start : n - 1].astype(np.float32), audio_seconds
 
 
 def _take_audio(take: Take, n_frames: int) -> np.ndarray:
@@ -681,11 +675,8 @@ def _run_stages(
                 words = _take_words(take, n_frames(i))
                 if words is None:
                     untimed.append(take.stem)
-                    speech = energy_speech(x)
-                else:
-                    speech = words_speech(words, len(x))
-                peaks = hand_speed_peaks(h5[f"work/hand_speed/{i}"][()], fps=FEATURE_FPS)
-                yield x, stroke_labels(len(x), speech=speech, peaks=peaks)
+                speed = h5[f"work/hand_speed/{i}"][()]
+                yield x, stroke_targets(x, hand_speed=speed, fps=FEATURE_FPS, words=words)
 
         tokenizer: KMeansAudioTokenizer | StrokeAudioTokenizer
         if cfg.audio_tokens == "stroke":
@@ -694,7 +685,7 @@ def _run_stages(
                 train_takes(),
                 epochs=cfg.stroke_epochs,
                 seed=seed,
-                max_frames=2 * cfg.audio_max_frames,
+                max_frames=cfg.stroke_max_frames,
                 progress=bar,
                 log=log.debug,
             )

@@ -312,6 +312,36 @@ def joint_positions(
     return pos[:, [remap[j] for j in wanted]]
 
 
+#: The wrists whose speed marks a gesture's strokes.
+HAND_JOINTS: tuple[str, ...] = ("RightHand", "LeftHand")
+
+
+def hand_speed(
+    motion: BvhMotion,
+    *,
+    fps: float | None = None,
+    path: str | os.PathLike[str] | None = None,
+) -> np.ndarray:
+    """Speed of the faster wrist between consecutive frames, in file units per second.
+
+    Parameters
+    ----------
+    motion : BvhMotion
+    fps : float, optional
+        Resample to this rate first (as :func:`joint_positions`); default: the file's rate.
+    path : str or PathLike, optional
+        The motion's file, only to name it in errors.
+
+    Returns
+    -------
+    np.ndarray, shape (T' - 1,), float64
+        Sample ``i`` is the speed between frames ``i`` and ``i + 1``.
+    """
+    pos = joint_positions(motion, joints=HAND_JOINTS, fps=fps, path=path)
+    rate = fps if fps is not None else motion_fps(motion)
+    return np.linalg.norm(np.diff(pos, axis=0), axis=-1).max(axis=1) * rate
+
+
 def motion_features(
     motion: BvhMotion,
     *,

@@ -68,6 +68,7 @@ __all__ = [
     "hand_speed_peaks",
     "prosody_context",
     "stroke_labels",
+    "stroke_targets",
     "words_speech",
 ]
 
@@ -201,6 +202,24 @@ def energy_speech(features: np.ndarray, *, above_floor_db: float = 20.0) -> np.n
     is "within 40 dB of the loud level"; used only to label takes that have no word times.
     """
     return np.asarray(features)[:, _ENERGY] > _FLOOR_DB + above_floor_db
+
+
+def stroke_targets(
+    features: np.ndarray,
+    *,
+    hand_speed: np.ndarray,
+    fps: float,
+    words: Iterable | None = None,
+) -> np.ndarray:
+    """A take's training targets, shape (T,): :func:`stroke_labels` of its frame features.
+
+    Speech is inside its timed ``words`` (:func:`words_speech`), or without them the audio
+    level's rule (:func:`energy_speech`); strokes are the :func:`hand_speed_peaks` of its
+    ``hand_speed`` (N,) at ``fps`` (see :func:`qpg_cli.features.hand_speed`).
+    """
+    n = len(features)
+    speech = energy_speech(features) if words is None else words_speech(words, n)
+    return stroke_labels(n, speech=speech, peaks=hand_speed_peaks(hand_speed, fps=fps))
 
 
 class StrokeNet(nn.Module):
@@ -353,7 +372,7 @@ class StrokeAudioTokenizer:
         Parameters
         ----------
         takes : iterable of (features, labels)
-            Per take, its :func:`frame_features` ``(T, F)`` and :func:`stroke_labels` ``(T,)``.
+            Per take, its :func:`frame_features` ``(T, F)`` and :func:`stroke_targets` ``(T,)``.
         max_frames : int
             Frames kept for training, a uniform sample of every take's frames beyond that (the
             contexts of 400 000 frames take 144 MB).
