@@ -302,16 +302,15 @@ def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
     base_mb = rss_mb("VmRSS")
     arrays = read_arrays(folder, (*TABLE_FIELDS, "q_audio", "q_text"))
     t0 = time.perf_counter()
-    # what qpg match does with a database: prepare the tables, then read the stored symbol index
-    # (k-means tokens) or find the distinct windows (stroke tokens: no index is stored)
+    # what qpg match does with a database: prepare the tables and hand them the stored symbol
+    # index (k-means tokens; stroke tokens have none: the first search finds their distinct
+    # windows)
     tables = SearchTables(**{k: arrays.pop(k) for k in TABLE_FIELDS})
     index = None
     if (folder / "index_cells.npy").exists():
         stored = read_arrays(folder, [f"index_{k}" for k in INDEX_FIELDS])
         index = SymbolIndex.from_arrays({k: stored[f"index_{k}"] for k in INDEX_FIELDS})
         tables.use_index(index)
-    else:
-        tables.distinct_windows  # noqa: B018 (built here, as load_search_tables does)
     prepare = time.perf_counter() - t0
     query = _query(arrays, len(arrays["q_audio"]))
     steps = np.arange(-(-query.n_codes // CODES_PER_STEP)) * CODES_PER_STEP
@@ -623,8 +622,8 @@ def print_size_table(reports: list[dict], seconds: float) -> None:
     print(
         "  share: windows sharing an audio symbol with a query; comp: those compared (2+ equal "
         "pairs);\n  with stroke tokens both are the distinct windows, each compared once;\n  "
-        "prepare: SearchTables() + reading the stored symbol index (k-means tokens) or finding\n"
-        "  the distinct windows (stroke tokens); index: building the symbol index instead\n"
+        "prepare: SearchTables() + reading the stored symbol index (k-means tokens; with stroke\n"
+        "  tokens the first search finds the distinct windows); index: building the index instead\n"
         "  (what a k-means database without /audio/index costs, not counted in prepare);\n"
         "  first: first search (cold caches); search: warm; loop = search - audio - text;\n"
         "  tables: arrays, index and the window strings converted; work: tracemalloc peak of\n"

@@ -77,9 +77,9 @@ def load_search_tables(db: GestureDatabase) -> SearchTables:
         text_vectors=db.text_vectors,
         text_index=db.text_index,
     )
-    # stored by build-db; older files are indexed on first use. Windows of a small alphabet
-    # (the stroke tokenizer's) are compared once per distinct window instead: no index needed.
-    if tables.distinct_windows is None and db.audio_index is not None:
+    # stored by build-db, except for windows of a small alphabet (the stroke tokenizer's), which
+    # the search compares once per distinct window; older files are indexed on first use
+    if db.audio_index is not None:
         try:
             tables.use_index(SymbolIndex.from_arrays(db.audio_index))
         except (KeyError, ValueError) as exc:

@@ -553,19 +553,11 @@ def audio_minima_bulk(
     matches: list[tuple[np.ndarray, np.ndarray]] = [nothing] * len(windows)
     distinct = tables.distinct_windows
     if distinct is not None:
+        # a small alphabet: every query against every distinct window in one call (no union of
+        # candidates to share, so no groups), then every candidate by lookup
         strings, inverse = distinct
-        for lo in range(0, len(windows), AUDIO_GROUP):
-            # a small alphabet: every distinct window once, then every candidate by lookup
-            group = range(lo, min(lo + AUDIO_GROUP, len(windows)))
-            d = cdist(
-                [queries[j] for j in group],
-                strings,
-                scorer=Levenshtein.distance,
-                dtype=np.uint8,
-                workers=-1,
-            )
-            for k, j in enumerate(group):
-                matches[j] = (every, d[k][inverse])
+        d = cdist(queries, strings, scorer=Levenshtein.distance, dtype=np.uint8, workers=-1)
+        matches = [(every, row) for row in d[:, inverse]]
     else:
         for lo in range(0, len(windows), AUDIO_GROUP):
             group = range(lo, min(lo + AUDIO_GROUP, len(windows)))
