@@ -6,40 +6,13 @@ Opt-in (``make claims``, or ``QPG_RUN_CLAIMS=1``): they build the default demo d
 are averaged (:func:`take_seeds`), so that the paired tests compare systems rather than starting
 points. Every claim is a one-sided test at the 5 % level; run with ``-s`` to see the numbers.
 Strokes are scored against the planted beats: the stressed onsets of the pitch-accented words,
-which the audio reveals and the transcript does not (see :mod:`qpg_cli.demo_corpus`). Measured
-on the default database (its audio tokens are the stroke tokenizer's, taught by the training
-takes' hand strokes, :mod:`qpg_cli.models.stroke_tokens`):
+which the audio reveals and the transcript does not (see :mod:`qpg_cli.demo_corpus`).
 
-* strokes land on accented syllables better than with random database segments: 0.505 against
-  0.326, a paired difference of +0.179 ± 0.035 (standard error), ahead on 12 of 12 takes,
-  p = 0.0002. The ceiling, each take's own motion through the VQ-VAE, scores 0.769 (printed);
-* with audio, strokes land better than with text alone: 0.505 against 0.444, +0.061 ± 0.028,
-  ahead on 8 of 12 takes, p = 0.028; audio-only matching (``--no-text``) scores 0.492 (printed).
-  The first run of this test, with one starting position per take, gave 0.493 against 0.451,
-  p = 0.11; the averaging over 3 was adopted after it (as the planted-token test below already
-  did). The margin also depends on the tokenizer's training seed: with the tokenizer alone
-  trained from seeds 1, 2 and 3 instead of 0 (this test otherwise unchanged, measured once, not
-  kept as a test), +0.018, +0.029 and +0.048 (p = 0.18, 0.13, 0.06): not significant at 12
-  takes; audio-only matching beat text-only at every seed (0.492 to 0.496 against 0.444);
-* the planted "big" and "small" gestures appear at their words more often with text: at 27 of
-  71 words against 9 (23 words only with text, 5 only without; sign test p = 0.0005);
-* the search itself uses the audio: with tokens that mark the planted accents exactly
-  (:func:`planted_tokens`, on the database and the query side, everything else the database's
-  own), strokes land better than with text alone, 0.493 against 0.444, +0.049 ± 0.017, ahead on
-  10 of 12 takes, p = 0.007, and audio-only matching scores 0.548.
-
-With the k-means tokens (``qpg build-db --audio-tokens kmeans``, 2 × 320 entries shaped like
-vq-wav2vec's, the default until the stroke tokenizer) the audio claim failed: 0.427 against 0.451
-(one starting position per take), p = 0.85, audio-only 0.396. Those tokens find speech and
-pauses but not the accents, and the edit distance counts only exact symbol matches: the planted
-tokens above with a fifth of the accents missed and a tenth of the unaccented content words
-marked, independently on each side, already lost the margin (0.459 against 0.446, p = 0.32), and
-so did the planted accent group kept beside the learned 320-entry spectral group (0.427). Also
-measured with them and not a win: a corpus three times larger, plain-text transcripts aligned
-to the speech, codebooks of 4 to 48 entries, and thresholded prominence detectors on the frame
-features. A classifier of the frame prosody in context, taught by the planted accents, marks
-the accented syllables' frames at 96 % recall and precision: the audio carries the accents, and
-a tokenizer taught by the motion (which on real data is all there is) gets most of the way.
+The claims: strokes land on accented syllables better than with random database segments, and
+better with audio than with text alone; the planted "big" and "small" gestures appear at their
+words more often with text; with audio tokens that mark the planted accents, audio beats text
+alone (the search uses the input's audio). The numbers measured, the tokenizer-seed dependence
+of the audio margin and the failed attempts with the k-means tokens are in docs/history.md §1.
 """
 
 from __future__ import annotations
@@ -300,7 +273,7 @@ def test_gesture_strokes_follow_accents_with_audio_tokens_that_carry_them(plante
     """The search uses the input's own audio: with accent-bearing tokens, audio beats text alone.
 
     This is the claim of the test above with the tokenizer taken out of the question; it fails
-    if the audio branch is ignored, as the reference's "own audio" path did (algorithm.md §6.7).
+    if the audio branch is ignored, as the reference's "own audio" path did (docs/method.md §6.7).
     """
     p, summary = paired(planted_audio_scores["full"], planted_audio_scores["no-audio"])
     print("planted audio tokens, full vs no-audio:", summary)

@@ -50,7 +50,7 @@ def test_default_model_matches_the_reference_size():
     model = PhaseAutoencoder()
     assert model.config["hidden"] == 15
     n = sum(p.numel() for p in model.parameters())
-    assert round(n / 1e6, 2) == 1.03  # ≈1.0 M parameters (spec §5.2)
+    assert round(n / 1e6, 2) == 1.03  # ≈1.0 M parameters (docs/method.md §5.2)
 
 
 @pytest.mark.parametrize(

@@ -70,7 +70,7 @@ def test_default_model_matches_the_reference_size():
     n_dec = sum(p.numel() for p in model.decoder.parameters())
     assert round(n_enc / 1e6, 1) == 12.6 and round(n_dec / 1e6, 1) == 13.6
     assert model.quantizer.codebook.shape == (512, 512)
-    assert model.encoder_reach() == (197, 204)  # a 402-frame receptive field (spec §2.1)
+    assert model.encoder_reach() == (197, 204)  # a 402-frame receptive field (docs/method.md §2.1)
 
 
 def test_encoder_reach_is_the_true_receptive_field():

@@ -1,7 +1,7 @@
 """Codes → motion: decode a code sequence in one pass and write it into the output skeleton.
 
 The VQ-VAE decoder's receptive field spans several seconds of codes, so the whole utterance is
-decoded in a single call (never code by code or clip by clip, algorithm.md §7). The decoded
+decoded in a single call (never code by code or clip by clip, docs/method.md §7). The decoded
 features are de-normalised, projected to rotations and written in each joint's declared channel
 order into the database's skeleton template (Hips fixed, other joints at their rest values).
 """

@@ -2,15 +2,15 @@
 
 This module knows nothing of files. It turns per-code query features of an utterance (audio-token
 windows and text-context vectors, one per output code) into a sequence of database codes, following
-the clean per-step algorithm of QPGesture (algorithm.md §6.9):
+the clean per-step algorithm of QPGesture (docs/method.md §6):
 
 * each step emits 4 codes (0.533 s); the loop runs continuously over the whole utterance;
 * pose term: rank of the signature distance from the last emitted code (which is masked, so a code
   is never continued by itself) plus 0.05 × the rank of the code's usage (frequent codes favoured);
 * audio term: per code, the minimum Levenshtein distance between the query window and every
   database window of that code; text term: likewise with the cosine distance of context vectors;
-* each modality's winner is the code with the best combined rank; phase guidance (§5.4) picks
-  between the audio and the text winner; the winner's 4-code continuation is emitted.
+* each modality's winner is the code with the best combined rank; phase guidance (docs/method.md
+  §5.4) picks between the audio and the text winner; the winner's 4-code continuation is emitted.
 
 Ties are broken deterministically: sorts are stable, a per-code minimum keeps the first database
 position (take order, then time), and among equal scores the lower code id wins. Scores are kept
@@ -465,7 +465,7 @@ def phase_distance(seed: np.ndarray, head: np.ndarray) -> float:
     -------
     float
         Cosine distance between the two 8-frame windows straddling the junction, shifted by
-        two frames (N_phase 8, N_stride 3; algorithm.md §5.4).
+        two frames (N_phase 8, N_stride 3; docs/method.md §5.4).
     """
     a = np.concatenate([seed[-(PHASE_WINDOW - PHASE_STRIDE) :], head[:PHASE_STRIDE]]).ravel()
     b = np.concatenate([seed[-PHASE_STRIDE:], head[: PHASE_WINDOW - PHASE_STRIDE]]).ravel()

@@ -18,26 +18,15 @@ also holds what both share: the frame features and the per-code windows.
   across unvoiced stretches), the voicing strength, spectral flatness, and the deltas of energy
   and pitch.
 
-This split was chosen by measurement over product quantisation of the same vector (its first and
-second half) and over a static | dynamic split. Fitted on four BEAT takes of one speaker (25 000
-frames, 320 entries) and applied to held-out synthetic speech of another voice with phone labels
-from a forced alignment, two speech frames (more than 50 ms apart) share a symbol 3.9 times more
-often when they are the same phone than when they are not (mean of 4 seeds; 2.7 for the halves,
-2.1 for static | dynamic), and a frame keeps its symbol under a 10-dB level drop plus noise at
-30 dB SNR more often (27.7 % of speech frames, against 25.9 % and 26.4 %). Only symbol equality
-matters to the Levenshtein matcher, so these two rates are what counts. The per-recording
-references (cepstral mean, loud level, median pitch) make tokens of a user's microphone and of
-the corpus comparable.
-
-Tokens describe single 10-ms frames, as vq-wav2vec's do. Pooling the features over one code
-length (a centred 13-frame mean) before quantisation, so that the 11 sparse tokens of a window
-would tile its context, was measured and dropped: on the demo database with 12 held-out takes
-and 4 sets of seeds, hand-speed peaks met stressed-syllable onsets less well with pooled tokens
-(full matching 0.439 against 0.462 unpooled, audio-only matching 0.410 against 0.433).
+This split, and tokens of single 10-ms frames (as vq-wav2vec's) rather than features pooled over
+a code length, were chosen by measurement (docs/history.md §3). The per-recording references
+(cepstral mean, loud level, median pitch) make tokens of a user's microphone and of the corpus
+comparable.
 
 Token ``t`` describes the audio around ``t · 10 ms`` (analysis windows are centred there), so a
 recording of ``S`` samples at 16 kHz gives ``T = S // 160`` tokens: a trailing partial hop is
-dropped, and code ``q`` (8 motion frames at 60 fps, 2/15 s) starts at token ``(q · 40) // 3``.
+dropped, and code ``q`` (8 motion frames at 60 fps, 2/15 s) starts at token ``(q · 40) // 3``
+(docs/method.md §3.1, §3.3, §3.4).
 """
 
 from __future__ import annotations

@@ -1,13 +1,14 @@
 """Periodic autoencoder (PAE): per-frame phase, frequency, amplitude and offset of motion.
 
-The network is the DeepPhase variant of the reference (spec §5.2). A window of pose velocities
-centred on a frame, ``(channels, window)``, goes through two convolutions whose kernels span the
-whole window into ``phases`` latent curves; each curve is described by a sinusoid: frequency
-(power-weighted mean FFT bin), amplitude, offset (FFT) and phase (a learnt Linear + BatchNorm
-giving a 2-D vector, then ``atan2``). The decoder rebuilds the velocity window from those
+The network is the DeepPhase variant of the reference (docs/method.md §5.2). A window of pose
+velocities centred on a frame, ``(channels, window)``, goes through two convolutions whose kernels
+span the whole window into ``phases`` latent curves; each curve is described by a sinusoid:
+frequency (power-weighted mean FFT bin), amplitude, offset (FFT) and phase (a learnt Linear +
+BatchNorm giving a 2-D vector, then ``atan2``). The decoder rebuilds the velocity window from those
 sinusoids alone, which forces the parameters to mean what they say.
 
-Conventions, the same in training and inference (the reference mixes them, spec §10 item 13):
+Conventions, the same in training and inference (the reference mixes them, docs/method.md §11,
+item 17):
 
 - velocity of frame t is ``x_t - x_{t-1}``, and 0 for the first frame of a take;
 - the window of frame i holds the velocities of frames ``i - window//2 … i - window//2 + window-1``
@@ -223,10 +224,8 @@ def pae_macs_per_frame(
     about twice the encoder; a backward pass costs about twice a forward one).
 
     This counts direct convolutions, the reference's cost. :class:`SpectralConv1d` computes the
-    same layers with far fewer operations; measured with :func:`compute_phase` on a 2-core CPU
-    (135 channels, 8 phases), seconds per hour of 60-fps motion: W = 240 ≈ 90–115 (direct
-    convolution ≈ 1,000–1,400), W = 121 ≈ 30–40 (≈ 200–380), W = 61 ≈ 17–21 (≈ 65–135); a
-    training step of 128 windows at W = 240 ≈ 0.16–0.26 s (direct ≈ 1.7–3.2 s).
+    same layers with far fewer operations, about 10× faster measured on a 2-core CPU
+    (docs/history.md §4).
     """
     hidden = max(channels // 9, 1) if hidden is None else hidden
     len1 = window + 1 - window % 2  # conv1 output length

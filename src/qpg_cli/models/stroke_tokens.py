@@ -1,37 +1,17 @@
 """Audio tokens that hear where gesture strokes fall: a prosody classifier taught by the motion.
 
 The matcher compares audio only through symbol *equality* (an edit distance over 11 sparse
-tokens, algorithm.md §3.3), so a token helps gesture timing only if equal tokens mean "a stroke
-is likely here" on both sides. The unsupervised :class:`~qpg_cli.models.audio_tokens.
-KMeansAudioTokenizer` (2 × 320 entries, shaped like vq-wav2vec) tells speech from pauses, but
-its phone-like symbols almost never repeat across speakers' syllables, and on the demo corpus
-its tokens did not make strokes land on the accented syllables any better than text alone
-(measured in ``tests/test_claims.py``). This tokenizer instead learns from the database's own
-takes, where audio and motion are aligned, *which* sounds gestures follow:
-
-- input: per 10-ms frame, the prosody columns of :func:`~qpg_cli.models.audio_tokens.
-  frame_features` (energy, pitch and their deltas, voicing, flatness) plus four local
-  contrasts (energy under its ±0.5 s maximum and mean, pitch over its ±1 s 10th percentile and
-  mean: an accent stands out from its neighbours, not from the whole recording), stacked at
-  the 9 offsets −200, −150, … +200 ms (:func:`prosody_context`);
-- target (:func:`stroke_labels`): 0 outside words, 1 inside a word, 2 inside a word and within
-  100 ms of a hand-speed peak (a local maximum of the faster wrist's speed above the take's 75th
-  percentile, :func:`hand_speed_peaks`);
-- model: :class:`StrokeNet`, one hidden layer of 64 ReLU units, trained with cross-entropy;
-- token: group 0 is 1 in speech (P(pause) < ½) and 0 in pauses; group 1 grades the stroke
-  probability in speech into 3 levels (below 0.3, below 0.6, above), 0 in pauses. So
-  ``entries = 3`` and a window symbol is one of 4 values (plus padding).
-
-Measured on the demo database (``make claims``: 12 held-out takes, 3 starting positions each):
-strokes met the accented onsets at 0.505 with audio and text, against 0.444 with text only
-(p = 0.028) and 0.427 against 0.451 with the k-means tokens. The margin depends on the
-tokenizer's training seed (seeds 1, 2, 3: +0.018, +0.029, +0.048, p = 0.18, 0.13, 0.06), while
-audio-only matching beat text-only at every seed (0.492 to 0.496). Variants measured on a
-prototype (2 positions per take; this design gave 0.496 against 0.446 there, and the planted
-accents themselves as tokens 0.491) and not taken: the argmax class as the token (3 symbols,
-0.476 to 0.478), the spectral columns added to the input (0.490), a ±400 ms context (0.478),
-peaks above the 90th percentile within 50 ms (0.455), levels at P(stroke) quantiles and an
-ensemble of three nets (no better).
+tokens, docs/method.md §3.5), so a token helps gesture timing only if equal tokens mean "a stroke
+is likely here" on both sides. This tokenizer learns that from the database's own takes, where
+audio and motion are aligned: :class:`StrokeNet`, one hidden layer of 64 ReLU units, classifies
+each 10-ms frame's prosody in a ±200 ms context (:func:`prosody_context`) as pause, word, or word
+within 100 ms of a hand-speed peak (:func:`stroke_labels`, :func:`hand_speed_peaks`). Group 0 of a
+token is 1 in speech and 0 in pauses; group 1 grades the stroke probability in speech into 3
+levels (below 0.3, below 0.6, above). So ``entries = 3`` and a window symbol is one of 4 values
+(plus padding). It is the default because the unsupervised
+:class:`~qpg_cli.models.audio_tokens.KMeansAudioTokenizer` did not improve stroke timing on the
+demo corpus and this one did: the design is docs/method.md §3.2, the measurements behind it are
+in docs/history.md §1–§2.
 
 On a corpus where gestures follow no audible cue, the classifier can only learn speech against
 pauses, and the tokens degrade to that; the build reports how many frames each level got.

@@ -1,10 +1,10 @@
 """Gesture VQ-VAE: a one-level temporal VQ-VAE over normalised rotation-matrix motion.
 
-The network follows the Jukebox/Bailando layout of the reference (spec §2.1): 1-D convolutions
-over time, channels first, ``downsample`` stride-2 stages of 2× each, so one code covers
-``2**downsample`` frames (8 by default, 133 ms at 60 fps). The bottleneck is an EMA codebook with a
-dead-code restart (spec §2.2) whose running sums and counts are registered buffers, so a saved
-state resumes training exactly where it stopped.
+The network follows the Jukebox/Bailando layout of the reference (docs/method.md §2.1): 1-D
+convolutions over time, channels first, ``downsample`` stride-2 stages of 2× each, so one code
+covers ``2**downsample`` frames (8 by default, 133 ms at 60 fps). The bottleneck is an EMA codebook
+with a dead-code restart (docs/method.md §2.2) whose running sums and counts are registered buffers,
+so a saved state resumes training exactly where it stopped.
 
 Inputs are normalised motion features, shape ``(T, in_dim)`` per take (``(B, T, in_dim)`` batched),
 ``in_dim = 135`` = 15 joints × a row-major 3×3 rotation matrix.
@@ -12,8 +12,8 @@ Inputs are normalised motion features, shape ``(T, in_dim)`` per take (``(B, T, 
 Differences from the reference, on purpose:
 
 - the loss defaults to the paper's commitment weight β = 0.1 (the reference code uses 0.02);
-- model selection evaluates the validation set *after* each epoch's training pass (spec §10 item
-  21), so the untrained model is never chosen;
+- model selection evaluates the validation set *after* each epoch's training pass
+  (docs/method.md §11, item 22), so the untrained model is never chosen;
 - a restarted dead code also restarts its EMA statistics (sum = the new vector, count = 1), so it
   is not pulled back towards the stale mean it had before;
 - :func:`encode_sequence` encodes a whole take in one pass (overlapping chunks whose margins cover
@@ -169,7 +169,7 @@ class Decoder(nn.Module):
 class EMACodebook(nn.Module):
     """Vector quantiser whose codebook follows an exponential moving average of its assignments.
 
-    Training-mode call, per batch (spec §2.2):
+    Training-mode call, per batch (docs/method.md §2.2):
 
     1. on the very first training call, fill the codebook with random encoder outputs of the batch
        (tiled, plus Gaussian noise of std ``0.01/sqrt(code_dim)``, when the batch has fewer rows
@@ -409,7 +409,7 @@ class GestureVQVAE(nn.Module):
         x : torch.Tensor, shape (B, T, in_dim)
             Normalised motion; T a multiple of ``frames_per_code``.
         beta, alpha_vel, alpha_acc : float
-            Weights of the commitment, velocity and acceleration terms (spec §2.3).
+            Weights of the commitment, velocity and acceleration terms (docs/method.md §2.3).
 
         Returns
         -------
@@ -546,7 +546,7 @@ def rotation_error(
     """Mean over (batch, frame, joint) of the Euclidean norm of the per-joint difference.
 
     With ``joint_dim = 9`` this is the norm of the 3×3 rotation-matrix difference in normalised
-    space, the reference's validation metric (spec §2.4).
+    space, the reference's validation metric (docs/method.md §2.4).
 
     Parameters
     ----------
@@ -636,9 +636,9 @@ def train_vqvae(
 ) -> tuple[GestureVQVAE, list[dict]]:
     """Train a :class:`GestureVQVAE` with Adam and keep the best epoch on validation windows.
 
-    Defaults are the paper's (spec §2.4, §9: lr 1e-4, betas (0.5, 0.98), batch 128, 200 epochs,
-    β 0.1); the reference code's values are lr 3e-5, betas (0.5, 0.999), batch 256, 500 epochs,
-    β 0.02, ``milestones=(100, 200)``.
+    Defaults are the paper's (docs/method.md §9, §11 item 19: lr 1e-4, betas (0.5, 0.98), batch 128,
+    200 epochs, β 0.1); the reference code's values are lr 3e-5, betas (0.5, 0.999), batch 256, 500
+    epochs, β 0.02, ``milestones=(100, 200)``.
 
     Each epoch shuffles the windows (a generator seeded with ``seed``), runs ``N // batch_size``
     full batches (the last partial batch is dropped, as the reference does, unless it is the only
@@ -875,7 +875,7 @@ def code_signatures(
     central: bool = False,
     batch_size: int = 64,
 ) -> np.ndarray:
-    """Per-code mean pose: decode ``[c] * repeat`` and average over time (spec §2.6).
+    """Per-code mean pose: decode ``[c] * repeat`` and average over time (docs/method.md §2.6).
 
     The reference form (``central=False``) averages all ``repeat · frames_per_code`` frames, the
     decoder's zero-padding edge effects included; it defines the reference's pose ranking.
