@@ -111,8 +111,9 @@ def test_database_stores_the_symbol_index_of_its_search(kmeans_db, tmp_path):
     with h5py.File(broken, "a") as f:
         del f["audio/index/offsets"]
         f["audio/index/offsets"] = np.arange(3)
-    with open_database(broken) as db, pytest.raises(DatabaseError, match="audio index"):
-        load_search_tables(db)
+    # refused when the file is opened, before any search (the schema's shape rule A+1)
+    with pytest.raises(DatabaseError, match=r"/audio/index/offsets has shape \(3,\)"):
+        open_database(broken)
 
 
 def test_kmeans_tokens_hear_the_same_word_as_closer_than_different_words(demo_corpus):

@@ -129,7 +129,7 @@ def test_other_output_fps(demo_db, test_take, tmp_path):
     assert abs(motion.num_frames - 150) <= 1 and abs(motion.fps - 30) < 1e-3
     for command in (["match", str(wav), "-o"], ["match-many", str(wav), "-d"]):
         result = run([*command, str(tmp_path / "zero"), "--fps", "0", "--db", str(demo_db)])
-        assert result.exit_code == 2 and "--fps must be positive" in result.output
+        assert result.exit_code == 2 and "fps 0 is outside 1 to 1000" in result.output
         assert not (tmp_path / "zero").exists()
 
 

@@ -17,6 +17,9 @@ Two methods, tried in order:
     found from the frame energy, and the words are laid over them in order, each word inside one
     segment and its length in proportion to its syllable count (vowel groups).
 
+Words over :data:`~qpg_cli.transcript.MAX_WORD_CHARS` letters are never given to pocketsphinx, and
+a transcript of more than :data:`MAX_WORDS_PER_SECOND` words a second of speech is refused.
+
 A transcript that already has times is returned unchanged (method ``"timed"``).
 """
 
@@ -29,7 +32,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from .transcript import Transcript, Word
+from .errors import TranscriptError
+from .transcript import MAX_WORD_CHARS, Transcript, Word
 
 log = logging.getLogger(__name__)
 
@@ -37,6 +41,9 @@ SAMPLE_RATE = 16000
 METHODS = ("timed", "pocketsphinx", "syllable-spread")
 
 _FRAME_RATE = 100  # pocketsphinx segments are counted in 10-ms frames
+# Fast speech has 5 or 6 words a second: far more words than that cannot be this recording's
+# transcript, and pocketsphinx's search grows with the words (20k words: 16 s, then no path).
+MAX_WORDS_PER_SECOND = 10.0
 # Wide beams: with the decoder's defaults the alignment search loses the path on some files.
 _DECODER_ARGS = {"bestpath": False, "beam": 1e-80, "wbeam": 1e-60, "pbeam": 1e-80}
 
@@ -345,7 +352,9 @@ def _pocketsphinx_spans(texts: list[str], wav: np.ndarray) -> list[tuple[float, 
     aligned = []
     for i, t in enumerate(texts):
         try:
-            known = bool(t) and pron.add(t)
+            # a word longer than any word is never given to the decoder: pocketsphinx crashed
+            # (segfault) on freeing a decoder that had been given a 2-MB pronunciation guess
+            known = bool(t) and len(t) <= MAX_WORD_CHARS and pron.add(t)
         except RuntimeError:  # the decoder refused the guess: time the word from its neighbours
             known = False
         if known:
@@ -360,7 +369,12 @@ def _pocketsphinx_spans(texts: list[str], wav: np.ndarray) -> list[tuple[float, 
         decoder.end_utt()
         segments = list(decoder.seg())
     except Exception as exc:
-        raise AlignmentFailed(f"pocketsphinx alignment failed: {exc}") from None
+        # seg() gives None when the search found no path (e.g. text that is not this speech):
+        # say that, not the TypeError it causes
+        log.debug("pocketsphinx: %s: %s", type(exc).__name__, exc)
+        raise AlignmentFailed(
+            "pocketsphinx found no alignment of the words in the speech"
+        ) from None
     found = []
     for s in segments:
         base = re.sub(r"\(\d+\)$", "", s.word)
@@ -515,6 +529,11 @@ def align_transcript(
         The same words with times in seconds (``timed=True``), in order and non-overlapping.
     method : str
         ``"timed"``, ``"pocketsphinx"`` or ``"syllable-spread"`` (see the module docstring).
+
+    Raises
+    ------
+    TranscriptError
+        When there are more than :data:`MAX_WORDS_PER_SECOND` words a second of speech (plus 10).
     """
     if transcript.timed:
         return transcript, "timed"
@@ -529,6 +548,14 @@ def align_transcript(
         wav = resample_audio(wav, orig_sr=sr, sr=SAMPLE_RATE)
     duration = wav.size / SAMPLE_RATE
     texts = [_ascii(w.text) for w in transcript.words]
+    if len(texts) > MAX_WORDS_PER_SECOND * duration + 10:
+        # refused, not spread: 330k words over 20 s took 2 minutes and 1.4 GB to place and embed
+        raise TranscriptError(
+            f"has {len(texts)} words for {duration:.1f} s of speech, more than "
+            f"{MAX_WORDS_PER_SECOND:g} a second, so it is not the transcript of this recording",
+            path=transcript.path,
+            hint="give the recording's own transcript, or none",
+        )
     method = "pocketsphinx"
     try:
         spans = _fill_gaps(_pocketsphinx_spans(texts, wav), duration)

@@ -1,6 +1,6 @@
 """``qpg build-db``: learn the quantizers on a corpus and write one self-contained database.
 
-Stages (algorithm.md §1–§5, §6.1), each resumable after an interruption:
+Stages (docs/method.md §1–§5, §8), each resumable after an interruption:
 
 1. ``features`` — every take's BVH to 60 fps rotation features (parallel over takes), cropped to
    the shorter of motion and audio; normalisation statistics from the training takes.
@@ -14,19 +14,27 @@ Stages (algorithm.md §1–§5, §6.1), each resumable after an interruption:
 Only training takes become searchable; validation takes select models; test takes are recorded
 in ``/takes`` (with their codes, for evaluation) but never searchable.
 
-The build works in ``<db>.partial`` (an HDF5 scratch file that also holds the per-take motion
-features, and the audio features while the audio stage runs, so memory stays bounded by one
-take) and writes the final file under a temporary name that is renamed at the very end: an
-interrupted build never touches an earlier database.
+The build works in the scratch folder ``<db>.partial``: one HDF5 file per finished stage, which
+also holds the per-take motion features (and the audio features while the audio stage runs), so
+memory stays bounded by one take. A finished stage's file is never written again, so a build
+killed at any moment can be resumed (see :class:`_Scratch`). The final file is written fresh
+from the scratch contents under a temporary name that is renamed at the very end: an interrupted
+build never touches an earlier database, and a resumed build gives the same bytes as an
+uninterrupted one. ``<db>.lock`` keeps a second build of the same database out while one runs.
+A build that fails before any stage finished removes its scratch folder; otherwise the error
+says what it kept for ``--resume``.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import logging
 import math
 import os
+import re
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
@@ -42,9 +50,9 @@ from . import __version__
 from .atomic import atomic_path, check_writable
 from .audio import SAMPLE_RATE, load_audio
 from .bvh import BvhMotion, format_hierarchy, read_bvh
-from .corpus import Take, discover_takes, split_takes
+from .corpus import Take, discover_takes, length_mismatch, split_takes
 from .database import FRAMES_PER_CODE, SCHEMA_VERSION, open_database
-from .errors import CorpusError, InputError, QpgError
+from .errors import CorpusError, InputError, OutputError, QpgError, check_seed
 from .features import (
     FEATURE_FPS,
     hand_speed,
@@ -61,6 +69,7 @@ from .models.audio_tokens import (
 )
 from .models.stroke_tokens import StrokeAudioTokenizer, stroke_targets
 from .models.weights import save_module
+from .outputs import check_outputs
 from .rotations import rotation_angle, rotation_project
 from .search import CODES_PER_STEP, SymbolIndex, candidate_windows, to_text_grid
 from .text import MODEL_NAME, SentenceEmbedder, code_contexts, embed_unique
@@ -164,7 +173,7 @@ PRESETS: dict[str, Preset] = {
         pae_stride=8,
         pae_lr=1e-3,
     ),
-    # The paper's hyper-parameters (algorithm.md §2.4, §5.3): a GPU job.
+    # The paper's hyper-parameters (docs/method.md §9): a GPU job.
     "paper": Preset(
         vq_width=512,
         vq_depth=3,
@@ -215,11 +224,12 @@ def corpus_fingerprint(takes: list[Take]) -> str:
     return h.hexdigest()[:16]
 
 
-def _take_features(args: tuple[Take, bool]) -> tuple[np.ndarray, np.ndarray, float]:
+def _take_features(args: tuple[Take, bool]) -> tuple[np.ndarray, np.ndarray, str | None]:
     """Features and hand speed of one take cropped to its audio (and span). Runs in a worker.
 
     The hand speed, shape (n - 1,), is the faster wrist's speed between consecutive feature
-    frames (file units per second): the stroke tokenizer's teacher.
+    frames (file units per second): the stroke tokenizer's teacher. The third value is the
+    warning for audio and motion of different lengths (:func:`~qpg_cli.corpus.length_mismatch`).
     """
     take, compat_euler = args
     torch.set_num_threads(1)
@@ -235,7 +245,8 @@ def _take_features(args: tuple[Take, bool]) -> tuple[np.ndarray, np.ndarray, flo
         if math.isfinite(take.span[1]):  # (start, inf) means "to the end of the take"
             n = min(n, int(round(take.span[1] * FEATURE_FPS)))
     # speed sample i lies between frames i and i + 1: the cropped frames start..n-1 have n-1-start
-    return feats[start:n], speed[start : n - 1].astype(np.float32), audio_seconds
+    mismatch = length_mismatch(take, audio_seconds=audio_seconds, motion_seconds=motion.duration)
+    return feats[start:n], speed[start : n - 1].astype(np.float32), mismatch
 
 
 def _take_audio(take: Take, n_frames: int) -> np.ndarray:
@@ -260,35 +271,297 @@ def _take_words(take: Take, n_frames: int) -> list | None:
     return words_within(transcript.words, start=offset, duration=n_frames / FEATURE_FPS)
 
 
-class _Scratch:
-    """The ``<db>.partial`` scratch file: finished stages, per-take features, tables so far."""
+class _BuildLock:
+    """An exclusive ``flock`` on ``<db>.lock``, held for the whole build.
 
-    def __init__(self, path: Path, config: dict, *, resume: bool) -> None:
+    A second build of the same database fails at once instead of writing into the first one's
+    scratch files (HDF5's own lock is no help: a fresh build replaces the scratch files, which
+    gives it new ones to lock). The system releases the lock when its process dies, however it
+    dies, so a killed build never blocks the next one. The lock is taken on a file of its own
+    because HDF5 takes its own ``flock`` on the files it opens.
+    """
+
+    def __init__(self, path: Path, out_path: Path) -> None:
         self.path = path
-        if path.exists() and resume:
-            self.h5 = h5py.File(path, "a")
-            if self.h5.attrs.get("config", "") != json.dumps(config, sort_keys=True):
-                self.h5.close()
-                raise QpgError(
-                    "cannot resume: the unfinished build used other settings or corpus files",
-                    path=path,
-                    hint="run again without --resume to start over",
-                )
+        for _ in range(100):
+            try:
+                fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+            except OSError as exc:
+                raise OutputError(
+                    f"cannot create the build's lock file {path.name}: {exc.strerror}",
+                    path=out_path,
+                    hint="choose another -o",
+                ) from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.read(fd, 32).decode(errors="replace").strip() or "unknown"
+                os.close(fd)
+                raise OutputError(
+                    f"another build is writing this database (process {holder} holds "
+                    f"{path.name} and works in {out_path.name}.partial)",
+                    path=out_path,
+                    hint="wait for it to finish, or give another -o",
+                ) from None
+            except OSError as exc:  # a file system without locks (ENOLCK)
+                os.close(fd)
+                raise OutputError(
+                    f"cannot lock {path.name}: {exc.strerror}", path=out_path
+                ) from None
+            # A finishing holder removes the file before it lets go: a lock on the removed file
+            # would guard nothing, so lock the file that has the name now instead.
+            mine = os.fstat(fd)
+            with contextlib.suppress(FileNotFoundError):
+                named = os.stat(path)
+                if (named.st_dev, named.st_ino) == (mine.st_dev, mine.st_ino):
+                    break
+            os.close(fd)
         else:
-            if path.exists():
-                path.unlink()
-            self.h5 = h5py.File(path, "w")
-            self.h5.attrs["config"] = json.dumps(config, sort_keys=True)
+            raise OutputError(f"could not take {path.name}: it keeps being replaced", path=out_path)
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())  # named in the second build's error
+        self.fd: int | None = fd
+        self.ident = (mine.st_dev, mine.st_ino)
 
-    def done(self, stage: str) -> bool:
-        return bool(self.h5.attrs.get(f"done:{stage}", False))
+    def release(self) -> None:
+        """Remove the lock file and let go (in that order: see ``__init__``)."""
+        if self.fd is None:
+            return
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
+        os.close(self.fd)
+        self.fd = None
 
-    def mark(self, stage: str) -> None:
-        self.h5.attrs[f"done:{stage}"] = True
-        self.h5.flush()
+
+def _forget_lock(fd: int, ident: tuple[int, int]) -> None:
+    """Close a forked worker's copy of the build lock, so that a worker that outlives a killed
+    build cannot keep the next one out (only the fd that is the lock file: with another start
+    method the number may be any other file)."""
+    with contextlib.suppress(OSError):
+        st = os.fstat(fd)
+        if (st.st_dev, st.st_ino) == ident:
+            os.close(fd)
+
+
+class _Layers:
+    """The scratch files as one tree: the stage being written over the finished stages' files.
+
+    Datasets are looked up in the newest file first; groups and datasets are created and deleted
+    only in the stage being written (the finished files are open read-only).
+    """
+
+    def __init__(self) -> None:
+        self.finished: list[h5py.File] = []
+        self.current: h5py.File | None = None
+
+    def _files(self) -> list[h5py.File]:
+        return ([] if self.current is None else [self.current]) + self.finished[::-1]
+
+    def _writable(self) -> h5py.File:
+        if self.current is None:
+            raise RuntimeError("no build stage is being written")
+        return self.current
+
+    def __getitem__(self, path: str) -> h5py.Dataset | h5py.Group:
+        for f in self._files():
+            if path in f:
+                return f[path]
+        raise KeyError(path)
+
+    def __contains__(self, path: str) -> bool:
+        return any(path in f for f in self._files())
+
+    def __delitem__(self, path: str) -> None:
+        del self._writable()[path]
+
+    def require_group(self, path: str) -> h5py.Group:
+        return self._writable().require_group(path)
+
+    def create_group(self, path: str) -> h5py.Group:
+        return self._writable().create_group(path)
+
+    def names(self, path: str) -> list[str]:
+        """The members of group ``path`` over every file (one stage may add to another's)."""
+        return sorted(
+            {k for f in self._files() if isinstance(f.get(path), h5py.Group) for k in f[path]}
+        )
 
     def close(self) -> None:
+        for f in self._files():
+            f.close()
+        self.finished, self.current = [], None
+
+
+#: Per-take work of a stage that an interruption (Ctrl-C) keeps for ``--resume`` to continue.
+_CONTINUED = {"features": "work/features"}
+_CONFIG = "config.json"
+_SCRATCH_NAMES = re.compile(
+    rf"{re.escape(_CONFIG)}(\.tmp)?|({'|'.join(STAGES)})(\.writing|\.unfinished)?\.h5"
+)
+
+
+class _Scratch:
+    """The ``<db>.partial`` scratch folder of a build, and the lock that keeps it to one build.
+
+    The folder holds ``config.json`` (the settings and corpus fingerprint of the build) and one
+    HDF5 file per finished stage, ``<stage>.h5``, with all that the stage computed (per-take
+    features and codes, models, tables). A stage writes ``<stage>.writing.h5`` and renames it
+    when complete; finished files are only read. A build killed at any moment therefore leaves
+    its finished stages intact, and the next run drops the half-written file (the metadata of an
+    HDF5 file open for writing when its process is killed can point past its end: measured
+    after a SIGKILL in the phase stage, the old single scratch file no longer opened). A features
+    stage stopped by Ctrl-C is closed cleanly as ``features.unfinished.h5``, and ``--resume``
+    continues it from its last take.
+    """
+
+    def __init__(self, out_path: Path, config: dict, *, resume: bool) -> None:
+        self.path = out_path.with_name(out_path.name + ".partial")
+        self.lock = _BuildLock(out_path.with_name(out_path.name + ".lock"), out_path)
+        self.h5 = _Layers()
+        self.stage: str | None = None
+        self.finished: list[str] = []
+        try:
+            self._open(json.dumps(config, sort_keys=True), resume)
+        except BaseException:
+            self.h5.close()
+            self.lock.release()
+            raise
+
+    def _open(self, config: str, resume: bool) -> None:
+        folder = self.path
+        if resume and folder.is_file():
+            raise QpgError(
+                "cannot resume: it is the scratch file of an older qpg, which this one cannot use",
+                path=folder,
+                hint="run again without --resume to start over",
+            )
+        saved = None
+        if resume:
+            with contextlib.suppress(OSError):  # no folder, or one killed before its config
+                saved = (folder / _CONFIG).read_text(encoding="utf-8")
+        if saved is not None and saved != config:
+            raise QpgError(
+                "cannot resume: the unfinished build used other settings or corpus files",
+                path=folder,
+                hint="run again without --resume to start over",
+            )
+        if saved is None:
+            self._remove()
+            folder.mkdir()
+            tmp = folder / f"{_CONFIG}.tmp"
+            tmp.write_text(config, encoding="utf-8")
+            os.replace(tmp, folder / _CONFIG)
+        for name in os.listdir(folder):
+            if name.endswith(".writing.h5"):  # its writer was killed: it cannot be trusted
+                (folder / name).unlink()
+        for stage in STAGES:  # stages run in order: each one's file needs the ones before
+            path = folder / f"{stage}.h5"
+            if not path.exists():
+                break
+            try:
+                self.h5.finished.append(h5py.File(path, "r"))
+            except OSError as exc:
+                raise QpgError(
+                    f"cannot resume: {path.name} does not open ({exc})",
+                    path=folder,
+                    hint="run again without --resume to start over",
+                ) from None
+            self.finished.append(stage)
+
+    def _remove(self) -> None:
+        """Remove the scratch folder, or what else has its name (an older qpg's scratch file);
+        never a folder with files that no build writes."""
+        path = self.path
+        if not path.is_dir() or path.is_symlink():
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()
+            return
+        names = sorted(os.listdir(path))
+        foreign = [n for n in names if not _SCRATCH_NAMES.fullmatch(n)]
+        if foreign:
+            raise OutputError(
+                f"is the name of the build's scratch folder, but holds files no build writes "
+                f"({', '.join(foreign[:3])})",
+                path=path,
+                hint="move them away, or give another -o",
+            )
+        for name in names:
+            (path / name).unlink()
+        path.rmdir()
+
+    def done(self, stage: str) -> bool:
+        """Whether ``stage`` finished in this or an earlier (resumed) run."""
+        return stage in self.finished
+
+    def begin(self, stage: str) -> None:
+        """Open ``stage``'s file for writing (continuing an interrupted one's work)."""
+        writing = self.path / f"{stage}.writing.h5"
+        unfinished = self.path / f"{stage}.unfinished.h5"
+        if unfinished.exists():
+            os.replace(unfinished, writing)
+            self.h5.current = h5py.File(writing, "a")
+        else:
+            self.h5.current = h5py.File(writing, "w")
+        self.stage = stage
+
+    def finish(self) -> None:
+        """Make the stage being written a finished one: close, sync, rename, reopen read-only."""
+        stage, current = self.stage, self.h5.current
+        assert stage is not None and current is not None
+        current.close()
+        self.h5.current, self.stage = None, None
+        writing, done = self.path / f"{stage}.writing.h5", self.path / f"{stage}.h5"
+        fd = os.open(writing, os.O_RDONLY)
+        try:  # on disk before the name says finished: a lost machine leaves no empty stage
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(writing, done)
+        self.h5.finished.append(h5py.File(done, "r"))
+        self.finished.append(stage)
+
+    def abort(self, *, interrupted: bool) -> str | None:
+        """After a failed or interrupted run: keep what ``--resume`` can use, remove the rest.
+
+        Returns what was kept (for the error message), or None when nothing was and the folder
+        is gone. Only an interruption keeps a stage's per-take work: after an error (a broken
+        take), the corpus must change, and with it the fingerprint that ``--resume`` checks.
+        """
+        stage, current = self.stage, self.h5.current
+        partial = 0
+        if current is not None:
+            group = _CONTINUED.get(stage or "")
+            if interrupted and group is not None and group in current:
+                partial = len(current[group])
+            self.h5.current, self.stage = None, None
+            current.close()
+            writing = self.path / f"{stage}.writing.h5"
+            if partial:
+                os.replace(writing, self.path / f"{stage}.unfinished.h5")
+            else:
+                writing.unlink(missing_ok=True)
         self.h5.close()
+        kept = []
+        if self.finished:
+            kept.append(
+                f"the finished stage{'s' * (len(self.finished) > 1)} " + ", ".join(self.finished)
+            )
+        if partial:
+            kept.append(f"the {stage} of {partial} take{'s' * (partial > 1)}")
+        try:
+            if not kept:
+                self._remove()
+        finally:
+            self.lock.release()
+        return " and ".join(kept) or None
+
+    def remove(self) -> None:
+        """After a successful build: remove the scratch folder and let the next build in."""
+        try:
+            self.h5.close()
+            self._remove()
+        finally:
+            self.lock.release()
 
 
 def _progress(total: int, desc: str, enabled: bool) -> tqdm:
@@ -363,6 +636,7 @@ def build_database(
     warn = warn or (lambda msg: log.warning(msg))
     if preset not in PRESETS:
         raise InputError(f"unknown preset {preset!r}", hint=f"choose one of {', '.join(PRESETS)}")
+    check_seed(seed)
     cfg = PRESETS[preset]
     if epochs is not None:
         if epochs < 1:
@@ -379,13 +653,18 @@ def build_database(
     if device not in ("cpu", "cuda"):
         raise InputError(f"unknown device {device!r}", hint="use cpu or cuda")
     out_path = check_writable(out if out is not None else default_output(corpus))
-    scratch_path = check_writable(out_path.with_name(out_path.name + ".partial"))
     corpus = Path(corpus)
     if not corpus.is_dir():
         raise CorpusError("is not a folder", path=corpus, hint="give the corpus root folder")
 
     takes = discover_takes(corpus, speakers=speakers, types=types, warn=warn)
     splits = split_takes(takes, rule=split, warn=warn)
+    # before any training: the database may not be one of the corpus files or the split file
+    check_outputs(
+        {"database": out_path},
+        [("corpus", f) for t in takes for f in (t.bvh, t.wav, t.transcript)]
+        + [("split", split if split not in ("beat", "qpgesture") else None)],
+    )
     if not splits.get("train"):
         raise CorpusError(
             f"no training takes after the {split!r} split "
@@ -418,17 +697,22 @@ def build_database(
     torch.set_flush_denormal(True)
     if device == "cpu":
         torch.set_num_threads(1)
-    scratch = _Scratch(scratch_path, config, resume=resume)
+    scratch = _Scratch(out_path, config, resume=resume)  # takes <db>.lock, or refuses
     try:
         _run_stages(scratch, ordered, cfg, config, report, device, seed, workers, progress, warn)
         _write_final(scratch, out_path, ordered, config)
-    except BaseException:
-        scratch.close()
+    except BaseException as exc:
+        kept = scratch.abort(interrupted=isinstance(exc, KeyboardInterrupt))
+        if kept is not None:
+            note = f"{scratch.path} keeps {kept}: the same command with --resume continues"
+            if isinstance(exc, QpgError):  # its one line says so
+                exc.hint = f"{exc.hint}; {note}" if exc.hint else note
+            else:
+                warn(note)
         raise
     finally:
         torch.set_num_threads(threads)
-    scratch.close()
-    scratch_path.unlink()
+    scratch.remove()
     return report
 
 
@@ -475,7 +759,7 @@ def _replace_dataset(group: h5py.Group, name: str, data: np.ndarray, **kwargs) -
     group.create_dataset(name, data=data, **kwargs)
 
 
-def _store_model(h5: h5py.File, name: str, model: torch.nn.Module, history: list) -> h5py.Group:
+def _store_model(h5: _Layers, name: str, model: torch.nn.Module, history: list) -> h5py.Group:
     """Save a trained model's weights (plain arrays) and training log under ``/models/<name>``."""
     models = h5.require_group("models")
     if name in models:
@@ -522,15 +806,22 @@ def _run_stages(
         bar = _progress(len(todo), "features", progress)
         jobs = [(ordered[i][1], bool(config["compat_euler"])) for i in todo]
         if n_workers > 1 and len(todo) > 1:
-            with ProcessPoolExecutor(max_workers=n_workers) as pool:
+            lock = scratch.lock
+            with ProcessPoolExecutor(
+                max_workers=n_workers, initializer=_forget_lock, initargs=(lock.fd, lock.ident)
+            ) as pool:
                 results: Iterator = pool.map(_take_features, jobs)
-                for i, (f, speed, _) in zip(todo, results, strict=True):
+                for i, (f, speed, mismatch) in zip(todo, results, strict=True):
+                    if mismatch:
+                        warn(f"{mismatch}; the database uses {len(f) / FEATURE_FPS:.3f} s of it")
                     _replace_dataset(g, str(i), f)
                     _replace_dataset(speeds, str(i), speed)
                     bar.update()
         else:
             for i, job in zip(todo, jobs, strict=True):
-                f, speed, _ = _take_features(job)
+                f, speed, mismatch = _take_features(job)
+                if mismatch:
+                    warn(f"{mismatch}; the database uses {len(f) / FEATURE_FPS:.3f} s of it")
                 _replace_dataset(g, str(i), f)
                 _replace_dataset(speeds, str(i), speed)
                 bar.update()
@@ -773,8 +1064,9 @@ def _run_stages(
         if scratch.done(stage):
             log.info("%-8s reused from the unfinished build", stage)
             continue
+        scratch.begin(stage)
         _timed(report, stage, fn)
-        scratch.mark(stage)
+        scratch.finish()
 
 
 @dataclass(frozen=True)
@@ -792,7 +1084,7 @@ class _CodeTables:
     candidates: np.ndarray  # rows with a whole step (4 codes) of their take from there on
 
 
-def _code_tables(h5: h5py.File, ordered: list[tuple[str, Take]]) -> _CodeTables:
+def _code_tables(h5: _Layers, ordered: list[tuple[str, Take]]) -> _CodeTables:
     n = len(ordered)
     codes = [h5[f"work/codes/{i}"][()].astype(np.int16) for i in range(n)]
     n_codes = np.array([len(c) for c in codes], dtype=np.int64)
@@ -820,7 +1112,12 @@ def _code_tables(h5: h5py.File, ordered: list[tuple[str, Take]]) -> _CodeTables:
 def _write_final(
     scratch: _Scratch, out_path: Path, ordered: list[tuple[str, Take]], config: dict
 ) -> None:
-    """Assemble the final database from the scratch file; atomic rename at the end."""
+    """Assemble the final database from the scratch files; atomic rename at the end.
+
+    Every object is written anew from its values (:func:`_copy_fresh`), never copied as an HDF5
+    object: a copy would carry the layout of its scratch object header, which depends on how the
+    build went (a resumed stage, a reopened file), and the same build would give other bytes.
+    """
     h5 = scratch.h5
     tables = _code_tables(h5, ordered)
     first_train = next(t for s, t in ordered if s == "train")
@@ -833,13 +1130,58 @@ def _write_final(
             out.attrs["config"] = json.dumps(config, sort_keys=True)
             _write_takes(out, ordered, tables)
             _write_gesture(out, h5, tables)
-            for group in ("phase", "audio", "text", "models"):
-                h5.copy(h5[group], out, group)
+            for group in ("phase", "audio", "text"):
+                _copy_fresh(h5[group], out, group)
+            models = out.create_group("models")
+            for name in h5.names("models"):  # the VQ-VAE and the PAE, from their stages' files
+                _copy_fresh(h5[f"models/{name}"], models, name)
             _write_audio_index(out, tables)
             _write_skeleton(out, template, source=first_train.stem)
         # Validate before the rename: a database that does not open is never left behind.
         with open_database(tmp):
             pass
+
+
+#: Bytes read and written at a time when a dataset is copied into the final file.
+_COPY_BLOCK = 1 << 24
+
+
+def _copy_fresh(src: h5py.Group | h5py.Dataset, parent: h5py.Group, name: str) -> None:
+    """Write ``src`` as ``parent[name]`` from its values: attributes (by name), then members
+    (by name, recursively) or the data (in row blocks, so memory stays bounded).
+
+    Datasets keep their type, chunks and filters. The result depends only on the values, so
+    the same values give the same bytes however the scratch files were written.
+    """
+    if isinstance(src, h5py.Dataset):
+        dst: h5py.Group | h5py.Dataset = parent.create_dataset(
+            name,
+            shape=src.shape,
+            dtype=src.dtype,
+            chunks=src.chunks,
+            compression=src.compression,
+            compression_opts=src.compression_opts,
+            shuffle=src.shuffle,
+            fletcher32=src.fletcher32,
+            scaleoffset=src.scaleoffset,
+        )
+    else:
+        dst = parent.create_group(name)
+    for key in sorted(src.attrs):
+        attr = src.attrs.get_id(key)
+        dst.attrs.create(key, src.attrs[key], shape=attr.shape, dtype=attr.dtype)
+    if isinstance(src, h5py.Group):
+        for key in sorted(src):
+            _copy_fresh(src[key], dst, key)
+    elif src.ndim == 0:
+        dst[()] = src[()]
+    elif src.size:
+        row = max(src.dtype.itemsize * (src.size // src.shape[0]), 1)
+        step = max(_COPY_BLOCK // row, 1)
+        if src.chunks is not None:  # whole chunks per block: each chunk is compressed once
+            step = max(step // src.chunks[0], 1) * src.chunks[0]
+        for start in range(0, src.shape[0], step):
+            dst[start : start + step] = src[start : start + step]
 
 
 def _write_takes(out: h5py.File, ordered: list[tuple[str, Take]], tables: _CodeTables) -> None:
@@ -858,11 +1200,11 @@ def _write_takes(out: h5py.File, ordered: list[tuple[str, Take]], tables: _CodeT
     tg.create_dataset("codes", data=np.concatenate(tables.codes), compression="gzip", shuffle=True)
 
 
-def _write_gesture(out: h5py.File, h5: h5py.File, tables: _CodeTables) -> None:
+def _write_gesture(out: h5py.File, h5: _Layers, tables: _CodeTables) -> None:
     """``/gesture``: the code tables of the search, over the training takes' rows."""
     gg = out.create_group("gesture")
     for name in ("norm_mean", "norm_std", "signatures", "code_distance", "usage"):
-        h5.copy(h5[f"gesture/{name}"], gg, name)
+        _copy_fresh(h5[f"gesture/{name}"], gg, name)
     for name, data in (
         ("codes", tables.train_codes),
         ("take", tables.take_of_code),

@@ -96,10 +96,8 @@ def inspect(paths: tuple[Path, ...]) -> None:
 def demo_corpus(root: Path, speakers: int, takes: int, seconds: float, seed: int) -> None:
     """Write the synthetic BEAT-layout demo corpus to ROOT."""
     from .demo_corpus import write_demo_corpus
-    from .errors import InputError
 
-    if speakers < 1 or takes < 1 or seconds <= 0:
-        raise InputError("--speakers and --takes must be at least 1 and --seconds positive")
+    # write_demo_corpus checks every range (speakers 1-10, takes 1-110, 3-600 s, the seed)
     stems = write_demo_corpus(root, speakers=speakers, takes=takes, seconds=seconds, seed=seed)
     click.echo(f"wrote {len(stems)} takes ({len(stems) * seconds / 60:.1f} min) to {root}")
 
@@ -189,12 +187,19 @@ def info(db: Path) -> None:
             click.echo(line)
 
 
-def _positive_fps(ctx: click.Context, param: click.Parameter, value: float) -> float:
-    if not value > 0:
-        from .errors import InputError
+def _match_fps(ctx: click.Context, param: click.Parameter, value: float) -> float:
+    # the API's own check, run while parsing: match-many refuses before it opens the database
+    # or makes OUT_DIR, and says it once, not once per recording
+    from .errors import check_range
+    from .match import FPS_RANGE
 
-        raise InputError(f"--fps must be positive, not {value}")
-    return value
+    return check_range(value, "fps", *FPS_RANGE, unit=" frames per second")
+
+
+def _match_seed(ctx: click.Context, param: click.Parameter, value: int) -> int:
+    from .errors import check_seed
+
+    return check_seed(value)
 
 
 def _matching_options(command):
@@ -203,7 +208,13 @@ def _matching_options(command):
         click.option(
             "--db", type=click.Path(path_type=Path), help="Database [$QPG_DB or db/*.h5]."
         ),
-        click.option("--seed", default=0, show_default=True, help="Initial database position."),
+        click.option(
+            "--seed",
+            default=0,
+            show_default=True,
+            callback=_match_seed,
+            help="Initial database position.",
+        ),
         click.option("--no-audio", is_flag=True, help="Ablation: no audio matching."),
         click.option("--no-text", is_flag=True, help="Ablation: no text matching."),
         click.option("--no-phase", is_flag=True, help="Ablation: no phase guidance."),
@@ -211,7 +222,7 @@ def _matching_options(command):
             "--fps",
             default=60.0,
             show_default=True,
-            callback=_positive_fps,
+            callback=_match_fps,
             help="Output frame rate.",
         ),
     )
@@ -244,17 +255,32 @@ def match(
     trace: Path | None,
     render_to: Path | None,
 ) -> None:
-    """Generate gestures for SPEECH (and its TRANSCRIPT) as a BVH file."""
+    """Generate gestures for SPEECH (and its TRANSCRIPT) as a BVH file.
+
+    With -o - the BVH goes to standard output, the summary lines to standard error.
+    """
+    import tempfile
+
+    from .atomic import check_writable
+    from .database import locate_database
     from .match import match_speech
+    from .outputs import STDOUT, check_outputs
 
+    to_stdout = str(out) == STDOUT
+    check_outputs(  # -o - is standard output, the only output that may be "-"
+        {"-o": None if to_stdout else out, "--trace": trace, "--render": render_to},
+        {"SPEECH": speech, "TRANSCRIPT": transcript, "--db": locate_database(db)},
+    )
     if render_to is not None:
-        from .atomic import check_writable
-
         check_writable(render_to)
+    bvh = out
+    if to_stdout:  # stdout gets the finished BVH, copied from a private folder: never a partial one
+        scratch = tempfile.TemporaryDirectory(prefix="qpg-match-")
+        bvh = Path(click.get_current_context().with_resource(scratch)) / "out.bvh"
     report = match_speech(
         speech,
         transcript,
-        out=out,
+        out=bvh,
         db=db,
         seed=seed,
         use_audio=not no_audio,
@@ -264,18 +290,51 @@ def match(
         fps=fps,
         trace=trace,
     )
+    if to_stdout:
+        _copy_to_stdout(bvh, what="the BVH")
     won = [s.winner for s in report.result.steps]
     counts = ", ".join(f"{m} {won.count(m)}" for m in sorted(set(won)))
     click.echo(
-        f"wrote {report.out}: {report.n_frames} frames at {report.fps:g} fps "
-        f"({report.duration:.2f} s; steps won by {counts}) in {report.seconds['total']:.2f} s"
+        f"wrote {'standard output' if to_stdout else report.out}: {report.n_frames} frames at "
+        f"{report.fps:g} fps "
+        f"({report.duration:.2f} s; steps won by {counts}) in {report.seconds['total']:.2f} s",
+        err=to_stdout,
     )
     if render_to is not None:
         from .render import render_video
 
         timed = _words(transcript) if transcript is not None and not no_text else None
-        video = render_video([out], render_to, audio=speech, words=timed, log=lambda m: log.info(m))
-        click.echo(f"wrote {video.path}: {video.frames} frames, {video.duration:.2f} s")
+        video = render_video([bvh], render_to, audio=speech, words=timed, log=lambda m: log.info(m))
+        click.echo(
+            f"wrote {video.path}: {video.frames} frames, {video.duration:.2f} s", err=to_stdout
+        )
+
+
+def _copy_to_stdout(path: Path, *, what: str) -> None:
+    """Copy a finished file to standard output; a failed write (full disk, closed pipe) is one
+    OutputError naming standard output, and nothing is left in Python's buffer to fail again."""
+    import contextlib
+    import os
+
+    from .errors import OutputError
+
+    stream = sys.stdout.buffer
+    try:
+        sys.stdout.flush()  # anything printed before goes first
+        with open(path, "rb") as fh:
+            while chunk := fh.read(1 << 20):
+                stream.write(chunk)
+        stream.flush()
+    except OSError as exc:
+        # what could not be written stays buffered and the interpreter would try again at exit
+        # (a second error): point the descriptor at /dev/null, as Python's docs advise for EPIPE
+        with contextlib.suppress(OSError, ValueError):
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, stream.fileno())
+            os.close(devnull)
+        raise OutputError(
+            f"{what} could not be written: {exc.strerror or exc}", path="standard output"
+        ) from None
 
 
 #: Transcript suffixes ``match-many`` looks for beside each recording, in this order.
@@ -308,8 +367,10 @@ def match_many(
     and the others go on; the exit code is then 2.
     """
     from .atomic import check_writable
+    from .database import locate_database
     from .errors import InputError
     from .match import Matcher
+    from .outputs import check_outputs
 
     stems: dict[str, Path] = {}
     for path in speech:
@@ -319,17 +380,20 @@ def match_many(
                 hint="give recordings with distinct names, or run them in separate folders",
             )
         stems[path.stem] = path
-    for stem in stems:  # every output checked (and OUT_DIR made) before any work
-        check_writable(out_dir / f"{stem}.bvh")
-        if traces:
-            check_writable(out_dir / f"{stem}.json")
+    transcripts: dict[Path, Path | None] = {}
+    for path in speech:
+        found = (path.with_suffix(s) for s in TRANSCRIPT_SUFFIXES)
+        transcripts[path] = None if no_text else next((t for t in found if t.is_file()), None)
+    suffixes = (".bvh", ".json") if traces else (".bvh",)
+    outputs = [out_dir / f"{stem}{ext}" for stem in stems for ext in suffixes]
+    # before any work: no output may be a recording, a transcript or the database
+    check_outputs(outputs, [*speech, *transcripts.values(), locate_database(db)])
+    for output in outputs:  # every output checked (and OUT_DIR made) before any work
+        check_writable(output)
     failed: list[str] = []
     with Matcher(db) as matcher:
         for path in speech:
-            words = None
-            if not no_text:
-                found = (path.with_suffix(s) for s in TRANSCRIPT_SUFFIXES)
-                words = next((t for t in found if t.is_file()), None)
+            words = transcripts[path]
             out = out_dir / f"{path.stem}.bvh"
             try:
                 report = matcher.match(
@@ -345,6 +409,20 @@ def match_many(
                 )
             except QpgError as exc:
                 click.echo(f"error: {exc}", err=True)
+                failed.append(str(path))
+                continue
+            except (RecursionError, MemoryError, ValueError) as exc:
+                # what a parser can still raise on input nobody foresaw: one recording's bad
+                # file must not stop the batch (--debug shows the traceback and stops)
+                if click.get_current_context().obj.get("debug"):
+                    raise
+                detail = (str(exc).splitlines() or [""])[0][:200]
+                source = f"{path} or {words}" if words is not None else str(path)
+                click.echo(
+                    f"error: {path}: cannot be used: {type(exc).__name__}"
+                    f"{': ' + detail if detail else ''} (check {source}; --debug shows where)",
+                    err=True,
+                )
                 failed.append(str(path))
                 continue
             click.echo(
@@ -399,6 +477,11 @@ def render(
 
     if out is None and sheet is None:
         raise InputError("nothing to write", hint="give -o OUT.mp4 and/or --sheet OUT.png")
+    from .outputs import check_outputs
+
+    compared = [("--compare", c) for c in compare]
+    inputs = [("MOTION", motion), *compared, ("--audio", audio), ("--words", words)]
+    check_outputs({"-o": out, "--sheet": sheet}, inputs)
     dims = parse_size(size)
     timed = _words(words)
     if out is not None:
@@ -565,8 +648,11 @@ def eval_summary(results: tuple[Path, ...], system: str, baseline: str, out: Pat
 
     from .atomic import atomic_text, check_writable
     from .evaluate import format_summary, summarize_runs
+    from .outputs import check_outputs
 
     if out is not None:
+        read = [("RESULTS", r / "results.json" if r.is_dir() else r) for r in results]
+        check_outputs({"-o": out}, read)
         check_writable(out)
     summary = summarize_runs(results, system=system, baseline=baseline)
     for line in format_summary(summary):

@@ -32,6 +32,9 @@ SPEECH_HALF_S = 30.0
 CONVERSATION_HALF_S = 300.0
 """Where the official rule cuts a 1-hour speaker's held-out take into an "a" and a "b" half."""
 
+LENGTH_TOLERANCE_S = 1.0
+"""Audio and motion of a take whose lengths differ by more than this are reported."""
+
 _NAME = re.compile(r"^(\d+)_([A-Za-z]+)_(\d+)_(\d+)_(\d+)$")
 _TRANSCRIPT_EXTS = (".tsv", ".json", ".txt")  # in order of preference after .TextGrid
 
@@ -99,6 +102,22 @@ class Take:
         a, b = self.span
         end = "end" if math.isinf(b) else f"{b:g}s"
         return f"{self.stem}[{a:g}s-{end}]"
+
+
+def length_mismatch(take: Take, *, audio_seconds: float, motion_seconds: float) -> str | None:
+    """A warning naming the take and both lengths when they differ by more than
+    :data:`LENGTH_TOLERANCE_S`, else None.
+
+    A build crops every take to the shorter of the two, so a five-minute wav beside a five-second
+    BVH (files of different recordings) would otherwise pass silently as a five-second take.
+    """
+    diff = abs(audio_seconds - motion_seconds)
+    if not diff > LENGTH_TOLERANCE_S:
+        return None
+    return (
+        f"take {take.stem}: audio {audio_seconds:.3f} s vs BVH {motion_seconds:.3f} s, "
+        f"{diff:.3f} s apart (check that they belong together)"
+    )
 
 
 def _sort_key(take: Take) -> tuple:

@@ -19,7 +19,7 @@ Take numbering (:func:`demo_takes`): of ``takes`` takes per speaker, ``round(tak
 least one when ``takes >= 2``) are test takes, numbered 1, 2, ... 8, 65, 73, 81, 87, 95, 103, 111;
 as many (at least one when ``takes >= 3``) are validation takes 57, 58, ... 64, 72, 80, ...; the
 rest are training takes 9, 10, ... 56, 66, ... For 10 takes: test 1, validation 57, training 9-16.
-The official BEAT split of beat-format §4.1 then gives about 10 % test, 10 % validation.
+The official BEAT split (docs/beat-format.md §3) then gives about 10 % test, 10 % validation.
 
 Planted relations (what the tests of the whole project check):
 
@@ -82,8 +82,9 @@ from scipy.special import ndtr
 from .atomic import atomic_path, check_writable
 from .beat_skeleton import beat_skeleton
 from .bvh import BvhMotion, Skeleton, write_bvh
-from .errors import CorpusError
+from .errors import CorpusError, check_seed
 from .kinematics import forward_kinematics, forward_kinematics_rotations
+from .outputs import check_outputs
 from .rotations import euler_to_matrix, matrix_to_euler
 from .transcript import Transcript, Word, write_textgrid
 
@@ -744,6 +745,19 @@ def _vec3(v: np.ndarray) -> tuple[float, float, float]:
 
 
 _MIN_SECONDS = 3.0
+_MAX_SECONDS = 600.0  # a take is held in memory whole while it is made (BEAT's longest: 10 min)
+
+
+def _check_length_and_seed(seconds: float, seed: int) -> None:
+    """Refuse a take length or seed that cannot make a take, before anything is computed."""
+    if not _MIN_SECONDS <= seconds <= _MAX_SECONDS:  # NaN fails too
+        raise CorpusError(
+            f"a demo take lasts {_MIN_SECONDS:g} to {_MAX_SECONDS:g} s, not {seconds}",
+            hint=f"give --seconds between {_MIN_SECONDS:g} and {_MAX_SECONDS:g}",
+        )
+    check_seed(seed)
+
+
 _BEAT_DIRECTION = np.array([0.05, -1.0, 0.25])  # right hand; down and a little forward
 _STROKE_GAP = 0.3
 #: Chance that a content word carries a pitch accent (semantic words always do). Only accented
@@ -773,13 +787,7 @@ def plan_take(
     TakePlan
     """
     spk = demo_speaker(speaker)
-    if not seconds >= _MIN_SECONDS or not math.isfinite(seconds):
-        raise CorpusError(
-            f"a demo take must last at least {_MIN_SECONDS:g} s, got {seconds}",
-            hint="give more seconds",
-        )
-    if seed < 0:
-        raise CorpusError(f"the seed must be a non-negative integer, got {seed}")
+    _check_length_and_seed(seconds, seed)
     rng = _take_rng(spk, take, int(seed), _PLAN)
 
     # Semantic words come in a shuffled cycle every other phrase or so, so that each take
@@ -1458,16 +1466,17 @@ def write_demo_corpus(
             f"cannot make {speakers} demo speakers", hint=f"give 1 to {len(SPEAKERS)}"
         )
     numbers = demo_takes(takes)
-    if not seconds >= _MIN_SECONDS or not math.isfinite(seconds):
-        raise CorpusError(
-            f"a demo take must last at least {_MIN_SECONDS:g} s, got {seconds}",
-            hint="give more seconds",
-        )
-    if seed < 0:
-        raise CorpusError(f"the seed must be a non-negative integer, got {seed}")
+    _check_length_and_seed(seconds, seed)
     root = Path(root)
     if root.exists() and not root.is_dir():
         raise CorpusError("exists and is not a folder", path=root, hint="choose another folder")
+    # every file, before any is written: none may be a folder, a device, a FIFO or a socket
+    check_outputs(
+        root / str(spk.id) / f"{demo_stem(spk, take)}{ext}"
+        for spk in SPEAKERS[:speakers]
+        for take, _split in numbers
+        for ext in (".bvh", ".wav", ".TextGrid")
+    )
     stems: list[Path] = []
     for spk in SPEAKERS[:speakers]:
         folder = root / str(spk.id)

@@ -7,6 +7,7 @@ wrong, in which file, why, and what to do about it.
 
 from __future__ import annotations
 
+from numbers import Integral, Real
 from os import PathLike
 
 
@@ -66,3 +67,37 @@ class DatabaseError(QpgError):
 
 class OutputError(QpgError):
     """An output path cannot be written."""
+
+
+MAX_SEED = 2**32 - 1
+"""The largest seed accepted: every generator qpg seeds (numpy, torch) takes 0 .. 2**32 - 1."""
+
+
+def check_seed(seed: object, *, name: str = "seed") -> int:
+    """The seed as an int, or an :class:`InputError` when no generator would take it.
+
+    Checked where the API receives it, so that a negative or huge ``--seed`` is one line up front,
+    not a ``ValueError`` traceback from numpy deep inside the work.
+    """
+    hint = f"give --{name.replace('_', '-')} a whole number from 0 to {MAX_SEED}, e.g. 0"
+    if isinstance(seed, bool) or not isinstance(seed, Integral):
+        raise InputError(f"{name} {seed!r} is not a whole number", hint=hint)
+    if not 0 <= seed <= MAX_SEED:
+        raise InputError(f"{name} {seed} is outside 0 to {MAX_SEED}", hint=hint)
+    return int(seed)
+
+
+def check_range(value: object, name: str, low: float, high: float, *, unit: str = "") -> float:
+    """``value`` as a float, or an :class:`InputError` when it is not a number in ``[low, high]``.
+
+    NaN fails every comparison, so it is refused too. Used for sizes that are allocated from
+    (a frame rate of 1e9 would ask for tens of GiB before failing).
+    """
+    number = isinstance(value, Real) and not isinstance(value, bool)
+    if not (number and low <= value <= high):  # type: ignore[operator]
+        shown = f"{value:g}" if number else repr(value)
+        raise InputError(
+            f"{name} {shown} is outside {low:g} to {high:g}{unit}",
+            hint=f"give --{name.replace('_', '-')} between {low:g} and {high:g}",
+        )
+    return float(value)  # type: ignore[arg-type]

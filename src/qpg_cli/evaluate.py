@@ -29,7 +29,7 @@ Systems (:data:`SYSTEMS`):
 ``reconstructed``
     The take's own stored codes decoded: the VQ-VAE's error alone (the ceiling of any matching).
 
-Metrics (:mod:`qpg_cli.metrics`, definitions and defaults from metrics.md): joint positions by
+Metrics (:mod:`qpg_cli.metrics`, definitions and defaults in docs/metrics.md): joint positions by
 forward kinematics of the 15 upper-body joints, hip-centred, in cm, at 60 fps. FGD on feature
 space uses a motion autoencoder trained on the database's training motion (the training takes'
 BVHs through the same pipeline) and stored, with the z-score statistics and the joints' mean
@@ -62,7 +62,7 @@ from .atomic import atomic_path, atomic_text, check_writable
 from .audio import SAMPLE_RATE, load_audio
 from .bvh import BvhMotion, Skeleton, read_bvh, write_bvh
 from .database import FRAMES_PER_CODE, GestureDatabase, open_database
-from .errors import CorpusError, DatabaseError, InputError
+from .errors import CorpusError, DatabaseError, InputError, check_seed
 from .features import FEATURE_FPS, UPPER_BODY_JOINTS, joint_positions, motion_fps
 from .metrics import (
     audio_onsets,
@@ -78,6 +78,7 @@ from .metrics import (
     pose_stats,
     speed_histogram,
 )
+from .outputs import check_outputs
 
 if TYPE_CHECKING:
     from .match import Matcher
@@ -308,6 +309,7 @@ def plan_evaluation(
     from .corpus import discover_takes, split_takes
 
     systems = _check_systems(systems)
+    check_seed(seed)
     if split not in ("train", "val", "test"):
         raise InputError(f"unknown split {split!r}", hint="use test, val or train")
     db_path = Path(db)
@@ -444,6 +446,28 @@ def take_prerequisites(plan: EvalPlan, system: str, take: PlanTake) -> list[str]
     return [str(plan.output("gt", take.stem)), plan.database]
 
 
+def _plan_inputs(plan: EvalPlan) -> list[tuple[str, str | None]]:
+    """The database and the corpus files of every take a plan reads."""
+    files = [("database", plan.database)]
+    for take in (*plan.takes, *plan.train):
+        files += [("corpus", take.bvh), ("corpus", take.wav), ("corpus", take.transcript)]
+    return files
+
+
+def _take_files(plan: EvalPlan, system: str, take: PlanTake) -> tuple[list[Path], list]:
+    """What ``run_take`` writes (or removes) for one output, and what it reads."""
+    out = plan.output(system, take.stem)
+    if system == "gt":  # the BVH, the cut audio and one transcript; the other one is removed
+        outputs = [out, *(out.parent / f"{take.stem}{e}" for e in (".wav", ".TextGrid", ".txt"))]
+        inputs = [("corpus", take.bvh), ("corpus", take.wav), ("corpus", take.transcript)]
+    else:
+        outputs = [out, out.with_suffix(".json")]
+        gt = plan.output("gt", take.stem)
+        inputs = [("gt", gt.parent / f"{take.stem}{e}") for e in (".bvh", ".wav", ".TextGrid")]
+        inputs.append(("gt", gt.parent / f"{take.stem}.txt"))
+    return outputs, [("plan", plan.path), ("database", plan.database), *inputs]
+
+
 _MAKE_UNSAFE = set(":%;\n\r\t=")
 
 
@@ -516,6 +540,7 @@ def write_plan(plan: EvalPlan) -> tuple[Path, Path]:
     -------
     plan_path, makefile_path : Path
     """
+    check_outputs({"plan": plan.path, "makefile": plan.makefile}, _plan_inputs(plan))
     check_writable(plan.path)
     text = json.dumps(plan.to_json(), indent=1, sort_keys=True) + "\n"
     makefile = format_makefile(plan)
@@ -749,6 +774,8 @@ def run_take(
             hint=f"the plan runs {', '.join(plan.systems)}",
         )
     take = plan.take(stem)
+    # an -d folder that holds the corpus (or a plan whose paths meet) must not overwrite inputs
+    check_outputs(*_take_files(plan, system, take))
     out = check_writable(plan.output(system, stem))
     if system == "gt":
         _run_gt(plan, take, out)
@@ -854,7 +881,7 @@ def run_plan(
 
 @dataclass(frozen=True)
 class ScoreParams:
-    """Every parameter of the scores (defaults: metrics.md), written into the results.
+    """Every parameter of the scores (defaults: docs/metrics.md §8), written into the results.
 
     Attributes
     ----------
@@ -915,8 +942,9 @@ class ScoreParams:
     def __post_init__(self) -> None:
         if self.bones not in ("reference", "own"):
             raise InputError(f"unknown bones {self.bones!r}", hint="use reference or own")
+        check_seed(self.seed)
         checks = {
-            "fps": self.fps > 0,
+            "fps": 1 <= self.fps <= 1000,  # every take is resampled to it: 1e9 would exhaust memory
             "clip_length": self.clip_length >= 12,
             "clip_stride": self.clip_stride >= 1,
             "min_std": self.min_std > 0,
@@ -940,7 +968,7 @@ class ScoreParams:
             values = ", ".join(f"{k} = {getattr(self, k)}" for k in bad)
             raise InputError(
                 f"invalid score parameter(s): {values}",
-                hint="clip length ≥ 12 frames, at least 2 shifts, positive sizes",
+                hint="fps 1 to 1000, clip length ≥ 12 frames, at least 2 shifts, positive sizes",
             )
 
     def extractor_params(self) -> dict:
@@ -1479,6 +1507,19 @@ def _audio_onsets(
     return out
 
 
+def _system_names(pred_dirs: Sequence[Path], names: Sequence[str] | None = None) -> list[str]:
+    """The systems' names: given, else the folder names (a repeated one is the whole path)."""
+    names = list(names) if names is not None else [p.name or str(p) for p in pred_dirs]
+    if len(names) != len(pred_dirs):
+        raise ValueError("one name per prediction folder")
+    seen: dict[str, int] = {}
+    for i, n in enumerate(names):
+        if n in seen:
+            names[i] = str(pred_dirs[i])
+        seen[n] = i
+    return names
+
+
 def score_folders(
     gt_dir: str | os.PathLike[str],
     pred_dirs: Sequence[str | os.PathLike[str]],
@@ -1536,14 +1577,7 @@ def score_folders(
     pred_dirs = [Path(p) for p in pred_dirs]
     if not pred_dirs:
         raise InputError("no prediction folder to score", hint="give GT_DIR PRED_DIR...")
-    names = list(names) if names is not None else [p.name or str(p) for p in pred_dirs]
-    if len(names) != len(pred_dirs):
-        raise ValueError("one name per prediction folder")
-    seen: dict[str, int] = {}
-    for i, n in enumerate(names):
-        if n in seen:
-            names[i] = str(pred_dirs[i])
-        seen[n] = i
+    names = _system_names(pred_dirs, names)
     warnings: list[str] = []
 
     ref_files = _bvh_files(gt_dir, what="reference folder")
@@ -1833,6 +1867,31 @@ def _safe_name(name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
 
 
+_RESULT_FILES = ("results.json", "results.md", "results.txt")
+
+
+def _check_score_files(
+    out_dir: Path,
+    names: Sequence[str],
+    *,
+    gt_dir: str | os.PathLike[str],
+    pred_dirs: Sequence[str | os.PathLike[str]],
+    audio_dir: str | os.PathLike[str] | None,
+    plan: str | os.PathLike[str] | None = None,
+    extractor: str | os.PathLike[str] | None = None,
+) -> None:
+    """Refuse results, plots or an extractor that would overwrite a scored file or each other."""
+    outputs: list = [("-o", out_dir / n) for n in _RESULT_FILES]
+    outputs += [("-o", out_dir / f"speed_{_safe_name(n)}.png") for n in names]
+    outputs.append(("--extractor", extractor))  # also read, when it matches: not an input here
+    audio = Path(audio_dir if audio_dir is not None else gt_dir)
+    inputs: list = [("GT_DIR", p) for p in sorted(Path(gt_dir).glob("*.bvh"))]
+    inputs += [("PRED_DIR", p) for d in pred_dirs for p in sorted(Path(d).glob("*.bvh"))]
+    inputs += [("--audio-dir", p) for p in sorted(audio.glob("*.wav"))]
+    inputs.append(("--plan", plan))
+    check_outputs(outputs, inputs)
+
+
 def _relative(path: str | None, base: Path) -> str | None:
     if path is None:
         return None
@@ -1849,6 +1908,14 @@ def write_results(result: ScoreResult, out_dir: str | os.PathLike[str]) -> list[
         The files written.
     """
     out_dir = Path(out_dir)
+    systems = result.systems.values()
+    _check_score_files(
+        out_dir,
+        list(result.systems),
+        gt_dir=result.reference["folder"],
+        pred_dirs=[s["folder"] for s in systems],
+        audio_dir=result.reference["audio_folder"],
+    )
     check_writable(out_dir / "results.json")
     data = result.to_json()
     data["reference"] = {
@@ -1886,8 +1953,17 @@ def evaluate(
 
     The FGD extractor is ``OUT/fgd_extractor.h5`` (reused when it matches).
     """
-    run_plan(plan, progress=progress, warn=warn)
     out = Path(plan.out_dir)
+    _check_score_files(  # before any run: the results' names are known from the plan
+        out,
+        list(plan.systems),
+        gt_dir=out / "gt",
+        pred_dirs=[out / s for s in plan.systems],
+        audio_dir=None,
+        plan=plan.path,
+        extractor=out / "fgd_extractor.h5",
+    )
+    run_plan(plan, progress=progress, warn=warn)
     result = score_folders(
         out / "gt",
         [out / s for s in plan.systems],
@@ -1919,11 +1995,21 @@ def score_and_write(
     result : ScoreResult
     written : list of Path
     """
+    plan_file = plan.path if isinstance(plan, EvalPlan) else plan
     if plan is not None and not isinstance(plan, EvalPlan):
         plan = read_plan(plan)
     out = Path(out_dir) if out_dir is not None else Path(gt_dir).resolve().parent
     if extractor is None:
         extractor = (Path(plan.out_dir) if plan is not None else out) / "fgd_extractor.h5"
+    _check_score_files(
+        out,
+        _system_names([Path(p) for p in pred_dirs]),
+        gt_dir=gt_dir,
+        pred_dirs=pred_dirs,
+        audio_dir=audio_dir,
+        plan=plan_file,
+        extractor=extractor,
+    )
     check_writable(out / "results.json")
     result = score_folders(
         gt_dir, pred_dirs, audio_dir=audio_dir, plan=plan, extractor=extractor, params=params

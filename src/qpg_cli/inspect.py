@@ -15,16 +15,18 @@ from pathlib import Path
 
 from .audio import SAMPLE_RATE, audio_info
 from .bvh import Skeleton, parse_hierarchy, read_bvh
-from .corpus import scan_takes, split_takes
+from .corpus import LENGTH_TOLERANCE_S, scan_takes, split_takes
 from .errors import BvhError, InputError, QpgError
 from .transcript import read_transcript
 
 Warn = Callable[[str], None]
 
-LENGTH_TOLERANCE_S = 1.0
-"""Audio and motion of a take whose lengths differ by more than this are reported."""
-
 _MAX_LISTED = 5
+
+AUDIO_SUFFIXES = frozenset(
+    (".wav", ".wave", ".flac", ".mp3", ".ogg", ".oga", ".opus", ".aif", ".aiff", ".aifc", ".au")
+)
+"""Names that claim audio: such a file that does not decode is an audio error, not a transcript."""
 
 
 @dataclass(frozen=True)
@@ -186,7 +188,7 @@ def _inspect_audio(path: Path, out: _Report) -> None:
 
 
 def _inspect_transcript(path: Path, out: _Report) -> None:
-    tr = read_transcript(path)
+    tr = read_transcript(path, warn=out.warning)
     out.add(f"{path}: transcript")
     if tr.timed and tr.words:
         start = min(w.start for w in tr.words)
@@ -210,7 +212,10 @@ def _kind(path: Path) -> str:
     try:
         audio_info(path)
     except QpgError:
-        pass
+        # named like audio but not decodable (a truncated header, text saved as .wav): the
+        # audio error qpg match would give, not a report of it as plain text
+        if path.suffix.lower() in AUDIO_SUFFIXES:
+            raise
     else:
         return "audio"
     utf16 = head.startswith((b"\xff\xfe", b"\xfe\xff"))

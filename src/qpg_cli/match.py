@@ -1,7 +1,7 @@
 """``qpg match``: from a speech recording (and its transcript) to gestures, as BVH.
 
 The input's own audio and text drive the search (the reference's "own audio" path ignored the
-audio, algorithm.md §6.7): the audio goes through the database's own tokenizer, the transcript
+audio, docs/method.md §6.7): the audio goes through the database's own tokenizer, the transcript
 through the same sentence model and context rule as the database. Any length in gives exactly that
 length out: the search runs continuously over the whole utterance, the last partial step is padded
 and the output trimmed to ``round(duration · fps)`` frames.
@@ -26,9 +26,10 @@ from .audio import SAMPLE_RATE, load_audio
 from .bvh import write_bvh
 from .database import FRAMES_PER_CODE, GestureDatabase, locate_database, open_database
 from .decode import decode_motion, load_vqvae
-from .errors import DatabaseError
+from .errors import DatabaseError, check_range, check_seed
 from .features import FEATURE_FPS
 from .models.audio_tokens import AudioTokenizer, audio_windows, tokenizer_from_arrays
+from .outputs import check_outputs
 from .search import (
     ENGINES,
     Query,
@@ -44,6 +45,9 @@ from .transcript import Transcript, read_transcript
 log = logging.getLogger("qpg")
 
 CODE_SECONDS = FRAMES_PER_CODE / FEATURE_FPS
+
+FPS_RANGE = (1.0, 1000.0)
+"""Output frame rates accepted: the decoded motion is allocated at this rate."""
 
 
 @dataclass
@@ -94,7 +98,11 @@ def load_search_tables(db: GestureDatabase) -> SearchTables:
 def load_tokenizer(db: GestureDatabase) -> AudioTokenizer:
     """The database's audio tokenizer."""
     g = db.h5["audio/tokenizer"]
-    return tokenizer_from_arrays(str(g.attrs["name"]), {k: g[k][()] for k in g})
+    try:
+        return tokenizer_from_arrays(str(g.attrs["name"]), {k: g[k][()] for k in g})
+    except DatabaseError as exc:  # the tokenizer's own checks do not know which file it is in
+        message = f"/audio/tokenizer: {exc.message}"
+        raise DatabaseError(message, path=db.path, hint=exc.hint) from None
 
 
 def speech_query(
@@ -183,7 +191,8 @@ def match_speech(
         TextGrid, TSV or gentle JSON with word times, or plain text (aligned to the speech).
         Without it the text branch is off.
     out : path
-        The BVH to write (atomically; checked for writability before any work).
+        The BVH to write (atomically; checked before any work: writable, a regular file or a
+        new name, and neither an input nor ``trace``, also through links or ``..``).
     db : path, optional
         The database; else ``$QPG_DB``, else the only ``*.h5`` in ``./db/``.
     seed : int
@@ -205,7 +214,9 @@ def match_speech(
     Matcher : the same for many recordings, with the database and models loaded once.
     """
     # checked before the database is opened (Matcher.match checks again, for its own callers)
-    _check_options(engine, fps)
+    _check_options(engine, fps, seed)
+    db = locate_database(db)
+    _check_match_outputs(out, trace, speech=speech, transcript=transcript, db=db)
     out = check_writable(out)
     if trace is not None:
         trace = check_writable(trace)
@@ -225,11 +236,26 @@ def match_speech(
         )
 
 
-def _check_options(engine: str, fps: float) -> None:
+def _check_match_outputs(
+    out: str | os.PathLike[str],
+    trace: str | os.PathLike[str] | None,
+    *,
+    speech: str | os.PathLike[str],
+    transcript: str | os.PathLike[str] | None,
+    db: str | os.PathLike[str],
+) -> None:
+    """Refuse a BVH or trace that is the recording, the transcript, the database or each other."""
+    check_outputs(
+        {"BVH": out, "trace": trace},
+        {"speech": speech, "transcript": transcript, "database": db},
+    )
+
+
+def _check_options(engine: str, fps: float, seed: int) -> None:
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}")
-    if not fps > 0:
-        raise ValueError("fps must be positive")
+    check_range(fps, "fps", *FPS_RANGE, unit=" frames per second")
+    check_seed(seed)
 
 
 class Matcher:
@@ -286,7 +312,10 @@ class Matcher:
     ) -> MatchReport:
         """Generate gestures for one recording; the arguments are those of :func:`match_speech`."""
         warn = warn or (lambda msg: log.warning(msg))
-        _check_options(engine, fps)
+        _check_options(engine, fps, seed)
+        _check_match_outputs(
+            out, trace, speech=speech, transcript=transcript, db=self.database.path
+        )
         out = check_writable(out)
         if trace is not None:
             trace = check_writable(trace)
@@ -301,7 +330,7 @@ class Matcher:
         words = None
         if transcript is not None and use_text:
             t1 = time.perf_counter()
-            words = read_transcript(transcript)
+            words = read_transcript(transcript, warn=lambda m: (warn(m), warnings.append(m)))
             words, aligner = align_transcript(words, wav, sr=SAMPLE_RATE)
             words, dropped = words.clip(duration)
             if dropped:

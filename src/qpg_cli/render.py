@@ -43,6 +43,7 @@ from .bvh import BvhMotion, read_bvh
 from .errors import BvhError, InputError, OutputError, QpgError
 from .features import UPPER_BODY_JOINTS, local_rotations, motion_fps
 from .kinematics import end_site_positions, forward_kinematics, forward_kinematics_rotations
+from .outputs import check_outputs
 
 #: Default video frame size (width, height) in pixels.
 VIDEO_SIZE = (960, 540)
@@ -1020,9 +1021,7 @@ def _output_check(out: Path, *, gif: bool, inputs: Sequence[Path]) -> bool:
             path=out,
             hint="name it .mp4, or .gif for an animated GIF",
         )
-    resolved = out.resolve()
-    if any(resolved == p.resolve() for p in inputs):
-        raise OutputError("is also an input file; it would be overwritten", path=out)
+    check_outputs([out], inputs)  # not an input (links and .. included), not a device
     check_writable(out)
     return gif
 
@@ -1251,8 +1250,7 @@ def render_sheet(
         check_writable(out)  # raises: is a folder
     if out.suffix.lower() != ".png":
         raise OutputError("a contact sheet is a PNG image: name it .png", path=out)
-    if out.resolve() == path.resolve():
-        raise OutputError("is also the input file; it would be overwritten", path=out)
+    check_outputs([out], [path])  # not the input (links and .. included), not a device
     check_writable(out)
     word_list = _words_clean(words, log=say)
     figure_cls, canvas_cls = _mpl()

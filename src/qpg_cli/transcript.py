@@ -14,10 +14,11 @@ The format is recognised from the content, never from the extension:
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import re
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -28,6 +29,15 @@ FORMATS = ("textgrid-long", "textgrid-short", "tsv", "gentle-json", "plain")
 """Values of :attr:`Transcript.format`."""
 
 WORDS_TIER = "words"
+
+MAX_WORD_CHARS = 100
+"""Longer runs of letters are refused: no language has such words (English's longest has 45
+letters), and the aligner's pronunciation guesses grow with the word's length."""
+
+MAX_TRANSCRIPT_BYTES = 64 * 2**20
+"""Larger files are refused before they are read (a one-hour BEAT TextGrid has under 1 MB)."""
+
+Warn = Callable[[str], None]
 
 
 @dataclass(frozen=True)
@@ -106,6 +116,14 @@ def _read_text(path: Path) -> str:
     if path.is_dir():
         raise TranscriptError("is a folder, expected a transcript file", path=path)
     try:
+        size = path.stat().st_size
+        if size > MAX_TRANSCRIPT_BYTES:
+            raise TranscriptError(
+                f"is {size / 2**20:.0f} MiB, too large for a transcript "
+                f"(at most {MAX_TRANSCRIPT_BYTES // 2**20} MiB)",
+                path=path,
+                hint="give the words of one recording",
+            )
         raw = path.read_bytes()
     except OSError as exc:
         raise TranscriptError(f"cannot be read: {exc.strerror}", path=path) from None
@@ -145,6 +163,8 @@ def _check_span(start: float, end: float, where: str, path: Path) -> None:
 
 
 # --- Praat TextGrid -----------------------------------------------------------------------------
+
+_OVERLAP_S = 1e-6  # float rounding in generated files is no overlap
 
 _TG_TOKEN = re.compile(
     r'"(?P<str>(?:[^"]|"")*)"'  # a string; "" is an escaped quote
@@ -215,7 +235,7 @@ class _TgValues:
         return str(self._take("flag", what))
 
 
-def _parse_textgrid(text: str, path: Path) -> tuple[list[Word], str]:
+def _parse_textgrid(text: str, path: Path, warn: Warn) -> tuple[list[Word], str]:
     fmt = "textgrid-long" if re.search(r"^\s*xmin\s*=", text, re.MULTILINE) else "textgrid-short"
     vals = _TgValues(text, path)
     vals.string("the file type")
@@ -272,6 +292,16 @@ def _parse_textgrid(text: str, path: Path) -> tuple[list[Word], str]:
         _check_span(start, end, f"interval {i + 1} of tier {chosen!r}", path)
         if label.strip():  # empty intervals are silence
             words.append(Word(start, end, " ".join(label.split())))
+    # Praat keeps a tier's intervals end to end; overlapping ones mean a hand-edited or generated
+    # file whose words may be misplaced, which would otherwise pass without a word
+    overlaps = [i for i in range(1, len(entries)) if entries[i][0] < entries[i - 1][1] - _OVERLAP_S]
+    if overlaps:
+        i = overlaps[0]
+        warn(
+            f"{path}: {len(overlaps)} interval(s) of tier {chosen!r} overlap the one before "
+            f"(first: interval {i + 1} starts at {entries[i][0]:g} s, before interval {i} ends "
+            f"at {entries[i - 1][1]:g} s); the words are used in start order"
+        )
     return words, fmt
 
 
@@ -334,12 +364,21 @@ def _parse_table(lines: list[str], path: Path) -> list[Word]:
 # --- gentle JSON --------------------------------------------------------------------------------
 
 
-def _parse_gentle(text: str, path: Path) -> list[Word]:
+def _is_time(value: object) -> bool:
+    # JSON's true/false arrive as Python bools, which are ints: they are no times
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _parse_gentle(text: str, path: Path, warn: Warn) -> list[Word]:
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise TranscriptError(
             f"is not valid JSON (line {exc.lineno}: {exc.msg})", path=path
+        ) from None
+    except RecursionError:  # json's decoder recurses once per nesting level
+        raise TranscriptError(
+            "is JSON nested too deeply to be a gentle alignment", path=path
         ) from None
     if isinstance(data, dict) and "frames" in data and "names" in data:
         raise TranscriptError(
@@ -353,6 +392,7 @@ def _parse_gentle(text: str, path: Path) -> list[Word]:
         )
     # (text, start, end) with None times for the words gentle could not align.
     entries: list[tuple[str, float | None, float | None]] = []
+    untimed: list[str] = []  # words whose times are missing or not numbers
     for i, item in enumerate(data["words"]):
         if not isinstance(item, dict):
             raise TranscriptError(f"words[{i}] is not an object", path=path)
@@ -367,14 +407,25 @@ def _parse_gentle(text: str, path: Path) -> list[Word]:
         start, end = item.get("start"), item.get("end")
         aligned = case in (None, "success") and start is not None and end is not None
         if aligned:
-            if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (start, end)):
+            if not (_is_time(start) and _is_time(end)):
                 raise TranscriptError(
                     f"words[{i}] ({label!r}): cannot parse start/end {start!r}, {end!r}", path=path
                 )
             _check_span(float(start), float(end), f"words[{i}] ({label!r})", path)
             entries.append((" ".join(label.split()), float(start), float(end)))
         else:
+            # gentle gives an unaligned word no times at all; a success without both, or times
+            # that are no numbers, are a damaged file: say so, rather than fill them in silently
+            if case in (None, "success") or any(
+                v is not None and not _is_time(v) for v in (start, end)
+            ):
+                untimed.append(f"words[{i}] ({label!r}): start {start!r}, end {end!r}")
             entries.append((" ".join(label.split()), None, None))
+    if untimed:
+        warn(
+            f"{path}: {len(untimed)} word(s) have no numeric start and end, so they are timed "
+            f"from their neighbours or dropped (first: {untimed[0]})"
+        )
     words: list[Word] = []
     i = 0
     while i < len(entries):
@@ -443,7 +494,21 @@ def sniff_transcript(text: str) -> str | None:
     return "plain"
 
 
-def read_transcript(path: str | os.PathLike[str]) -> Transcript:
+def _check_word_lengths(words: list[Word], path: Path) -> None:
+    """Refuse a "word" no language has: a sign of a file that is no transcript (or lost its
+    spaces), which would otherwise reach the aligner and the sentence model."""
+    for k, w in enumerate(words):
+        longest = max(w.text.split(), key=len, default="")
+        if len(longest) > MAX_WORD_CHARS:
+            raise TranscriptError(
+                f"word {k + 1} ({longest[:20]!r}...) is {len(longest)} characters long, more "
+                f"than a word can be ({MAX_WORD_CHARS} at most), so this is not a transcript",
+                path=path,
+                hint="give the words of the recording, separated by spaces",
+            )
+
+
+def read_transcript(path: str | os.PathLike[str], *, warn: Warn | None = None) -> Transcript:
     """Read a transcript, recognising its format from the content.
 
     Parameters
@@ -452,6 +517,9 @@ def read_transcript(path: str | os.PathLike[str]) -> Transcript:
         A Praat TextGrid (long or short text format; the tier named ``words`` is used, empty
         intervals are silence), a ``start end word`` table (tab- or space-separated, one word per
         line, an optional header line), gentle's JSON output, or plain text.
+    warn : callable, optional
+        Receives one line per doubtful but usable content: TextGrid intervals that overlap,
+        gentle words without numeric times. Default: a warning on the ``qpg`` logger.
 
     Returns
     -------
@@ -473,8 +541,12 @@ def read_transcript(path: str | os.PathLike[str]) -> Transcript:
     TranscriptError
         When the file is missing or unreadable, a TextGrid has no ``words`` tier (the message
         names the tiers found), a time cannot be parsed, is negative, or a word ends before it
-        starts, or the file is another BEAT annotation (facial JSON, semantic table).
+        starts, or the file is another BEAT annotation (facial JSON, semantic table); when a
+        word is longer than :data:`MAX_WORD_CHARS` or the file larger than
+        :data:`MAX_TRANSCRIPT_BYTES` (not a transcript), or JSON is nested too deeply.
     """
+    if warn is None:
+        warn = logging.getLogger("qpg").warning
     path = Path(path)
     text = _read_text(path)
     if not text.strip():
@@ -500,13 +572,15 @@ def read_transcript(path: str | os.PathLike[str]) -> Transcript:
         )
     if fmt == "plain":
         untimed = [Word(math.nan, math.nan, w) for w in plain_words(text)]
+        _check_word_lengths(untimed, path)
         return Transcript(tuple(untimed), timed=False, format="plain", path=str(path))
     if fmt == "gentle-json":
-        words = _parse_gentle(text, path)
+        words = _parse_gentle(text, path, warn)
     elif fmt == "tsv":
         words = _parse_table(text.splitlines(), path)
     else:
-        words, fmt = _parse_textgrid(text, path)
+        words, fmt = _parse_textgrid(text, path, warn)
+    _check_word_lengths(words, path)
     words.sort(key=lambda w: w.start)  # stable: equal starts keep the file's order
     return Transcript(tuple(words), timed=True, format=fmt, path=str(path))
 

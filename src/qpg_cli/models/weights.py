@@ -8,9 +8,9 @@ A saved module is one HDF5 group:
 - attribute ``class``: the module's class name;
 - attribute ``config``: the constructor keyword arguments as JSON.
 
-Loading builds ``cls(**config)`` and copies every array in after checking names and shapes, so a
-truncated or foreign file fails with a :class:`~qpg_cli.errors.DatabaseError` that names the
-group, never with a half-loaded model.
+Loading builds ``cls(**config)`` and copies every array in after checking names, shapes and
+types, so a truncated or foreign file fails with a :class:`~qpg_cli.errors.DatabaseError` that
+names the group, never with a half-loaded model.
 """
 
 from __future__ import annotations
@@ -69,7 +69,9 @@ def load_module(group: h5py.Group, cls: type[M]) -> M:
     ------
     DatabaseError
         When the group has no or invalid ``config``, was saved from another class, lacks an
-        entry, holds an unexpected one, or holds one of the wrong shape or a non-finite value.
+        entry, holds an unexpected one, links one to another file, or holds one of the wrong
+        shape or type (float32 for floating entries, int64 for the others, as saved) or with a
+        non-finite value.
     """
     where = f"{group.file.filename}:{group.name}"
     hint = "rebuild the database"
@@ -88,7 +90,18 @@ def load_module(group: h5py.Group, cls: type[M]) -> M:
     except (TypeError, ValueError) as exc:
         raise DatabaseError(f"invalid model configuration: {exc}", path=where, hint=hint) from None
     expected = module.state_dict()
-    present = {key for key, item in group.items() if isinstance(item, h5py.Dataset)}
+    present = set()
+    for key in group:
+        link = group.get(key, getlink=True)
+        if isinstance(link, h5py.ExternalLink):
+            raise DatabaseError(
+                f"weights '{key}' are a link to {link.path} in another file, {link.filename}",
+                path=where,
+                hint=hint,
+            )
+        # get, not items(): a dangling soft link reads as absent, not as a KeyError
+        if isinstance(group.get(key), h5py.Dataset):
+            present.add(key)
     missing = sorted(set(expected) - present)
     if missing:
         more = f" and {len(missing) - 1} more" if len(missing) > 1 else ""
@@ -103,10 +116,18 @@ def load_module(group: h5py.Group, cls: type[M]) -> M:
     state = {}
     for key, target in expected.items():
         dataset = group[key]
-        if tuple(dataset.shape) != tuple(target.shape):
+        if dataset.shape is None or tuple(dataset.shape) != tuple(target.shape):
             raise DatabaseError(
                 f"weights '{key}' have shape {tuple(dataset.shape)}, "
                 f"expected {tuple(target.shape)}",
+                path=where,
+                hint=hint,
+            )
+        # the types save_module writes: a float64 or int32 entry is not one of its files
+        stored = np.dtype(np.float32 if target.is_floating_point() else np.int64)
+        if dataset.dtype != stored:
+            raise DatabaseError(
+                f"weights '{key}' are of type {dataset.dtype}, expected {stored}",
                 path=where,
                 hint=hint,
             )
@@ -116,10 +137,6 @@ def load_module(group: h5py.Group, cls: type[M]) -> M:
             raise DatabaseError(
                 f"weights '{key}' cannot be read: {exc}", path=where, hint=hint
             ) from None
-        if array.dtype.kind not in "fiub":
-            raise DatabaseError(
-                f"weights '{key}' are of type {array.dtype}, expected numbers", path=where
-            )
         if array.dtype.kind == "f" and not np.isfinite(array).all():
             raise DatabaseError(f"weights '{key}' hold non-finite values", path=where, hint=hint)
         state[key] = torch.from_numpy(np.array(array)).to(target.dtype)

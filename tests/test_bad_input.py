@@ -1,0 +1,301 @@
+"""Bad input a user can give: one line, exit code 2, no traceback; doubtful input: a warning.
+
+Covers issue 13's "bad input" cases: a huge one-word transcript (pocketsphinx used to segfault),
+deeply nested JSON, out-of-range seeds and frame rates (CLI and Python API alike), undecodable
+files named like audio in ``qpg inspect``, and the warnings for overlapping TextGrid intervals,
+gentle words without numeric times and takes whose audio and BVH lengths differ.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import soundfile as sf
+from click.testing import CliRunner
+
+from qpg_cli.audio import load_audio
+from qpg_cli.beat_skeleton import beat_skeleton
+from qpg_cli.bvh import BvhMotion, write_bvh
+from qpg_cli.cli import main
+from qpg_cli.errors import AudioError, InputError
+from qpg_cli.transcript import read_transcript
+
+QPG = [sys.executable, "-c", "from qpg_cli.cli import main; main()"]
+
+
+def invoke(*args: object):
+    return CliRunner().invoke(main, [str(a) for a in args])
+
+
+def assert_one_error_line(result, *expected: str) -> str:
+    """Exit code 2 and exactly one line, ``error: ...``, holding every expected text."""
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output
+    lines = result.output.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.output
+    for text in expected:
+        assert text in lines[0], lines[0]
+    return lines[0]
+
+
+def _speech(path: Path, seconds: float, rng: np.random.Generator) -> Path:
+    """Noise bursts of 0.5 s with pauses between them: something an aligner can place words in."""
+    n = int(seconds * 16000)
+    bursts = (np.arange(n) // 8000) % 2
+    sf.write(path, 0.1 * rng.standard_normal(n) * bursts, 16000, subtype="PCM_16")
+    return path
+
+
+@pytest.fixture
+def clip(demo_corpus: Path, tmp_path: Path) -> Path:
+    """Three seconds of a demo take's speech, as a recording of its own."""
+    wav = sorted(demo_corpus.rglob("*.wav"))[0]
+    out = tmp_path / "clip.wav"
+    sf.write(out, load_audio(wav)[: 3 * 16000], 16000)
+    return out
+
+
+# --- transcripts and alignment ------------------------------------------------------------------
+
+
+def test_match_refuses_a_two_megabyte_single_word_transcript(demo_db, clip, tmp_path):
+    words = tmp_path / "words.txt"
+    words.write_text("a" * 2_000_000)
+    out = tmp_path / "out.bvh"
+    # a real process: the crash this guards against was a segfault (exit 139), not an exception
+    res = subprocess.run(
+        [*QPG, "match", clip, words, "--db", demo_db, "-o", out],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {words}: word 1 "), res.stderr
+    assert "2000000 characters" in lines[0] and "NoneType" not in res.stderr
+    assert not out.exists()
+
+
+def test_aligner_never_gives_a_huge_word_to_pocketsphinx(tmp_path, rng):
+    """Python callers can build a Transcript with any word: the aligner falls back, cleanly."""
+    wav = _speech(tmp_path / "s.wav", 3.0, rng)
+    script = (
+        "import sys, math\n"
+        "from qpg_cli.align import align_transcript\n"
+        "from qpg_cli.audio import load_audio\n"
+        "from qpg_cli.transcript import Transcript, Word\n"
+        "words = (Word(math.nan, math.nan, 'a' * 2_000_000), Word(math.nan, math.nan, 'hello'))\n"
+        "wav = load_audio(sys.argv[1])\n"
+        "out, method = align_transcript(Transcript(words, False, 'plain'), wav)\n"
+        "print(method, out.timed, len(out.words), out.words[-1].end <= 3.0)\n"
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", script, wav], capture_output=True, text=True, timeout=600
+    )
+    assert res.returncode == 0, res.stderr  # no segfault
+    assert res.stdout.split()[1:] == ["True", "2", "True"], res.stdout
+    assert "NoneType" not in res.stderr  # no internal message in the fallback's warning
+
+
+def test_match_refuses_far_more_words_than_the_speech_holds(demo_db, clip, tmp_path):
+    words = tmp_path / "words.txt"
+    words.write_text("hello big world " * 200)  # 600 words for 3 s of speech
+    out = tmp_path / "out.bvh"
+    result = invoke("match", clip, words, "--db", demo_db, "-o", out)
+    assert_one_error_line(result, f"{words}: has 600 words for 3.0 s of speech, more than 10")
+    assert not out.exists()
+
+
+def test_deeply_nested_json_transcript_is_one_line(tmp_path):
+    deep = tmp_path / "deep.json"
+    deep.write_text('{"words": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    assert_one_error_line(invoke("inspect", deep), f"{deep}: is JSON nested too deeply")
+
+
+def test_match_many_reports_a_deep_json_and_goes_on(demo_db, clip, tmp_path):
+    clips = tmp_path / "clips"
+    clips.mkdir()
+    bad, good = clips / "a.wav", clips / "b.wav"
+    bad.write_bytes(clip.read_bytes())
+    good.write_bytes(clip.read_bytes())
+    (clips / "a.json").write_text('{"words": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    out = tmp_path / "out"
+    result = invoke("match-many", bad, good, "-d", out, "--db", demo_db)
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output
+    errors = [ln for ln in result.stderr.splitlines() if ln.startswith("error: ")]
+    assert (
+        errors[0]
+        == f"error: {clips / 'a.json'}: is JSON nested too deeply to be a gentle alignment"
+    )
+    assert errors[1].startswith("error: 1 of 2 recordings failed") and len(errors) == 2
+    assert (out / "b.bvh").is_file() and not (out / "a.bvh").exists()  # the batch went on
+
+
+def test_textgrid_with_overlapping_intervals_warns(tmp_path):
+    grid = tmp_path / "words.TextGrid"
+    intervals = [(0.0, 1.5, "hello"), (1.2, 2.0, "big"), (2.0, 3.0, "")]
+    lines = [
+        'File type = "ooTextFile"', 'Object class = "TextGrid"', "", "xmin = 0", "xmax = 3",
+        "tiers? <exists>", "size = 1", "item []:", "    item [1]:",
+        '        class = "IntervalTier"', '        name = "words"', "        xmin = 0",
+        "        xmax = 3", f"        intervals: size = {len(intervals)}",
+    ]  # fmt: skip
+    for i, (a, b, text) in enumerate(intervals, start=1):
+        lines += [f"        intervals [{i}]:", f"xmin = {a}", f"xmax = {b}", f'text = "{text}"']
+    grid.write_text("\n".join(lines) + "\n")
+    result = invoke("inspect", grid)
+    assert result.exit_code == 0, result.output
+    assert (
+        f"warning: {grid}: 1 interval(s) of tier 'words' overlap the one before (first: "
+        "interval 2 starts at 1.2 s, before interval 1 ends at 1.5 s)"
+    ) in result.stderr
+    # the Python API tells its warn callable
+    told: list[str] = []
+    assert [w.text for w in read_transcript(grid, warn=told.append).words] == ["hello", "big"]
+    assert len(told) == 1 and "overlap" in told[0]
+
+
+def test_gentle_json_with_non_numeric_times_warns(tmp_path):
+    gentle = tmp_path / "words.json"
+    words = [
+        {"word": "hello", "case": "success", "start": 0.1, "end": 0.5},
+        {"word": "big", "case": "success", "start": None, "end": None},
+        {"word": "my", "case": "not-found-in-audio", "start": "soon", "end": "later"},
+        {"word": "world", "case": "success", "start": 1.0, "end": 1.4},
+    ]
+    gentle.write_text(json.dumps({"transcript": "hello big my world", "words": words}))
+    result = invoke("inspect", gentle)
+    assert result.exit_code == 0, result.output
+    assert (
+        f"warning: {gentle}: 2 word(s) have no numeric start and end, so they are timed from "
+        "their neighbours or dropped (first: words[1] ('big'): start None, end None)"
+    ) in result.stderr
+    assert "words: 4, span: 0.100-1.400 s" in result.stdout
+
+
+def test_gentle_json_with_boolean_times_is_one_line(tmp_path):
+    gentle = tmp_path / "words.json"
+    word = {"word": "hello", "case": "success", "start": True, "end": 1.0}
+    gentle.write_text(json.dumps({"transcript": "hello", "words": [word]}))
+    assert_one_error_line(invoke("inspect", gentle), "cannot parse start/end True, 1.0")
+
+
+# --- seeds, frame rates and other numeric options -------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", ["-7", str(2**32)])
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["match", "{d}/a.wav", "-o", "{d}/out.bvh", "--db", "{d}/db.h5"],
+        ["match-many", "{d}/a.wav", "-d", "{d}/out", "--db", "{d}/db.h5"],
+        ["build-db", "{d}/corpus", "-o", "{d}/out.h5"],
+        ["demo-corpus", "{d}/out"],
+        ["eval-plan", "{d}/db.h5", "{d}/corpus", "-d", "{d}/out"],
+        ["score", "{d}/gt", "{d}/pred", "-o", "{d}/out"],
+    ],
+    ids=lambda c: c[0] if isinstance(c, list) else c,
+)
+def test_every_seed_option_refuses_what_no_generator_takes(command, seed, tmp_path):
+    args = [a.format(d=tmp_path) for a in command]
+    result = invoke(*args, "--seed", seed)
+    assert_one_error_line(result, f"seed {seed} is outside 0 to 4294967295", "--seed")
+    assert list(tmp_path.iterdir()) == []  # refused before anything was made
+
+
+def test_python_api_refuses_bad_seeds_and_frame_rates(demo_db, clip, tmp_path):
+    from qpg_cli.build import build_database
+    from qpg_cli.demo_corpus import write_demo_corpus
+    from qpg_cli.evaluate import ScoreParams, plan_evaluation
+    from qpg_cli.match import Matcher, match_speech
+
+    out = tmp_path / "out.bvh"
+    calls = [
+        lambda: match_speech(clip, out=out, db=demo_db, seed=-7),
+        lambda: build_database(tmp_path / "corpus", out=tmp_path / "x.h5", seed=-7),
+        lambda: write_demo_corpus(tmp_path / "demo", seed=-7),
+        lambda: plan_evaluation(demo_db, tmp_path / "corpus", seed=-7),
+        lambda: ScoreParams(seed=-7),
+    ]
+    for call in calls:
+        with pytest.raises(InputError, match="seed -7 is outside 0 to 4294967295"):
+            call()
+    with pytest.raises(InputError, match="not a whole number"):
+        match_speech(clip, out=out, db=demo_db, seed=1.5)  # type: ignore[arg-type]
+    with pytest.raises(InputError, match="fps 1e"):
+        match_speech(clip, out=out, db=demo_db, fps=1e9)
+    with Matcher(demo_db) as matcher:
+        for bad in ({"fps": 1e9}, {"fps": math.nan}, {"seed": -7}):
+            with pytest.raises(InputError):
+                matcher.match(clip, out=out, **bad)
+    assert not out.exists() and not (tmp_path / "demo").exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        (
+            ["match", "{d}/a.wav", "-o", "{d}/o.bvh", "--fps", "1e9"],
+            "fps 1e+09 is outside 1 to 1000",
+        ),
+        (["match", "{d}/a.wav", "-o", "{d}/o.bvh", "--fps", "0.5"], "fps 0.5 is outside 1 to 1000"),
+        (["match-many", "{d}/a.wav", "-d", "{d}/o", "--fps", "1e9"], "fps 1e+09 is outside"),
+        (["score", "{d}/gt", "{d}/p", "-o", "{d}/o", "--fps", "1e9"], "fps = 1000000000.0"),
+        (["render", "{d}/m.bvh", "-o", "{d}/v.mp4", "--fps", "1e9"], "is outside 1..120"),
+        (["render", "{d}/m.bvh", "-o", "{d}/v.mp4", "--size", "99999x99999"], "is outside 160x90"),
+        (["demo-corpus", "{d}/o", "--seconds", "1e9"], "a demo take lasts 3 to 600 s"),
+        (["demo-corpus", "{d}/o", "--seconds", "nan"], "a demo take lasts 3 to 600 s"),
+        (["demo-corpus", "{d}/o", "--takes", "0"], "cannot make 0 takes"),
+        (["demo-corpus", "{d}/o", "--speakers", "11"], "cannot make 11 demo speakers"),
+        (["build-db", "{d}/c", "-o", "{d}/o.h5", "--epochs", "0"], "--epochs must be at least 1"),
+    ],
+    ids=lambda v: " ".join(v[:1] + v[-2:]) if isinstance(v, list) else None,
+)
+def test_numeric_options_out_of_range_are_one_line(args, expected, tmp_path):
+    result = invoke(*(a.format(d=tmp_path) for a in args))
+    assert_one_error_line(result, expected)
+    assert list(tmp_path.iterdir()) == []
+
+
+# --- inspect ------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("content", [b"RIFF", b"hello, this is a text saved as audio\n"])
+def test_inspect_refuses_a_wav_that_does_not_decode(content, tmp_path):
+    wav = tmp_path / "speech.wav"
+    wav.write_bytes(content)
+    line = assert_one_error_line(invoke("inspect", wav), f"{wav}: cannot be decoded as audio")
+    with pytest.raises(AudioError) as refused:  # what qpg match reads it with
+        load_audio(wav)
+    assert line == f"error: {refused.value}"
+
+
+# --- corpus lengths -----------------------------------------------------------------------------
+
+
+def test_inspect_and_build_warn_of_a_five_minute_wav_beside_a_five_second_bvh(tmp_path, rng):
+    corpus = tmp_path / "corpus"
+    (corpus / "2").mkdir(parents=True)
+    skeleton = beat_skeleton()
+    values = np.zeros((600, skeleton.num_channels), dtype=np.float32)  # 5 s at 120 fps
+    values[:, 3:] = np.cumsum(rng.normal(0, 0.5, (600, skeleton.num_channels - 3)), axis=0)
+    write_bvh(corpus / "2" / "2_scott_0_9_9.bvh", BvhMotion(skeleton, 1 / 120, values))
+    _speech(corpus / "2" / "2_scott_0_9_9.wav", 300.0, rng)
+    expected = "take 2_scott_0_9_9: audio 300.000 s vs BVH 5.000 s"
+
+    result = invoke("inspect", corpus)
+    assert result.exit_code == 0, result.output
+    assert f"warning: {expected}" in result.stderr
+
+    db = tmp_path / "db.h5"
+    result = invoke("build-db", corpus, "-o", db, "--preset", "tiny", "--epochs", "1")
+    assert result.exit_code == 0, result.output
+    warning = next(ln for ln in result.stderr.splitlines() if "2_scott_0_9_9: audio" in ln)
+    assert warning.startswith(f"warning: {expected}") and "uses 5.000 s" in warning

@@ -1,0 +1,276 @@
+"""``qpg build-db`` against failures, kills and a second build: what it leaves and what resumes.
+
+A build that fails before any stage finished leaves nothing; a second build of the same database
+is refused while the first runs; a build killed (SIGKILL) or interrupted (SIGINT) after a stage
+finished resumes to the very bytes of an uninterrupted build.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from qpg_cli import build as build_module
+from qpg_cli.build import build_database
+from qpg_cli.cli import main
+from qpg_cli.demo_corpus import write_demo_corpus
+
+#: The settings of every build here: quick, and the same for the reference and the resumed ones.
+SETTINGS = ["--preset", "tiny", "--epochs", "1"]
+#: Bounded waits (s): a build of the small corpus takes 10-40 s on 2 busy cores.
+WAIT = 300
+
+
+@pytest.fixture(scope="module")
+def small_corpus(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Three 8-s takes (train, val, test), as in test_build.py."""
+    root = tmp_path_factory.mktemp("safety") / "small"
+    write_demo_corpus(root, speakers=1, takes=3, seconds=8.0, seed=3)
+    return root
+
+
+@pytest.fixture(scope="module")
+def reference(small_corpus: Path, tmp_path_factory: pytest.TempPathFactory) -> bytes:
+    """The bytes of an uninterrupted build with :data:`SETTINGS`."""
+    out = tmp_path_factory.mktemp("reference") / "db.h5"
+    build_database(small_corpus, out=out, preset="tiny", epochs=1, progress=False)
+    return out.read_bytes()
+
+
+def _command(corpus: Path, out: Path, *extra: str) -> list[str]:
+    script = "from qpg_cli.cli import main; main()"
+    return [sys.executable, "-c", script, "build-db", str(corpus), "-o", str(out), *extra]
+
+
+@pytest.fixture
+def spawn() -> Iterator:
+    """Start ``qpg`` processes (output to a file), each in a process group of its own: at the
+    end of the test the whole group is killed, with any feature workers that a killed build
+    left running."""
+    started: list[subprocess.Popen] = []
+
+    def start(args: list[str], log: Path) -> subprocess.Popen:
+        with open(log, "w") as fh:
+            proc = subprocess.Popen(
+                args, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True
+            )
+        started.append(proc)
+        return proc
+
+    try:
+        yield start
+    finally:
+        for proc in started:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=60)
+
+
+def _wait_for(condition, proc: subprocess.Popen, what: str) -> None:
+    deadline = time.monotonic() + WAIT
+    while not condition():
+        assert proc.poll() is None, f"the build ended (rc {proc.returncode}) before {what}"
+        assert time.monotonic() < deadline, f"no {what} after {WAIT} s"
+        time.sleep(0.02)
+
+
+def _error_line(output: str) -> str:
+    """The error of a command's output: its last line, and the only one that is an error (the
+    stage lines and warnings, such as a one-frame take's, come before it)."""
+    lines = output.splitlines()
+    assert lines and lines[-1].startswith("error: "), output
+    assert not any(line.startswith("error") for line in lines[:-1]), output
+    return lines[-1]
+
+
+def _leftovers(folder: Path, out: Path) -> list[str]:
+    """Everything in ``folder`` besides the corpus: scratch folder, lock, temporaries."""
+    return sorted(p.name for p in folder.iterdir() if p.name != out.name)
+
+
+def _one_take_broken(corpus: Path, dest: Path, how: str) -> Path:
+    """A copy of ``corpus`` whose first BVH has one frame, or a NaN in its motion."""
+    shutil.copytree(corpus, dest)
+    bvh = sorted(dest.glob("*/*.bvh"))[0]
+    head, motion = bvh.read_text().split("MOTION\n")
+    lines = motion.splitlines()
+    frames = lines[2:]
+    if how == "one-frame":
+        frames = frames[:1]
+    else:
+        values = frames[100].split()
+        values[7] = "nan"
+        frames[100] = " ".join(values)
+    bvh.write_text(f"{head}MOTION\nFrames: {len(frames)}\n{lines[1]}\n" + "\n".join(frames) + "\n")
+    return dest
+
+
+@pytest.mark.parametrize("how", ["one-frame", "nan"])
+def test_a_corpus_error_leaves_no_scratch_behind(tmp_path, small_corpus, how):
+    corpus = _one_take_broken(small_corpus, tmp_path / "corpus", how)
+    out_dir = tmp_path / "db"
+    out_dir.mkdir()
+    out = out_dir / "db.h5"
+    result = CliRunner().invoke(main, ["build-db", str(corpus), "-o", str(out), *SETTINGS])
+    assert result.exit_code == 2, result.output
+    assert "--resume" not in _error_line(result.output)
+    assert not out.exists()
+    assert _leftovers(out_dir, out) == []  # no db.h5.partial, no db.h5.lock, no temporary
+
+
+def test_an_error_after_a_finished_stage_keeps_it_and_says_so(tmp_path, small_corpus):
+    """Takes of 3 s pass the features stage but are too short for the VQ-VAE: the features are
+    kept, and the one error line says where and that --resume reuses them."""
+    corpus = tmp_path / "short"
+    write_demo_corpus(corpus, speakers=1, takes=3, seconds=3.0, seed=3)
+    out = tmp_path / "db.h5"
+    result = CliRunner().invoke(main, ["build-db", str(corpus), "-o", str(out), *SETTINGS])
+    assert result.exit_code == 2, result.output
+    error = _error_line(result.output)
+    assert "4 s long" in error
+    scratch = out.with_name("db.h5.partial")
+    assert f"{scratch} keeps the finished stage features" in error and "--resume" in error
+    assert sorted(p.name for p in scratch.iterdir()) == ["config.json", "features.h5"]
+    assert not out.with_name("db.h5.lock").exists()
+
+
+def test_a_second_build_of_the_same_database_is_refused_in_one_line(tmp_path, small_corpus, spawn):
+    out = tmp_path / "db.h5"
+    lock = tmp_path / "db.h5.lock"
+    # many epochs: the first build is still training when the second one starts
+    first = spawn(
+        _command(small_corpus, out, "--preset", "tiny", "--epochs", "500"), tmp_path / "log"
+    )
+
+    def holds_lock() -> bool:
+        return lock.exists() and lock.read_text().strip() == str(first.pid)
+
+    started = tmp_path / "db.h5.partial" / "config.json"  # written just after the lock
+    _wait_for(lambda: holds_lock() and started.exists(), first, "lock taken by the first build")
+    config = started.read_bytes()
+    result = CliRunner().invoke(main, ["build-db", str(small_corpus), "-o", str(out), *SETTINGS])
+    assert result.exit_code == 2, result.output
+    assert result.output.count("\n") == 1  # nothing else: it stops before any stage
+    error = _error_line(result.output)
+    assert error.startswith(f"error: {out}: another build is writing this database")
+    assert f"process {first.pid}" in error
+    # the refused build touched nothing of the first one's
+    assert first.poll() is None and holds_lock()
+    assert started.read_bytes() == config
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["SIGKILL", "SIGINT"])
+def test_a_killed_build_resumes_to_the_bytes_of_an_uninterrupted_one(
+    tmp_path, small_corpus, reference, spawn, sig
+):
+    out = tmp_path / "db.h5"
+    scratch = tmp_path / "db.h5.partial"
+    build = spawn(_command(small_corpus, out, *SETTINGS), tmp_path / "log")
+    # two stages finished: the kill lands in a later stage (phase, audio or text)
+    _wait_for(lambda: (scratch / "vqvae.h5").exists(), build, "finished vqvae stage")
+    os.kill(build.pid, sig)
+    rc = build.wait(timeout=WAIT)
+    log = (tmp_path / "log").read_text()
+    assert not out.exists(), log
+    if sig == signal.SIGKILL:
+        assert rc == -signal.SIGKILL
+    else:
+        assert rc == 130 and "interrupted" in log
+        assert f"{scratch} keeps the finished stages features, vqvae" in log
+        assert "--resume" in log
+    assert {"config.json", "features.h5", "vqvae.h5"} <= {p.name for p in scratch.iterdir()}
+    resumed = subprocess.run(
+        _command(small_corpus, out, *SETTINGS, "--resume"),
+        capture_output=True,
+        text=True,
+        timeout=WAIT,
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    assert "features reused" in resumed.stderr and "vqvae    reused" in resumed.stderr
+    assert out.read_bytes() == reference
+    assert _leftovers(tmp_path, out) == ["log"]  # the scratch folder and the lock are gone
+
+
+def test_ctrl_c_in_the_features_stage_keeps_its_finished_takes(
+    tmp_path, small_corpus, reference, monkeypatch
+):
+    """An interruption while the takes' features are computed keeps those already done (a
+    full corpus takes many minutes there); --resume computes only the others."""
+    out = tmp_path / "db.h5"
+    done: list[str] = []
+    features = build_module._take_features
+
+    def interrupted_at_the_third(job):
+        if len(done) == 2:
+            raise KeyboardInterrupt  # what Ctrl-C raises in the build
+        done.append(job[0].stem)
+        return features(job)
+
+    monkeypatch.setattr(build_module, "_take_features", interrupted_at_the_third)
+    notes: list[str] = []
+    with pytest.raises(KeyboardInterrupt):
+        build_database(
+            small_corpus,
+            out=out,
+            preset="tiny",
+            epochs=1,
+            progress=False,
+            workers=1,
+            warn=notes.append,
+        )
+    scratch = tmp_path / "db.h5.partial"
+    assert notes == [
+        f"{scratch} keeps the features of 2 takes: the same command with --resume continues"
+    ]
+    assert sorted(p.name for p in scratch.iterdir()) == ["config.json", "features.unfinished.h5"]
+    again: list[str] = []
+    monkeypatch.setattr(
+        build_module, "_take_features", lambda job: again.append(job[0].stem) or features(job)
+    )
+    build_database(
+        small_corpus, out=out, preset="tiny", epochs=1, progress=False, workers=1, resume=True
+    )
+    assert len(again) == 1 and again[0] not in done
+    assert out.read_bytes() == reference
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["db.h5"]
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
+    except OSError:
+        return []
+    return [int(c) for c in text.split()]
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux's /proc")
+def test_a_build_killed_in_the_features_stage_does_not_lock_out_the_next(tmp_path, spawn):
+    """Its feature workers outlive a SIGKILL (they wait for work that never comes) and were
+    forked with the lock's file descriptor: they must not hold the lock."""
+    corpus = tmp_path / "corpus"
+    write_demo_corpus(corpus, speakers=1, takes=6, seconds=30.0, seed=5)
+    out = tmp_path / "db.h5"
+    build = spawn(_command(corpus, out, *SETTINGS), tmp_path / "log")
+    writing = tmp_path / "db.h5.partial" / "features.writing.h5"
+    # (the stage's file first: before it, the children may be short-lived helpers of imports)
+    _wait_for(lambda: writing.exists() and bool(_children(build.pid)), build, "feature workers")
+    workers = _children(build.pid)
+    os.kill(build.pid, signal.SIGKILL)  # the build only: its workers stay (spawn ends them)
+    build.wait(timeout=60)
+    assert any(Path(f"/proc/{pid}").exists() for pid in workers)
+    fd = os.open(tmp_path / "db.h5.lock", os.O_RDWR)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # raises if anyone still holds it
+    finally:
+        os.close(fd)
