@@ -43,7 +43,7 @@ import torch
 from qpg_cli.audio import SAMPLE_RATE, load_audio
 from qpg_cli.build import PRESETS, Preset
 from qpg_cli.bvh import read_bvh
-from qpg_cli.database import FRAMES_PER_CODE
+from qpg_cli.constants import FRAMES_PER_CODE
 from qpg_cli.demo_corpus import write_demo_corpus
 from qpg_cli.features import (
     FEATURE_FPS,
@@ -53,12 +53,14 @@ from qpg_cli.features import (
     normalization_stats,
 )
 from qpg_cli.models import pae, vqvae
-from qpg_cli.models.audio_tokens import KMeansAudioTokenizer, audio_windows, frame_features
-from qpg_cli.models.stroke_tokens import StrokeAudioTokenizer, stroke_targets
 from qpg_cli.text import SentenceEmbedder, code_contexts, embed_unique
+from qpg_cli.tokens.frames import frame_features
+from qpg_cli.tokens.kmeans import KMeansAudioTokenizer
+from qpg_cli.tokens.stroke import StrokeAudioTokenizer, stroke_targets
+from qpg_cli.tokens.windows import audio_windows
 from qpg_cli.transcript import read_transcript
 
-VQ_LENGTH = 240  # frames per VQ-VAE training window (build.py)
+VQ_LENGTH = 240  # frames per VQ-VAE training window (build/stages.py)
 TAKE_SECONDS = 60.0  # BEAT speech takes last about a minute
 
 

@@ -44,7 +44,6 @@ from pathlib import Path
 
 import numpy as np
 
-from qpg_cli.models.audio_tokens import ENTRIES, GROUPS, audio_windows, code_token, windows_pack
 from qpg_cli.search import (
     CODES_PER_STEP,
     Query,
@@ -58,6 +57,7 @@ from qpg_cli.search import (
     to_text_grid,
 )
 from qpg_cli.text import EMBEDDING_DIM
+from qpg_cli.tokens.windows import ENTRIES, GROUPS, audio_windows, code_token, windows_pack
 
 CODEBOOK = 512
 TAKE_CODES = 450  # a 60-s take: 450 codes of 2/15 s
@@ -496,11 +496,12 @@ def run_match_worker(db: Path, wav: Path, transcript: Path, out: Path, *, import
     from qpg_cli import match as qmatch
     from qpg_cli.audio import SAMPLE_RATE, load_audio
     from qpg_cli.bvh import write_bvh
-    from qpg_cli.database import FRAMES_PER_CODE, open_database
+    from qpg_cli.constants import FRAMES_PER_CODE
+    from qpg_cli.database import open_database
     from qpg_cli.decode import decode_motion
     from qpg_cli.features import FEATURE_FPS
-    from qpg_cli.models.audio_tokens import frame_features
     from qpg_cli.text import SentenceEmbedder, code_contexts, embed_unique
+    from qpg_cli.tokens.frames import frame_features
     from qpg_cli.transcript import read_transcript
 
     seconds: dict[str, float] = {"import qpg_cli.match (torch, h5py)": import_s}

@@ -13,7 +13,7 @@ SAMPLES = Path(__file__).resolve().parents[1].parent / "shared" / "samples"
 @pytest.fixture(scope="session", autouse=True)
 def _one_torch_thread():
     """The test models are tiny: one torch thread (with flush-to-zero) is faster, also when the
-    machine is busy, and FTZ only reaches the calling thread (see build.py)."""
+    machine is busy, and FTZ only reaches the calling thread (see build/api.py)."""
     import torch
 
     threads = torch.get_num_threads()

@@ -10,16 +10,14 @@ from rapidfuzz.process import cdist
 from scipy.signal import lfilter
 
 from qpg_cli.errors import CorpusError, DatabaseError
-from qpg_cli.models.audio_tokens import (
+from qpg_cli.tokens import AudioTokenizer, tokenizer_from_arrays
+from qpg_cli.tokens.frames import frame_features, reservoir_add
+from qpg_cli.tokens.kmeans import KMeansAudioTokenizer
+from qpg_cli.tokens.windows import (
     PAD_SYMBOL,
-    AudioTokenizer,
-    KMeansAudioTokenizer,
-    _reservoir_add,
     audio_windows,
     code_token,
-    frame_features,
     pad_symbol,
-    tokenizer_from_arrays,
     window_offsets,
     windows_to_strings,
 )
@@ -183,7 +181,7 @@ def test_reservoir_is_a_uniform_sample_of_a_stream(rng):
     seen = 0
     ids = np.arange(20000, dtype=np.float32)[:, None]
     for batch in np.split(ids, [7, 500, 999, 4000, 4001, 12000]):
-        seen = _reservoir_add(reservoir, seen, batch, rng)
+        seen = reservoir_add(reservoir, seen, batch, rng)
     assert seen == 20000
     kept = reservoir[:, 0].astype(int)
     assert len(np.unique(kept)) == 1000  # every slot holds a different frame

@@ -12,15 +12,17 @@ import pytest
 from click.testing import CliRunner
 from rapidfuzz.distance import Levenshtein
 
-from qpg_cli import build as build_module
-from qpg_cli.build import build_database
+from qpg_cli.build import PRESETS, build_database
+from qpg_cli.build import api as build_api
+from qpg_cli.build import stages as build_stages
 from qpg_cli.cli import main
+from qpg_cli.constants import DEFAULT_PRESET, PRESET_NAMES
 from qpg_cli.database import GROUPS, SCHEMA_VERSION, open_database
 from qpg_cli.demo_corpus import write_demo_corpus
 from qpg_cli.errors import CorpusError, DatabaseError, OutputError
 from qpg_cli.match import load_search_tables, load_tokenizer
-from qpg_cli.models.audio_tokens import KMeansAudioTokenizer
 from qpg_cli.search import SymbolIndex, candidate_windows
+from qpg_cli.tokens.kmeans import KMeansAudioTokenizer
 from qpg_cli.transcript import read_transcript
 
 
@@ -182,6 +184,10 @@ def test_info_describes_the_database(demo_db):
     assert f"schema    {SCHEMA_VERSION}" in out
 
 
+def test_the_presets_are_the_choices_the_cli_offers():
+    assert tuple(PRESETS) == PRESET_NAMES and DEFAULT_PRESET in PRESETS
+
+
 def test_no_usable_takes_names_the_folder_and_filters(tmp_path, small_corpus):
     with pytest.raises(CorpusError) as info:
         build_database(small_corpus, out=tmp_path / "x.h5", speakers=[99], preset="tiny")
@@ -198,7 +204,7 @@ def test_no_usable_takes_names_the_folder_and_filters(tmp_path, small_corpus):
 def test_unwritable_output_is_refused_before_any_work(tmp_path, small_corpus, monkeypatch):
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
-    monkeypatch.setattr(build_module, "discover_takes", lambda *a, **k: pytest.fail("worked"))
+    monkeypatch.setattr(build_api, "discover_takes", lambda *a, **k: pytest.fail("worked"))
     with pytest.raises(OutputError):
         build_database(small_corpus, out=blocker / "db.h5", preset="tiny")
 
@@ -251,7 +257,7 @@ def test_interrupted_build_keeps_the_old_database_and_resumes(tmp_path, small_co
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(build_module.pae, "train_pae", interrupted)
+    monkeypatch.setattr(build_stages.pae, "train_pae", interrupted)
     with pytest.raises(KeyboardInterrupt):
         build_database(small_corpus, out=out, preset="tiny", epochs=1, progress=False)
     assert out.read_bytes() == b"old database"
@@ -259,9 +265,9 @@ def test_interrupted_build_keeps_the_old_database_and_resumes(tmp_path, small_co
     assert partial.exists()
     monkeypatch.undo()
     calls = []
-    original = build_module.vqvae.train_vqvae
+    original = build_stages.vqvae.train_vqvae
     monkeypatch.setattr(
-        build_module.vqvae,
+        build_stages.vqvae,
         "train_vqvae",
         lambda *a, **k: calls.append(1) or original(*a, **k),
     )

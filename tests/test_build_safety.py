@@ -21,8 +21,8 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from qpg_cli import build as build_module
 from qpg_cli.build import build_database
+from qpg_cli.build import stages as build_stages
 from qpg_cli.cli import main
 from qpg_cli.demo_corpus import write_demo_corpus
 
@@ -209,7 +209,7 @@ def test_ctrl_c_in_the_features_stage_keeps_its_finished_takes(
     full corpus takes many minutes there); --resume computes only the others."""
     out = tmp_path / "db.h5"
     done: list[str] = []
-    features = build_module._take_features
+    features = build_stages._take_features
 
     def interrupted_at_the_third(job):
         if len(done) == 2:
@@ -217,7 +217,7 @@ def test_ctrl_c_in_the_features_stage_keeps_its_finished_takes(
         done.append(job[0].stem)
         return features(job)
 
-    monkeypatch.setattr(build_module, "_take_features", interrupted_at_the_third)
+    monkeypatch.setattr(build_stages, "_take_features", interrupted_at_the_third)
     notes: list[str] = []
     with pytest.raises(KeyboardInterrupt):
         build_database(
@@ -236,7 +236,7 @@ def test_ctrl_c_in_the_features_stage_keeps_its_finished_takes(
     assert sorted(p.name for p in scratch.iterdir()) == ["config.json", "features.unfinished.h5"]
     again: list[str] = []
     monkeypatch.setattr(
-        build_module, "_take_features", lambda job: again.append(job[0].stem) or features(job)
+        build_stages, "_take_features", lambda job: again.append(job[0].stem) or features(job)
     )
     build_database(
         small_corpus, out=out, preset="tiny", epochs=1, progress=False, workers=1, resume=True

@@ -27,6 +27,7 @@ from scipy.stats import binomtest, ttest_rel
 
 from qpg_cli.audio import load_audio
 from qpg_cli.bvh import BvhMotion, read_bvh, write_bvh
+from qpg_cli.constants import HOP_LENGTH
 from qpg_cli.database import open_database
 from qpg_cli.decode import decode_motion, load_vqvae
 from qpg_cli.demo_corpus import (
@@ -38,10 +39,10 @@ from qpg_cli.demo_corpus import (
 )
 from qpg_cli.features import hand_speed, joint_positions, motion_features
 from qpg_cli.match import load_search_tables, match_speech, speech_query
-from qpg_cli.models.audio_tokens import HOP_LENGTH, audio_windows
 from qpg_cli.models.vqvae import encode_sequence
 from qpg_cli.search import search_codes
 from qpg_cli.text import SentenceEmbedder
+from qpg_cli.tokens.windows import audio_windows
 from qpg_cli.transcript import read_transcript
 
 HELD_OUT_TAKES = 12  # 8 minutes of held-out speech: enough for a paired comparison

@@ -14,7 +14,8 @@ import pytest
 
 from qpg_cli import evaluate as ev
 from qpg_cli.bvh import Skeleton, read_bvh, write_bvh
-from qpg_cli.database import FRAMES_PER_CODE, open_database
+from qpg_cli.constants import FRAMES_PER_CODE
+from qpg_cli.database import open_database
 from qpg_cli.errors import CorpusError, InputError
 from qpg_cli.features import joint_positions
 

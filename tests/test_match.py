@@ -15,7 +15,7 @@ from qpg_cli.bvh import read_bvh
 from qpg_cli.cli import main
 from qpg_cli.database import open_database
 from qpg_cli.errors import DatabaseError, OutputError
-from qpg_cli.match import Matcher, match_speech
+from qpg_cli.match import Matcher, match_many, match_speech
 from qpg_cli.transcript import read_transcript
 
 
@@ -93,6 +93,44 @@ def test_match_many_writes_what_match_writes_and_reports_the_failures(demo_db, t
                  str(tmp_path / "out2"), "--db", str(demo_db)])  # fmt: skip
     assert again.exit_code == 2 and "would both write" in again.output
     assert not (tmp_path / "out2").exists()
+
+
+def test_match_many_in_python_reports_each_recording_and_goes_on(
+    demo_db, test_take, tmp_path, monkeypatch
+):
+    clips = tmp_path / "clips"
+    clips.mkdir()
+    audio = load_audio(test_take.with_suffix(".wav"))
+    for name in ("a", "b", "c"):
+        sf.write(clips / f"{name}.wav", audio[: 16000 * 2], 16000)
+    (clips / "b.txt").write_text("so then we went home")
+    real = Matcher.match
+
+    def match(self, speech, *args, **kw):  # what a parser could raise on input nobody foresaw
+        if Path(speech).stem == "c":
+            raise ValueError("unforeseen\nsecond line")
+        return real(self, speech, *args, **kw)
+
+    monkeypatch.setattr(Matcher, "match", match)
+    seen = []
+    inputs = [clips / "a.wav", str(clips / "b.wav"), clips / "c.wav"]
+    out = tmp_path / "out"
+    report = match_many(inputs, out_dir=out, db=demo_db, traces=True, on_done=seen.append)
+    assert seen == [*report.results, *report.failures]  # each as soon as it is done
+    assert [(r.speech.name, r.transcript) for r in report.results] == [
+        ("a.wav", None),
+        ("b.wav", clips / "b.txt"),
+    ]
+    assert report.results[1].report.out == out / "b.bvh"
+    (failure,) = report.failures
+    assert isinstance(failure.error, ValueError) and failure.speech == clips / "c.wav"
+    c = clips / "c.wav"
+    assert failure.message == (
+        f"{c}: cannot be used: ValueError: unforeseen (check {c}; --debug shows where)"
+    )
+    assert sorted(p.name for p in out.iterdir()) == ["a.bvh", "a.json", "b.bvh", "b.json"]
+    with pytest.raises(ValueError, match="unforeseen"):  # debug: the traceback, not a report
+        match_many([c], out_dir=tmp_path / "out2", db=demo_db, debug=True)
 
 
 def test_same_seed_gives_a_byte_identical_bvh_and_other_seeds_differ(demo_db, test_take, tmp_path):

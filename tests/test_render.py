@@ -9,18 +9,13 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from qpg_cli import render as render_mod
 from qpg_cli.bvh import BvhMotion, Joint, Skeleton, write_bvh
 from qpg_cli.errors import AudioError, BvhError, InputError, OutputError
-from qpg_cli.features import UPPER_BODY_JOINTS, motion_fps
-from qpg_cli.render import (
-    frame_count,
-    key_pose_frames,
-    parse_size,
-    positions_at,
-    render_sheet,
-    render_video,
-)
+from qpg_cli.features import HAND_JOINTS, UPPER_BODY_JOINTS, hand_speed, motion_fps
+from qpg_cli.render import canvas as canvas_mod
+from qpg_cli.render import parse_size, render_sheet, render_video
+from qpg_cli.render.geometry import frame_count, frame_speed, key_pose_frames, positions_at
+from qpg_cli.render.stick import stick_build
 
 # Rendering is an optional extra (qpg[render]).
 imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
@@ -238,7 +233,7 @@ def test_interrupted_render_leaves_no_partial_file(tmp_path, rng, monkeypatch):
     out = tmp_path / "out.mp4"
     out.write_bytes(b"previous render")
     drawn = []
-    real_frame = render_mod._VideoCanvas.frame
+    real_frame = canvas_mod.VideoCanvas.frame
 
     def frame(self, t, poses):
         drawn.append(t)
@@ -246,7 +241,7 @@ def test_interrupted_render_leaves_no_partial_file(tmp_path, rng, monkeypatch):
             raise KeyboardInterrupt
         return real_frame(self, t, poses)
 
-    monkeypatch.setattr(render_mod._VideoCanvas, "frame", frame)
+    monkeypatch.setattr(canvas_mod.VideoCanvas, "frame", frame)
     with pytest.raises(KeyboardInterrupt):
         render_video([motion], out, size=SIZE)
     assert out.read_bytes() == b"previous render"
@@ -309,6 +304,19 @@ def test_key_poses_are_where_the_hands_stop():
     # A part where the hands never slow down shows its middle frame; never more poses than frames.
     assert key_pose_frames(np.arange(10.0), poses=2).tolist() == [2, 7]
     assert len(key_pose_frames(np.ones(3), poses=8)) == 3
+
+
+def test_sheet_speed_is_the_stroke_tokens_hand_speed(rng):
+    """One definition of the wrist speed: the sheet's per frame is hand_speed's, per wrist."""
+    motion = gesture(1.0, rng=rng)
+    stick = stick_build(motion, label="g", path=Path("g.bvh"))
+    wrists = [stick.point(name) for name in HAND_JOINTS]
+    speed = frame_speed(stick.positions[:, wrists], fps=stick.fps)
+    assert speed.shape == (motion.num_frames, 2)
+    # float32 stick positions against hand_speed's float64 forward kinematics
+    np.testing.assert_allclose(speed[:-1].max(axis=1), hand_speed(motion), rtol=1e-4, atol=1e-3)
+    np.testing.assert_array_equal(speed[-1], speed[-2])  # the last frame: the speed into it
+    assert frame_speed(stick.positions[:1, wrists], fps=stick.fps).tolist() == [[0.0, 0.0]]
 
 
 def test_sheet_of_a_real_mocap_take(tmp_path, samples):

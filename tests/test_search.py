@@ -10,7 +10,6 @@ from rapidfuzz.distance import Levenshtein
 from rapidfuzz.process import cdist
 
 from qpg_cli import search
-from qpg_cli.models.audio_tokens import windows_to_strings
 from qpg_cli.search import (
     CODES_PER_STEP,
     Query,
@@ -23,6 +22,7 @@ from qpg_cli.search import (
     text_distance,
     to_text_grid,
 )
+from qpg_cli.tokens.windows import windows_to_strings
 
 
 def make_tables(rng: np.random.Generator, *, takes=6, codes_per_take=60, k=48, vocab=12):
@@ -103,6 +103,40 @@ def test_chunks_are_database_continuations_of_present_codes(rng):
         assert step.codes[0] in present
         assert step.codes[0] != previous_last  # the current code is never continued by itself
         previous_last = step.codes[-1]
+
+
+@pytest.mark.parametrize("ends", ["same code", "other codes"])
+@pytest.mark.parametrize(("use_audio", "use_text", "use_phase"), FLAGS)
+def test_a_database_of_one_code_continues_that_code(rng, ends, use_audio, use_text, use_phase):
+    """Every candidate starts with code 5: masking the last code would leave no winner, so the
+    only code continues itself, in both engines (the take ends, never a candidate's start, may
+    hold other codes: then the last emitted code is not a present one)."""
+    tables = make_tables(rng, takes=3, codes_per_take=20, k=16)
+    codes = np.full_like(tables.codes, 5)
+    if ends == "other codes":
+        codes[np.setdiff1d(np.arange(len(codes)), tables.candidates)] = 2
+    one = SearchTables(
+        codes=codes,
+        candidates=tables.candidates,
+        code_distance=tables.code_distance,
+        usage=np.bincount(codes, minlength=16),
+        phase=tables.phase,
+        audio_windows=tables.audio_windows,
+        text_vectors=tables.text_vectors,
+        text_index=tables.text_index,
+    )
+    assert one.present.tolist() == [5]
+    query = make_query(rng, one, 23)
+    kw = dict(seed=1, use_audio=use_audio, use_text=use_text, use_phase=use_phase)
+    fast = search_codes(one, query, engine="fast", **kw)
+    ref = search_codes(one, query, engine="reference", **kw)
+    assert np.array_equal(fast.codes, ref.codes) and len(fast.codes) == 23
+    assert [s.position for s in fast.steps] == [s.position for s in ref.steps]
+    assert [s.winner for s in fast.steps] == [s.winner for s in ref.steps]
+    for step in fast.steps:
+        assert step.position in set(one.candidates.tolist())
+        assert step.codes == codes[step.position : step.position + CODES_PER_STEP].tolist()
+        assert step.codes[0] == 5
 
 
 def test_no_text_means_no_step_is_won_by_text(rng):

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from qpg_cli.errors import CorpusError, DatabaseError
-from qpg_cli.models.audio_tokens import FEATURE_NAMES, audio_windows, tokenizer_from_arrays
-from qpg_cli.models.stroke_tokens import (
+from qpg_cli.tokens import tokenizer_from_arrays
+from qpg_cli.tokens.frames import FEATURE_NAMES
+from qpg_cli.tokens.stroke import (
     CONTEXT_OFFSETS,
     StrokeAudioTokenizer,
     hand_speed_peaks,
@@ -15,6 +16,7 @@ from qpg_cli.models.stroke_tokens import (
     stroke_labels,
     words_speech,
 )
+from qpg_cli.tokens.windows import audio_windows
 
 ENERGY, PITCH = FEATURE_NAMES.index("energy"), FEATURE_NAMES.index("pitch")
 

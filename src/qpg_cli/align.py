@@ -32,12 +32,12 @@ from dataclasses import replace
 
 import numpy as np
 
+from .constants import SAMPLE_RATE
 from .errors import TranscriptError
 from .transcript import MAX_WORD_CHARS, Transcript, Word
 
 log = logging.getLogger(__name__)
 
-SAMPLE_RATE = 16000
 METHODS = ("timed", "pocketsphinx", "syllable-spread")
 
 _FRAME_RATE = 100  # pocketsphinx segments are counted in 10-ms frames

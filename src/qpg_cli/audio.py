@@ -17,10 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .constants import SAMPLE_RATE
 from .errors import AudioError
-
-SAMPLE_RATE = 16000
-"""The sample rate every feature of qpg is computed at (BEAT's native rate)."""
 
 _FORMATS_HINT = "give a WAV, FLAC, OGG or MP3 file"
 

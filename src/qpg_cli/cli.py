@@ -13,7 +13,24 @@ from pathlib import Path
 import click
 
 from . import __version__
+from .constants import (
+    AUDIO_TOKENS,
+    DEFAULT_AUDIO_TOKENS,
+    DEFAULT_DEVICE,
+    DEFAULT_ENGINE,
+    DEFAULT_EVAL_SPLIT,
+    DEFAULT_PRESET,
+    DEFAULT_SPLIT_RULE,
+    DEVICES,
+    ENGINES,
+    FEATURE_FPS,
+    PRESET_NAMES,
+    SPLIT_RULES,
+    SPLITS,
+    SYSTEMS,
+)
 from .errors import QpgError
+from .evaluate.params import BONES, ScoreParams
 
 log = logging.getLogger("qpg")
 
@@ -110,25 +127,28 @@ def demo_corpus(root: Path, speakers: int, takes: int, seconds: float, seed: int
 @click.option("--speakers", help="Only these speaker ids, e.g. 2,4.")
 @click.option("--types", default="0", show_default=True, help="BEAT take types (0 = speech).")
 @click.option(
-    "--split", default="beat", show_default=True, help="beat, qpgesture, or a split file."
+    "--split",
+    default=DEFAULT_SPLIT_RULE,
+    show_default=True,
+    help=f"{', '.join(SPLIT_RULES)}, or a split file.",
 )
 @click.option(
     "--preset",
-    type=click.Choice(["tiny", "cpu", "paper"]),
-    default="cpu",
+    type=click.Choice(PRESET_NAMES),
+    default=DEFAULT_PRESET,
     show_default=True,
     help="Model sizes and training length.",
 )
 @click.option("--epochs", type=int, help="Override the preset's VQ-VAE epochs.")
 @click.option(
     "--audio-tokens",
-    type=click.Choice(["stroke", "kmeans"]),
-    default="stroke",
+    type=click.Choice(AUDIO_TOKENS),
+    default=DEFAULT_AUDIO_TOKENS,
     show_default=True,
     help="Audio tokenizer: a prosody classifier taught by the corpus's hand strokes, or "
     "k-means codes shaped like vq-wav2vec's (2 x 320).",
 )
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@click.option("--device", type=click.Choice(DEVICES), default=DEFAULT_DEVICE, show_default=True)
 @click.option("--seed", default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="Reuse the finished stages of an interrupted build.")
 @click.option(
@@ -220,7 +240,7 @@ def _matching_options(command):
         click.option("--no-phase", is_flag=True, help="Ablation: no phase guidance."),
         click.option(
             "--fps",
-            default=60.0,
+            default=float(FEATURE_FPS),
             show_default=True,
             callback=_match_fps,
             help="Output frame rate.",
@@ -236,9 +256,7 @@ def _matching_options(command):
 @click.argument("transcript", required=False, type=click.Path(path_type=Path))
 @click.option("-o", "--out", required=True, type=click.Path(path_type=Path), help="BVH to write.")
 @_matching_options
-@click.option(
-    "--engine", type=click.Choice(["fast", "reference"]), default="fast", show_default=True
-)
+@click.option("--engine", type=click.Choice(ENGINES), default=DEFAULT_ENGINE, show_default=True)
 @click.option("--trace", type=click.Path(path_type=Path), help="JSON saying why each step won.")
 @click.option("--render", "render_to", type=click.Path(path_type=Path), help="Also render a video.")
 def match(
@@ -337,10 +355,6 @@ def _copy_to_stdout(path: Path, *, what: str) -> None:
         ) from None
 
 
-#: Transcript suffixes ``match-many`` looks for beside each recording, in this order.
-TRANSCRIPT_SUFFIXES = (".TextGrid", ".tsv", ".json", ".txt")
-
-
 @main.command("match-many")
 @click.argument("speech", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option(
@@ -366,73 +380,38 @@ def match_many(
     exactly what `qpg match` writes for the same arguments. A recording that fails is reported
     and the others go on; the exit code is then 2.
     """
-    from .atomic import check_writable
-    from .database import locate_database
     from .errors import InputError
-    from .match import Matcher
-    from .outputs import check_outputs
+    from .match import RecordingResult
+    from .match import match_many as match_recordings
 
-    stems: dict[str, Path] = {}
-    for path in speech:
-        if path.stem in stems:
-            raise InputError(
-                f"{stems[path.stem]} and {path} would both write {out_dir / path.stem}.bvh",
-                hint="give recordings with distinct names, or run them in separate folders",
-            )
-        stems[path.stem] = path
-    transcripts: dict[Path, Path | None] = {}
-    for path in speech:
-        found = (path.with_suffix(s) for s in TRANSCRIPT_SUFFIXES)
-        transcripts[path] = None if no_text else next((t for t in found if t.is_file()), None)
-    suffixes = (".bvh", ".json") if traces else (".bvh",)
-    outputs = [out_dir / f"{stem}{ext}" for stem in stems for ext in suffixes]
-    # before any work: no output may be a recording, a transcript or the database
-    check_outputs(outputs, [*speech, *transcripts.values(), locate_database(db)])
-    for output in outputs:  # every output checked (and OUT_DIR made) before any work
-        check_writable(output)
-    failed: list[str] = []
-    with Matcher(db) as matcher:
-        for path in speech:
-            words = transcripts[path]
-            out = out_dir / f"{path.stem}.bvh"
-            try:
-                report = matcher.match(
-                    path,
-                    words,
-                    out=out,
-                    seed=seed,
-                    use_audio=not no_audio,
-                    use_text=not no_text,
-                    use_phase=not no_phase,
-                    fps=fps,
-                    trace=out_dir / f"{path.stem}.json" if traces else None,
-                )
-            except QpgError as exc:
-                click.echo(f"error: {exc}", err=True)
-                failed.append(str(path))
-                continue
-            except (RecursionError, MemoryError, ValueError) as exc:
-                # what a parser can still raise on input nobody foresaw: one recording's bad
-                # file must not stop the batch (--debug shows the traceback and stops)
-                if click.get_current_context().obj.get("debug"):
-                    raise
-                detail = (str(exc).splitlines() or [""])[0][:200]
-                source = f"{path} or {words}" if words is not None else str(path)
-                click.echo(
-                    f"error: {path}: cannot be used: {type(exc).__name__}"
-                    f"{': ' + detail if detail else ''} (check {source}; --debug shows where)",
-                    err=True,
-                )
-                failed.append(str(path))
-                continue
+    def say(outcome) -> None:  # each recording's line as soon as it is done
+        if isinstance(outcome, RecordingResult):
+            report, words = outcome.report, outcome.transcript
             click.echo(
                 f"wrote {report.out}: {report.n_frames} frames ({report.duration:.2f} s), "
                 f"transcript {words.name if words is not None else 'none'}, "
                 f"{report.seconds['total']:.2f} s"
             )
-    if failed:
+        else:
+            click.echo(f"error: {outcome.message}", err=True)
+
+    report = match_recordings(
+        speech,
+        out_dir=out_dir,
+        db=db,
+        seed=seed,
+        use_audio=not no_audio,
+        use_text=not no_text,
+        use_phase=not no_phase,
+        fps=fps,
+        traces=traces,
+        debug=bool(click.get_current_context().obj.get("debug")),  # --debug: tracebacks
+        on_done=say,
+    )
+    if report.failures:
+        failed = ", ".join(str(f.speech) for f in report.failures)
         raise InputError(
-            f"{len(failed)} of {len(speech)} recordings failed: {', '.join(failed)}",
+            f"{len(report.failures)} of {len(speech)} recordings failed: {failed}",
             hint="see the error lines above",
         )
 
@@ -506,14 +485,14 @@ def render(
 @click.argument("corpus", type=click.Path(path_type=Path))
 @click.option(
     "--split",
-    type=click.Choice(["test", "val", "train"]),
-    default="test",
+    type=click.Choice(SPLITS[::-1]),  # test first: the usual choice
+    default=DEFAULT_EVAL_SPLIT,
     show_default=True,
     help="Takes to evaluate on.",
 )
 @click.option(
     "--systems",
-    default="gt,full,no-phase,no-text,no-audio,random,reconstructed",
+    default=",".join(SYSTEMS),
     show_default=True,
     help="Systems to run, separated by commas (gt is always run: it is the reference).",
 )
@@ -558,6 +537,17 @@ def eval_take(plan: Path, system: str, stem: str) -> None:
     click.echo(f"wrote {out}")
 
 
+_SCORE_DEFAULTS = ScoreParams()
+
+
+def _score_option(name: str, **kwargs):
+    """An option of ``qpg score`` whose default is the :class:`ScoreParams` field of its name."""
+    default = getattr(_SCORE_DEFAULTS, name.removeprefix("--").replace("-", "_"))
+    if default is not None and not kwargs.get("is_flag"):
+        kwargs["show_default"] = True
+    return click.option(name, default=default, **kwargs)
+
+
 @main.command()
 @click.argument("gt_dir", type=click.Path(path_type=Path))
 @click.argument("pred_dirs", nargs=-1, required=True, type=click.Path(path_type=Path))
@@ -577,33 +567,31 @@ def eval_take(plan: Path, system: str, stem: str) -> None:
     type=click.Path(path_type=Path),
     help="FGD extractor file, reused when it matches [<results folder>/fgd_extractor.h5].",
 )
-@click.option("--fps", default=60.0, show_default=True, help="Frame rate of every metric.")
-@click.option(
+@_score_option("--fps", help="Frame rate of every metric.")
+@_score_option(
     "--bones",
-    type=click.Choice(["reference", "own"]),
-    default="reference",
-    show_default=True,
+    type=click.Choice(BONES),
     help="Forward kinematics on the reference take's bone lengths, or each file's own.",
 )
-@click.option("--clip-length", default=60, show_default=True, help="FGD clip length (frames).")
-@click.option("--clip-stride", default=30, show_default=True, help="FGD clip stride (frames).")
-@click.option("--min-std", default=0.01, show_default=True, help="FGD z-score std floor (cm).")
-@click.option("--bin-width", default=1.0, show_default=True, help="Speed histogram bin (cm/s).")
-@click.option("--max-speed", default=49.0, show_default=True, help="Top histogram edge (cm/s).")
-@click.option("--clip-overflow", is_flag=True, help="Count faster speeds in the last bin.")
-@click.option("--per-joint", is_flag=True, help="Hellinger per joint, then averaged.")
-@click.option("--sigma", default=0.3, show_default=True, help="BeatAlign tolerance (s).")
-@click.option("--order", type=int, help="BeatAlign minimum half-width in frames [7·fps/30].")
-@click.option("--min-speed", default=0.1, show_default=True, help="BeatAlign beat speed floor.")
-@click.option("--trim", default=2.0, show_default=True, help="BeatAlign: seconds cut at ends.")
-@click.option("--shifts", default=20, show_default=True, help="BeatAlign null: time shifts.")
-@click.option("--min-shift", default=3.0, show_default=True, help="BeatAlign null: min shift (s).")
-@click.option("--seed", default=0, show_default=True, help="Seed of the shifts and the extractor.")
-@click.option("--fgd-epochs", default=50, show_default=True, help="FGD extractor epochs.")
-@click.option("--fgd-batch", default=64, show_default=True, help="FGD extractor batch size.")
-@click.option("--fgd-lr", default=5e-4, show_default=True, help="FGD extractor learning rate.")
-@click.option("--fgd-latent", default=32, show_default=True, help="FGD feature size.")
-@click.option("--fgd-train-stride", type=int, help="FGD training clip stride [--clip-stride].")
+@_score_option("--clip-length", help="FGD clip length (frames).")
+@_score_option("--clip-stride", help="FGD clip stride (frames).")
+@_score_option("--min-std", help="FGD z-score std floor (cm).")
+@_score_option("--bin-width", help="Speed histogram bin (cm/s).")
+@_score_option("--max-speed", help="Top histogram edge (cm/s).")
+@_score_option("--clip-overflow", is_flag=True, help="Count faster speeds in the last bin.")
+@_score_option("--per-joint", is_flag=True, help="Hellinger per joint, then averaged.")
+@_score_option("--sigma", help="BeatAlign tolerance (s).")
+@_score_option("--order", type=int, help="BeatAlign minimum half-width in frames [7·fps/30].")
+@_score_option("--min-speed", help="BeatAlign beat speed floor.")
+@_score_option("--trim", help="BeatAlign: seconds cut at ends.")
+@_score_option("--shifts", help="BeatAlign null: time shifts.")
+@_score_option("--min-shift", help="BeatAlign null: min shift (s).")
+@_score_option("--seed", help="Seed of the shifts and the extractor.")
+@_score_option("--fgd-epochs", help="FGD extractor epochs.")
+@_score_option("--fgd-batch", help="FGD extractor batch size.")
+@_score_option("--fgd-lr", help="FGD extractor learning rate.")
+@_score_option("--fgd-latent", help="FGD feature size.")
+@_score_option("--fgd-train-stride", type=int, help="FGD training clip stride [--clip-stride].")
 def score(
     gt_dir: Path,
     pred_dirs: tuple[Path, ...],
@@ -618,7 +606,7 @@ def score(
     Every GT_DIR/<take>.bvh needs a <take>.bvh of the same skeleton in each PRED_DIR. Writes
     results.json, results.md, results.txt and speed_<system>.png into the results folder.
     """
-    from .evaluate import ScoreParams, format_table, score_and_write
+    from .evaluate import format_table, score_and_write
 
     if log.level > logging.INFO:
         log.setLevel(logging.INFO)  # say when the FGD extractor is trained or reused

@@ -10,6 +10,7 @@ the first bytes of candidate transcripts, see :func:`scan_takes`).
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 import re
@@ -17,13 +18,11 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from .constants import DEFAULT_SPLIT_RULE, SPLITS
 from .errors import CorpusError
 from .transcript import sniff_transcript
 
 Warn = Callable[[str], None]
-
-SPLITS = ("train", "val", "test")
-"""The splits a rule assigns takes to; :func:`split_takes` adds ``"unused"``."""
 
 FOUR_HOUR_SPEAKERS = frozenset({1, 2, 3, 4, 6, 7, 8, 9, 11, 21})
 """BEAT speakers with about 4 hours of data; the other 20 have about 1 hour."""
@@ -465,7 +464,7 @@ def _split_file(takes: list[Take], path: Path, warn: Warn | None) -> dict[str, l
 def split_takes(
     takes: Iterable[Take],
     *,
-    rule: str | os.PathLike[str] = "beat",
+    rule: str | os.PathLike[str] = DEFAULT_SPLIT_RULE,
     warn: Warn | None = None,
 ) -> dict[str, list[Take]]:
     """Assign takes to ``"train"``, ``"val"`` and ``"test"`` (and ``"unused"``).
@@ -521,3 +520,18 @@ def split_takes(
             hint="give 'beat', 'qpgesture' or the path of a split file",
         )
     return _split_file(takes, path, warn)
+
+
+def corpus_fingerprint(takes: list[Take]) -> str:
+    """SHA-256 over every used file's name, size and first megabyte (cheap, content-based)."""
+    digest = hashlib.sha256()
+    for take in takes:
+        for path in (take.bvh, take.wav, take.transcript):
+            if path is None:
+                continue
+            digest.update(path.name.encode())
+            digest.update(str(path.stat().st_size).encode())
+            with open(path, "rb") as file:
+                digest.update(file.read(1 << 20))
+        digest.update(repr(take.span).encode())
+    return digest.hexdigest()[:16]

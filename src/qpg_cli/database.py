@@ -24,13 +24,13 @@ import numpy as np
 
 from . import __version__
 from .bvh import BvhMotion, parse_hierarchy
+from .constants import SPLITS
 from .errors import BvhError, DatabaseError
 from .features import FEATURE_DIM
-from .models.audio_tokens import window_offsets, windows_pack
 from .text import EMBEDDING_DIM
+from .tokens.windows import window_offsets, windows_pack
 
 SCHEMA_VERSION = 2
-FRAMES_PER_CODE = 8
 GROUPS = ("takes", "gesture", "phase", "audio", "text", "models", "skeleton")
 
 
@@ -238,7 +238,6 @@ class GestureDatabase:
 # a file is opened (:class:`_Validator`), so that a damaged file is refused with one line naming
 # the table instead of failing later, deep in ``qpg match``, with an IndexError.
 
-SPLIT_NAMES = ("train", "val", "test")
 _REBUILD = "rebuild it with qpg build-db"
 
 DIMENSIONS = {
@@ -307,7 +306,7 @@ class Table:
 
 TABLES: tuple[Table, ...] = (
     Table("takes/stem", "str", ("n",), nonempty=True),
-    Table("takes/split", "str", ("n",), values=SPLIT_NAMES),
+    Table("takes/split", "str", ("n",), values=SPLITS),
     Table("takes/speaker", "int64", ("n",), low=-1),
     Table("takes/n_frames", "int64", ("n",), low=0),
     Table("takes/n_codes", "int64", ("n",), low=0),
@@ -896,7 +895,7 @@ def database_summary(db: GestureDatabase) -> dict:
     for t in db.takes:
         by.setdefault((t.split, t.speaker), []).append(t.n_frames)
     splits = {}
-    for split in ("train", "val", "test"):
+    for split in SPLITS:
         rows = [(spk, f) for (s, spk), f in sorted(by.items()) if s == split]
         splits[split] = {
             "takes": sum(len(f) for _, f in rows),

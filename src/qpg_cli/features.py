@@ -23,6 +23,7 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 
 from .bvh import BvhMotion, Skeleton
+from .constants import FEATURE_FPS
 from .errors import BvhError
 from .kinematics import forward_kinematics
 from .rotations import (
@@ -53,8 +54,6 @@ UPPER_BODY_JOINTS: tuple[str, ...] = (
 )
 #: Values per feature frame: 15 joints × 9 matrix entries.
 FEATURE_DIM = 9 * len(UPPER_BODY_JOINTS)
-#: Frame rate of the features (frames per second).
-FEATURE_FPS = 60
 
 # The reference's reading of a joint's three rotation columns (file order), see the module doc.
 _COMPAT_ORDER = "ZXY"
@@ -316,6 +315,28 @@ def joint_positions(
 HAND_JOINTS: tuple[str, ...] = ("RightHand", "LeftHand")
 
 
+def point_speed(positions: np.ndarray, *, fps: float) -> np.ndarray:
+    """Speed of points between consecutive frames (forward differences), in units per second.
+
+    The one definition of a joint's speed: the stroke tokens' :func:`hand_speed` and the render's
+    contact sheet (:func:`qpg_cli.render.geometry.frame_speed`) both use it.
+
+    Parameters
+    ----------
+    positions : np.ndarray, shape (T, K, 3)
+        Positions of K points per frame (e.g. the wrists, in cm).
+    fps : float
+        Frame rate of ``positions``.
+
+    Returns
+    -------
+    np.ndarray, shape (T - 1, K), float64
+        Sample ``i`` is the speed between frames ``i`` and ``i + 1``.
+    """
+    pos = np.asarray(positions, dtype=np.float64)
+    return np.linalg.norm(np.diff(pos, axis=0), axis=-1) * fps
+
+
 def hand_speed(
     motion: BvhMotion,
     *,
@@ -339,7 +360,7 @@ def hand_speed(
     """
     pos = joint_positions(motion, joints=HAND_JOINTS, fps=fps, path=path)
     rate = fps if fps is not None else motion_fps(motion)
-    return np.linalg.norm(np.diff(pos, axis=0), axis=-1).max(axis=1) * rate
+    return point_speed(pos, fps=rate).max(axis=1)
 
 
 def motion_features(

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from .audio import SAMPLE_RATE, audio_info
 from .bvh import Skeleton, parse_hierarchy, read_bvh
+from .constants import DEFAULT_SPLIT_RULE, SPLITS
 from .corpus import LENGTH_TOLERANCE_S, scan_takes, split_takes
 from .errors import BvhError, InputError, QpgError
 from .transcript import read_transcript
@@ -258,9 +259,9 @@ def _inspect_folder(root: Path, out: _Report) -> None:
             f"speaker_name_type_start_end ({_listed(unparsed)})"
         )
 
-    splits = split_takes(complete, rule="beat")
+    splits = split_takes(complete, rule=DEFAULT_SPLIT_RULE)
     halves = sum(t.span is not None for t in splits["test"])
-    counts = ", ".join(f"{k} {len(splits[k])}" for k in ("train", "val", "test", "unused"))
+    counts = ", ".join(f"{k} {len(splits[k])}" for k in (*SPLITS, "unused"))
     extra = f"; {_plural(halves, 'take')} split in halves between test and val" if halves else ""
     out.add(f"  split (beat rule, complete takes): {counts}{extra}")
 

@@ -1,10 +1,14 @@
-"""``qpg match``: from a speech recording (and its transcript) to gestures, as BVH.
+"""``qpg match`` and ``qpg match-many``: from speech (and its transcript) to gestures, as BVH.
 
 The input's own audio and text drive the search (the reference's "own audio" path ignored the
 audio, docs/method.md §6.7): the audio goes through the database's own tokenizer, the transcript
 through the same sentence model and context rule as the database. Any length in gives exactly that
 length out: the search runs continuously over the whole utterance, the last partial step is padded
 and the output trimmed to ``round(duration · fps)`` frames.
+
+:class:`Matcher` keeps one database and its models loaded for many recordings; :func:`match_many`
+adds what a batch needs on top of it: each recording's transcript found beside it, every output
+checked before any work, and a recording that fails reported while the others go on.
 """
 
 from __future__ import annotations
@@ -13,7 +17,7 @@ import json
 import logging
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,11 +28,11 @@ from .align import align_transcript
 from .atomic import atomic_text, check_writable
 from .audio import SAMPLE_RATE, load_audio
 from .bvh import write_bvh
-from .database import FRAMES_PER_CODE, GestureDatabase, locate_database, open_database
+from .constants import FRAMES_PER_CODE
+from .database import GestureDatabase, locate_database, open_database
 from .decode import decode_motion, load_vqvae
-from .errors import DatabaseError, check_range, check_seed
+from .errors import DatabaseError, InputError, QpgError, check_range, check_seed
 from .features import FEATURE_FPS
-from .models.audio_tokens import AudioTokenizer, audio_windows, tokenizer_from_arrays
 from .outputs import check_outputs
 from .search import (
     ENGINES,
@@ -40,6 +44,8 @@ from .search import (
     to_text_grid,
 )
 from .text import SentenceEmbedder, code_contexts, embed_unique
+from .tokens import AudioTokenizer, tokenizer_from_arrays
+from .tokens.windows import audio_windows
 from .transcript import Transcript, read_transcript
 
 log = logging.getLogger("qpg")
@@ -391,3 +397,166 @@ class Matcher:
                 fh.write("\n")
         seconds["total"] = time.perf_counter() - t0
         return report
+
+
+# ----------------------------------------------------------------------------------------------
+# Many recordings
+
+#: Transcript suffixes :func:`match_many` looks for beside each recording, in this order.
+TRANSCRIPT_SUFFIXES = (".TextGrid", ".tsv", ".json", ".txt")
+
+#: What a parser can still raise on input nobody foresaw: :func:`match_many` reports it as that
+#: recording's failure and goes on (``debug=True`` re-raises it, to show where it came from).
+UNFORESEEN_ERRORS = (RecursionError, MemoryError, ValueError)
+
+
+def transcript_beside(speech: str | os.PathLike[str]) -> Path | None:
+    """A recording's transcript: the file with its stem and the first of
+    :data:`TRANSCRIPT_SUFFIXES` that exists, else None."""
+    path = Path(speech)
+    found = (path.with_suffix(s) for s in TRANSCRIPT_SUFFIXES)
+    return next((t for t in found if t.is_file()), None)
+
+
+@dataclass(frozen=True)
+class RecordingResult:
+    """A recording that :func:`match_many` matched, with the transcript it used (None: none)."""
+
+    speech: Path
+    transcript: Path | None
+    report: MatchReport
+
+
+@dataclass(frozen=True)
+class RecordingFailure:
+    """A recording that :func:`match_many` could not match; the batch went on.
+
+    ``message`` is one line, what ``qpg match-many`` prints after ``error:``.
+    """
+
+    speech: Path
+    transcript: Path | None
+    error: Exception
+    message: str
+
+
+@dataclass(frozen=True)
+class MatchManyReport:
+    """What :func:`match_many` did, one entry per recording, in the order given."""
+
+    results: tuple[RecordingResult, ...]
+    failures: tuple[RecordingFailure, ...]
+
+
+def match_many(
+    speech: Iterable[str | os.PathLike[str]],
+    *,
+    out_dir: str | os.PathLike[str],
+    db: str | os.PathLike[str] | None = None,
+    seed: int = 0,
+    use_audio: bool = True,
+    use_text: bool = True,
+    use_phase: bool = True,
+    engine: str = "fast",
+    fps: float = FEATURE_FPS,
+    traces: bool = False,
+    debug: bool = False,
+    on_done: Callable[[RecordingResult | RecordingFailure], None] | None = None,
+    warn: Callable[[str], None] | None = None,
+) -> MatchManyReport:
+    """Generate gestures for many recordings, with the database and models loaded once.
+
+    Each recording's transcript is :func:`transcript_beside` it (none: audio only; with
+    ``use_text=False`` none is looked for). ``out_dir/<stem>.bvh`` is exactly what
+    :func:`match_speech` writes for the same arguments.
+
+    Parameters
+    ----------
+    speech : paths
+        The recordings; no two may have the same stem (they would write the same output).
+    out_dir : path
+        Where ``<stem>.bvh`` (and ``<stem>.json`` with ``traces``) go; made if missing.
+    db, seed, use_audio, use_text, use_phase, engine, fps, warn
+        As for :func:`match_speech`.
+    traces : bool
+        Also write each recording's trace, ``out_dir/<stem>.json``.
+    debug : bool
+        Re-raise an unforeseen error (:data:`UNFORESEEN_ERRORS`) instead of reporting it.
+    on_done : callable, optional
+        Called with each recording's result or failure as soon as it is known.
+
+    Returns
+    -------
+    MatchManyReport
+        A recording that fails (a :class:`~qpg_cli.errors.QpgError`, or an unforeseen error) is
+        a failure there, and the others go on.
+
+    Raises
+    ------
+    QpgError
+        Before any recording is matched: for options out of range, two recordings with one
+        stem, an output that is an input (a recording, a transcript, the database) or cannot
+        be written, and a database that cannot be opened.
+    """
+    _check_options(engine, fps, seed)
+    recordings = [Path(p) for p in speech]
+    out_dir = Path(out_dir)
+    stems: dict[str, Path] = {}
+    for path in recordings:
+        if path.stem in stems:
+            raise InputError(
+                f"{stems[path.stem]} and {path} would both write {out_dir / path.stem}.bvh",
+                hint="give recordings with distinct names, or run them in separate folders",
+            )
+        stems[path.stem] = path
+    transcripts = {p: transcript_beside(p) if use_text else None for p in recordings}
+    suffixes = (".bvh", ".json") if traces else (".bvh",)
+    outputs = [out_dir / f"{stem}{ext}" for stem in stems for ext in suffixes]
+    # before any work: no output may be a recording, a transcript or the database
+    check_outputs(outputs, [*recordings, *transcripts.values(), locate_database(db)])
+    for output in outputs:  # every output checked (and out_dir made) before any work
+        check_writable(output)
+    results: list[RecordingResult] = []
+    failures: list[RecordingFailure] = []
+    with Matcher(db) as matcher:
+        for path in recordings:
+            words = transcripts[path]
+            outcome: RecordingResult | RecordingFailure
+            try:
+                report = matcher.match(
+                    path,
+                    words,
+                    out=out_dir / f"{path.stem}.bvh",
+                    seed=seed,
+                    use_audio=use_audio,
+                    use_text=use_text,
+                    use_phase=use_phase,
+                    engine=engine,
+                    fps=fps,
+                    trace=out_dir / f"{path.stem}.json" if traces else None,
+                    warn=warn,
+                )
+            except QpgError as exc:
+                outcome = RecordingFailure(path, words, exc, str(exc))
+                failures.append(outcome)
+            except UNFORESEEN_ERRORS as exc:
+                if debug:
+                    raise
+                outcome = RecordingFailure(path, words, exc, _unforeseen(exc, path, words))
+                failures.append(outcome)
+            else:
+                outcome = RecordingResult(path, words, report)
+                results.append(outcome)
+            if on_done is not None:
+                on_done(outcome)
+    return MatchManyReport(results=tuple(results), failures=tuple(failures))
+
+
+def _unforeseen(exc: BaseException, speech: Path, transcript: Path | None) -> str:
+    """One line for an error no check foresaw: its type, its first line, the files to check."""
+    detail = (str(exc).splitlines() or [""])[0][:200]
+    source = f"{speech} or {transcript}" if transcript is not None else str(speech)
+    return (
+        f"{speech}: cannot be used: {type(exc).__name__}"
+        f"{': ' + detail if detail else ''} (check {source}; --debug shows where)"
+    )

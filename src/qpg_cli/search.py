@@ -6,7 +6,8 @@ the clean per-step algorithm of QPGesture (docs/method.md §6):
 
 * each step emits 4 codes (0.533 s); the loop runs continuously over the whole utterance;
 * pose term: rank of the signature distance from the last emitted code (which is masked, so a code
-  is never continued by itself) plus 0.05 × the rank of the code's usage (frequent codes favoured);
+  is never continued by itself, unless it is the only code the database has: then it continues
+  itself) plus 0.05 × the rank of the code's usage (frequent codes favoured);
 * audio term: per code, the minimum Levenshtein distance between the query window and every
   database window of that code; text term: likewise with the cosine distance of context vectors;
 * each modality's winner is the code with the best combined rank; phase guidance (docs/method.md
@@ -40,14 +41,14 @@ import numpy as np
 from rapidfuzz.distance import Levenshtein
 from rapidfuzz.process import cdist
 
-from .models.audio_tokens import windows_pack, windows_to_strings
+from .constants import ENGINES
+from .tokens.windows import windows_pack, windows_to_strings
 
 CODES_PER_STEP = 4
 FREQ_WEIGHT_DEN = 20  # frequency weight 0.05 = 1 / 20
 PHASE_WINDOW = 8  # N_phase
 PHASE_STRIDE = 3  # N_stride
 TEXT_GRID = 2048
-ENGINES = ("fast", "reference")
 QUERY_CHUNK = 64  # steps whose distances are computed together (bounds the working memory)
 AUDIO_GROUP = 8  # queries compared in one rapidfuzz call, with the union of their windows
 DENSE_SHARE = 0.5  # a group sharing symbols with more of the windows than this scans them all
@@ -646,11 +647,23 @@ def _phase_rows(tables: SearchTables, position: int) -> np.ndarray:
 def _pose_rank(tables: SearchTables, last_code: int) -> np.ndarray:
     """Rank of the signature distance from ``last_code`` among present codes, (n_present,).
 
-    The last code itself is masked (ranked after every other code, never chosen).
+    The last code itself is ranked after every other code; :func:`_continuable` keeps it from
+    being chosen (unless it is the only code).
     """
     d = tables.code_distance[last_code, tables.present].astype(np.float64)
     d[tables.present == last_code] = np.inf
     return stable_rank(d)
+
+
+def _continuable(tables: SearchTables, last_code: int) -> np.ndarray:
+    """Which present codes may follow ``last_code``: all but ``last_code`` itself, (n_present,).
+
+    A database whose candidates all start with one code has no other: masking it would leave
+    no winner, so then that code continues itself (docs/method.md §6.3). With two or more
+    present codes the mask always leaves one, and nothing changes.
+    """
+    mask = tables.present != last_code
+    return mask if mask.any() else np.ones_like(mask)
 
 
 def _modal_winners(
@@ -781,6 +794,11 @@ def search_codes(
     -------
     SearchResult
         ``codes`` has exactly ``query.n_codes`` entries.
+
+    Notes
+    -----
+    The last emitted code is never chosen again, except in a database whose candidates all start
+    with that one code: there it continues itself (every flag combination, both engines).
     """
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, not {engine!r}")
@@ -806,7 +824,7 @@ def search_codes(
     for s, q_code in enumerate(step_codes):
         pose = _pose_rank(tables, last_code)
         pose_score = FREQ_WEIGHT_DEN * pose + tables.freq_rank[tables.present]
-        mask = tables.present != last_code
+        mask = _continuable(tables, last_code)
         cands: list[tuple[str, int]] = []  # (modality, present index)
         if audio_on and text_on and use_phase:
             a = _modal_winners(tables, pose_score, aud.minimum(s), mask, 1)

@@ -9,7 +9,7 @@ within 100 ms of a hand-speed peak (:func:`stroke_labels`, :func:`hand_speed_pea
 token is 1 in speech and 0 in pauses; group 1 grades the stroke probability in speech into 3
 levels (below 0.3, below 0.6, above). So ``entries = 3`` and a window symbol is one of 4 values
 (plus padding). It is the default because the unsupervised
-:class:`~qpg_cli.models.audio_tokens.KMeansAudioTokenizer` did not improve stroke timing on the
+:class:`~qpg_cli.tokens.kmeans.KMeansAudioTokenizer` did not improve stroke timing on the
 demo corpus and this one did: the design is docs/method.md §3.2, the measurements behind it are
 in docs/history.md §1–§2.
 
@@ -27,18 +27,11 @@ import torch
 from scipy.ndimage import maximum_filter1d, percentile_filter, uniform_filter1d
 from torch import nn
 
+from ..constants import SAMPLE_RATE, TOKEN_RATE
 from ..errors import CorpusError, DatabaseError
-from .audio_tokens import (
-    _FLOOR_DB,
-    FEATURE_NAMES,
-    GROUP_COLUMNS,
-    SAMPLE_RATE,
-    TOKEN_RATE,
-    _reservoir_add,
-    frame_features,
-    stored_tokenizer_tables,
-)
-from .training import ProgressFn, fit_epochs
+from ..models.training import ProgressFn, fit_epochs
+from .frames import FEATURE_NAMES, FLOOR_DB, GROUP_COLUMNS, frame_features, reservoir_add
+from .stored import stored_tokenizer_tables
 
 __all__ = [
     "CONTEXT_OFFSETS",
@@ -75,7 +68,7 @@ def prosody_context(features: np.ndarray) -> np.ndarray:
     Parameters
     ----------
     features : np.ndarray, shape (T, len(FEATURE_NAMES))
-        A recording's :func:`~qpg_cli.models.audio_tokens.frame_features`.
+        A recording's :func:`~qpg_cli.tokens.frames.frame_features`.
 
     Returns
     -------
@@ -181,7 +174,7 @@ def energy_speech(features: np.ndarray, *, above_floor_db: float = 20.0) -> np.n
     The energy column is relative to the recording's loud level and floored at −60 dB, so this
     is "within 40 dB of the loud level"; used only to label takes that have no word times.
     """
-    return np.asarray(features)[:, _ENERGY] > _FLOOR_DB + above_floor_db
+    return np.asarray(features)[:, _ENERGY] > FLOOR_DB + above_floor_db
 
 
 def stroke_targets(
@@ -373,7 +366,7 @@ class StrokeAudioTokenizer:
             labels = np.asarray(labels)
             if labels.shape != (ctx.shape[0],):
                 raise ValueError("labels must have one entry per feature frame")
-            seen = _reservoir_add(reservoir, seen, np.column_stack([ctx, labels]), rng)
+            seen = reservoir_add(reservoir, seen, np.column_stack([ctx, labels]), rng)
         data = reservoir[: min(seen, max_frames)]
         x, y = data[:, :-1].astype(np.float64), data[:, -1].astype(np.int64)
         counts = np.bincount(y, minlength=CLASSES)

@@ -1,0 +1,315 @@
+"""The build's scratch folder ``<db>.partial``, its lock ``<db>.lock``, resume and cleanup.
+
+One HDF5 file per finished stage, written under a temporary name and renamed when complete, so
+that a build killed at any moment can be resumed from its finished stages (:class:`Scratch`);
+:class:`Layers` reads them as one tree. docs/method.md §8.1.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import re
+from pathlib import Path
+
+import h5py
+
+from ..errors import OutputError, QpgError
+
+#: The build's stages in the order they run; each one's scratch file is ``<stage>.h5``.
+STAGES = ("features", "vqvae", "phase", "audio", "text")
+
+
+class _BuildLock:
+    """An exclusive ``flock`` on ``<db>.lock``, held for the whole build.
+
+    A second build of the same database fails at once instead of writing into the first one's
+    scratch files (HDF5's own lock is no help: a fresh build replaces the scratch files, which
+    gives it new ones to lock). The system releases the lock when its process dies, however it
+    dies, so a killed build never blocks the next one. The lock is taken on a file of its own
+    because HDF5 takes its own ``flock`` on the files it opens.
+    """
+
+    def __init__(self, path: Path, out_path: Path) -> None:
+        self.path = path
+        for _ in range(100):
+            try:
+                fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+            except OSError as exc:
+                raise OutputError(
+                    f"cannot create the build's lock file {path.name}: {exc.strerror}",
+                    path=out_path,
+                    hint="choose another -o",
+                ) from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.read(fd, 32).decode(errors="replace").strip() or "unknown"
+                os.close(fd)
+                raise OutputError(
+                    f"another build is writing this database (process {holder} holds "
+                    f"{path.name} and works in {out_path.name}.partial)",
+                    path=out_path,
+                    hint="wait for it to finish, or give another -o",
+                ) from None
+            except OSError as exc:  # a file system without locks (ENOLCK)
+                os.close(fd)
+                raise OutputError(
+                    f"cannot lock {path.name}: {exc.strerror}", path=out_path
+                ) from None
+            # A finishing holder removes the file before it lets go: a lock on the removed file
+            # would guard nothing, so lock the file that has the name now instead.
+            mine = os.fstat(fd)
+            with contextlib.suppress(FileNotFoundError):
+                named = os.stat(path)
+                if (named.st_dev, named.st_ino) == (mine.st_dev, mine.st_ino):
+                    break
+            os.close(fd)
+        else:
+            raise OutputError(f"could not take {path.name}: it keeps being replaced", path=out_path)
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())  # named in the second build's error
+        self.fd: int | None = fd
+        self.ident = (mine.st_dev, mine.st_ino)
+
+    def release(self) -> None:
+        """Remove the lock file and let go (in that order: see ``__init__``)."""
+        if self.fd is None:
+            return
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
+        os.close(self.fd)
+        self.fd = None
+
+
+def forget_lock(fd: int, ident: tuple[int, int]) -> None:
+    """Close a forked worker's copy of the build lock, so that a worker that outlives a killed
+    build cannot keep the next one out (only the fd that is the lock file: with another start
+    method the number may be any other file)."""
+    with contextlib.suppress(OSError):
+        st = os.fstat(fd)
+        if (st.st_dev, st.st_ino) == ident:
+            os.close(fd)
+
+
+class Layers:
+    """The scratch files as one tree: the stage being written over the finished stages' files.
+
+    Datasets are looked up in the newest file first; groups and datasets are created and deleted
+    only in the stage being written (the finished files are open read-only).
+    """
+
+    def __init__(self) -> None:
+        self.finished: list[h5py.File] = []
+        self.current: h5py.File | None = None
+
+    def _files(self) -> list[h5py.File]:
+        return ([] if self.current is None else [self.current]) + self.finished[::-1]
+
+    def _writable(self) -> h5py.File:
+        if self.current is None:
+            raise RuntimeError("no build stage is being written")
+        return self.current
+
+    def __getitem__(self, path: str) -> h5py.Dataset | h5py.Group:
+        for f in self._files():
+            if path in f:
+                return f[path]
+        raise KeyError(path)
+
+    def __contains__(self, path: str) -> bool:
+        return any(path in f for f in self._files())
+
+    def __delitem__(self, path: str) -> None:
+        del self._writable()[path]
+
+    def require_group(self, path: str) -> h5py.Group:
+        return self._writable().require_group(path)
+
+    def create_group(self, path: str) -> h5py.Group:
+        return self._writable().create_group(path)
+
+    def names(self, path: str) -> list[str]:
+        """The members of group ``path`` over every file (one stage may add to another's)."""
+        return sorted(
+            {k for f in self._files() if isinstance(f.get(path), h5py.Group) for k in f[path]}
+        )
+
+    def close(self) -> None:
+        for f in self._files():
+            f.close()
+        self.finished, self.current = [], None
+
+
+#: Per-take work of a stage that an interruption (Ctrl-C) keeps for ``--resume`` to continue.
+_CONTINUED = {"features": "work/features"}
+_CONFIG = "config.json"
+_SCRATCH_NAMES = re.compile(
+    rf"{re.escape(_CONFIG)}(\.tmp)?|({'|'.join(STAGES)})(\.writing|\.unfinished)?\.h5"
+)
+
+
+class Scratch:
+    """The ``<db>.partial`` scratch folder of a build, and the lock that keeps it to one build.
+
+    The folder holds ``config.json`` (the settings and corpus fingerprint of the build) and one
+    HDF5 file per finished stage, ``<stage>.h5``, with all that the stage computed (per-take
+    features and codes, models, tables). A stage writes ``<stage>.writing.h5`` and renames it
+    when complete; finished files are only read. A build killed at any moment therefore leaves
+    its finished stages intact, and the next run drops the half-written file (the metadata of an
+    HDF5 file open for writing when its process is killed can point past its end: measured
+    after a SIGKILL in the phase stage, the old single scratch file no longer opened). A features
+    stage stopped by Ctrl-C is closed cleanly as ``features.unfinished.h5``, and ``--resume``
+    continues it from its last take.
+    """
+
+    def __init__(self, out_path: Path, config: dict, *, resume: bool) -> None:
+        self.path = out_path.with_name(out_path.name + ".partial")
+        self.lock = _BuildLock(out_path.with_name(out_path.name + ".lock"), out_path)
+        self.h5 = Layers()
+        self.stage: str | None = None
+        self.finished: list[str] = []
+        try:
+            self._open(json.dumps(config, sort_keys=True), resume)
+        except BaseException:
+            self.h5.close()
+            self.lock.release()
+            raise
+
+    def _open(self, config: str, resume: bool) -> None:
+        folder = self.path
+        if resume and folder.is_file():
+            raise QpgError(
+                "cannot resume: it is the scratch file of an older qpg, which this one cannot use",
+                path=folder,
+                hint="run again without --resume to start over",
+            )
+        saved = None
+        if resume:
+            with contextlib.suppress(OSError):  # no folder, or one killed before its config
+                saved = (folder / _CONFIG).read_text(encoding="utf-8")
+        if saved is not None and saved != config:
+            raise QpgError(
+                "cannot resume: the unfinished build used other settings or corpus files",
+                path=folder,
+                hint="run again without --resume to start over",
+            )
+        if saved is None:
+            self._remove()
+            folder.mkdir()
+            tmp = folder / f"{_CONFIG}.tmp"
+            tmp.write_text(config, encoding="utf-8")
+            os.replace(tmp, folder / _CONFIG)
+        for name in os.listdir(folder):
+            if name.endswith(".writing.h5"):  # its writer was killed: it cannot be trusted
+                (folder / name).unlink()
+        for stage in STAGES:  # stages run in order: each one's file needs the ones before
+            path = folder / f"{stage}.h5"
+            if not path.exists():
+                break
+            try:
+                self.h5.finished.append(h5py.File(path, "r"))
+            except OSError as exc:
+                raise QpgError(
+                    f"cannot resume: {path.name} does not open ({exc})",
+                    path=folder,
+                    hint="run again without --resume to start over",
+                ) from None
+            self.finished.append(stage)
+
+    def _remove(self) -> None:
+        """Remove the scratch folder, or what else has its name (an older qpg's scratch file);
+        never a folder with files that no build writes."""
+        path = self.path
+        if not path.is_dir() or path.is_symlink():
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()
+            return
+        names = sorted(os.listdir(path))
+        foreign = [n for n in names if not _SCRATCH_NAMES.fullmatch(n)]
+        if foreign:
+            raise OutputError(
+                f"is the name of the build's scratch folder, but holds files no build writes "
+                f"({', '.join(foreign[:3])})",
+                path=path,
+                hint="move them away, or give another -o",
+            )
+        for name in names:
+            (path / name).unlink()
+        path.rmdir()
+
+    def done(self, stage: str) -> bool:
+        """Whether ``stage`` finished in this or an earlier (resumed) run."""
+        return stage in self.finished
+
+    def begin(self, stage: str) -> None:
+        """Open ``stage``'s file for writing (continuing an interrupted one's work)."""
+        writing = self.path / f"{stage}.writing.h5"
+        unfinished = self.path / f"{stage}.unfinished.h5"
+        if unfinished.exists():
+            os.replace(unfinished, writing)
+            self.h5.current = h5py.File(writing, "a")
+        else:
+            self.h5.current = h5py.File(writing, "w")
+        self.stage = stage
+
+    def finish(self) -> None:
+        """Make the stage being written a finished one: close, sync, rename, reopen read-only."""
+        stage, current = self.stage, self.h5.current
+        assert stage is not None and current is not None
+        current.close()
+        self.h5.current, self.stage = None, None
+        writing, done = self.path / f"{stage}.writing.h5", self.path / f"{stage}.h5"
+        fd = os.open(writing, os.O_RDONLY)
+        try:  # on disk before the name says finished: a lost machine leaves no empty stage
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(writing, done)
+        self.h5.finished.append(h5py.File(done, "r"))
+        self.finished.append(stage)
+
+    def abort(self, *, interrupted: bool) -> str | None:
+        """After a failed or interrupted run: keep what ``--resume`` can use, remove the rest.
+
+        Returns what was kept (for the error message), or None when nothing was and the folder
+        is gone. Only an interruption keeps a stage's per-take work: after an error (a broken
+        take), the corpus must change, and with it the fingerprint that ``--resume`` checks.
+        """
+        stage, current = self.stage, self.h5.current
+        partial = 0
+        if current is not None:
+            group = _CONTINUED.get(stage or "")
+            if interrupted and group is not None and group in current:
+                partial = len(current[group])
+            self.h5.current, self.stage = None, None
+            current.close()
+            writing = self.path / f"{stage}.writing.h5"
+            if partial:
+                os.replace(writing, self.path / f"{stage}.unfinished.h5")
+            else:
+                writing.unlink(missing_ok=True)
+        self.h5.close()
+        kept = []
+        if self.finished:
+            kept.append(
+                f"the finished stage{'s' * (len(self.finished) > 1)} " + ", ".join(self.finished)
+            )
+        if partial:
+            kept.append(f"the {stage} of {partial} take{'s' * (partial > 1)}")
+        try:
+            if not kept:
+                self._remove()
+        finally:
+            self.lock.release()
+        return " and ".join(kept) or None
+
+    def remove(self) -> None:
+        """After a successful build: remove the scratch folder and let the next build in."""
+        try:
+            self.h5.close()
+            self._remove()
+        finally:
+            self.lock.release()

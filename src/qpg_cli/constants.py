@@ -1,0 +1,58 @@
+"""The rates and sizes that several modules share, and the names of every choice the CLI offers.
+
+Standard library only, so that the CLI can build its options (``click.Choice`` and defaults)
+from here without importing numpy or torch, and a new choice is added in one place. The
+modules that implement a choice (``build``, ``search``, ``evaluate``, ``corpus``) take its names
+from here too. The values are documented in docs/method.md.
+"""
+
+from __future__ import annotations
+
+# Rates and sizes --------------------------------------------------------------------------------
+
+#: The sample rate every feature of qpg is computed at (BEAT's native rate), in Hz.
+SAMPLE_RATE = 16000
+#: Samples per audio token: 10 ms, so 100 tokens per second.
+HOP_LENGTH = 160
+#: Audio tokens per second.
+TOKEN_RATE = SAMPLE_RATE // HOP_LENGTH
+#: Frame rate of the motion features (frames per second).
+FEATURE_FPS = 60
+#: Motion frames per gesture code (the VQ-VAE's 3 stride-2 stages).
+FRAMES_PER_CODE = 8
+#: Audio tokens per gesture code are 40/3 (8 frames at 60 fps, 100 tokens per second): code q
+#: starts at token (q * TOKENS_PER_CODE_NUM) // TOKENS_PER_CODE_DEN.
+TOKENS_PER_CODE_NUM = 40
+TOKENS_PER_CODE_DEN = 3
+
+# Choices ----------------------------------------------------------------------------------------
+
+#: Build presets (``qpg build-db --preset``), smallest first; their values are in qpg_cli.build.
+PRESET_NAMES: tuple[str, ...] = ("tiny", "cpu", "paper")
+DEFAULT_PRESET = "cpu"
+#: Audio tokenizer kinds (``qpg build-db --audio-tokens``).
+AUDIO_TOKENS: tuple[str, ...] = ("stroke", "kmeans")
+DEFAULT_AUDIO_TOKENS = "stroke"
+#: Torch devices a build can train on (``qpg build-db --device``).
+DEVICES: tuple[str, ...] = ("cpu", "cuda")
+DEFAULT_DEVICE = "cpu"
+#: The named rules that split a corpus's takes (``qpg build-db --split``; a split file also works).
+SPLIT_RULES: tuple[str, ...] = ("beat", "qpgesture")
+DEFAULT_SPLIT_RULE = "beat"
+#: The parts a corpus is split into, in this order.
+SPLITS: tuple[str, ...] = ("train", "val", "test")
+#: The split ``qpg eval-plan`` evaluates on unless told otherwise.
+DEFAULT_EVAL_SPLIT = "test"
+#: Search engines (``qpg match --engine``): the fast one, and the plain loop that checks it.
+ENGINES: tuple[str, ...] = ("fast", "reference")
+DEFAULT_ENGINE = "fast"
+#: Every system ``qpg eval-take`` can run, in table order (``gt`` is the reference).
+SYSTEMS: tuple[str, ...] = (
+    "gt",
+    "full",
+    "no-phase",
+    "no-text",
+    "no-audio",
+    "random",
+    "reconstructed",
+)

@@ -1,0 +1,187 @@
+"""Reading motion for the scores: cropping corpus BVH, checking skeletons, joint positions.
+
+Every score compares joint positions by forward kinematics of the 15 upper-body joints, so a
+prediction must have the reference's joint names and hierarchy (:func:`skeleton_difference`);
+with ``--bones reference`` its rotations are read on the reference take's bone lengths.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..bvh import BvhMotion, Skeleton, read_bvh
+from ..constants import FEATURE_FPS
+from ..errors import InputError
+from ..features import UPPER_BODY_JOINTS, joint_positions, motion_fps
+from .params import ScoreParams
+from .plan import EvalPlan, PlanTake
+
+log = logging.getLogger("qpg")
+
+
+def crop_rows(motion: BvhMotion, take: PlanTake, *, path: str) -> BvhMotion:
+    """The rows of a corpus BVH that make the take's 60 fps frames ``start .. start + n``."""
+    src = motion_fps(motion)
+    ratio = src / FEATURE_FPS
+    step = round(ratio)
+    if step >= 1 and abs(ratio - step) < 1e-6:
+        # Integer ratio: the features keep rows 0, r, 2r, ...; keep the same rows here.
+        first, stop = take.start_frame * step, (take.start_frame + take.n_frames) * step
+    else:
+        first = int(round(take.start_frame * ratio))
+        stop = first + int(math.ceil(take.n_frames * ratio - 1e-9))
+    if stop > motion.num_frames:
+        raise InputError(
+            f"has {motion.num_frames} frames at {src:g} fps, the database used {stop}",
+            path=path,
+            hint="the corpus changed since the database was built: rebuild it",
+        )
+    return motion.with_values(motion.values[first:stop])
+
+
+def _chain(skeleton: Skeleton, name: str) -> list[str]:
+    names = skeleton.names
+    j = names.index(name)
+    out = []
+    while j >= 0:
+        out.append(names[j])
+        j = skeleton.joints[j].parent
+    return out
+
+
+def skeleton_difference(reference: Skeleton, other: Skeleton) -> str | None:
+    """How ``other`` differs from ``reference`` on the scored joints, or None if it does not.
+
+    Joint names and the chain of parents from each of the 15 upper-body joints up to the root
+    must agree; offsets (bone lengths) and the rest of the hierarchy may differ.
+    """
+    names = set(other.names)
+    missing = [n for n in UPPER_BODY_JOINTS if n not in names]
+    if missing:
+        return f"lacks joint(s) {', '.join(missing)}"
+    for name in UPPER_BODY_JOINTS:
+        mine, theirs = _chain(other, name), _chain(reference, name)
+        if mine != theirs:
+            return (
+                f"joint {name} hangs below {' > '.join(mine[1:]) or 'nothing'} here, below "
+                f"{' > '.join(theirs[1:]) or 'nothing'} in the reference"
+            )
+    return None
+
+
+def _with_bones(motion: BvhMotion, reference: Skeleton) -> tuple[BvhMotion, float]:
+    """The motion on the reference's bone offsets; also the largest bone direction change (°)."""
+    ref = {j.name: j for j in reference.joints}
+    chain_joints = {n for name in UPPER_BODY_JOINTS for n in _chain(reference, name)}
+    joints = []
+    worst = 0.0
+    for j in motion.skeleton.joints:
+        if j.name in chain_joints and j.name in ref:
+            a, b = np.asarray(j.offset), np.asarray(ref[j.name].offset)
+            na, nb = np.linalg.norm(a), np.linalg.norm(b)
+            if na > 1e-6 and nb > 1e-6:
+                cos = float(np.clip(a @ b / (na * nb), -1.0, 1.0))
+                worst = max(worst, math.degrees(math.acos(cos)))
+            j = replace(j, offset=ref[j.name].offset)
+        joints.append(j)
+    return replace(motion, skeleton=Skeleton(tuple(joints))), worst
+
+
+def _scored_positions(motion: BvhMotion, *, fps: float, path: Path) -> np.ndarray:
+    """Joint positions at ``fps`` of a file to score (at least 4 frames)."""
+    pos = joint_positions(motion, fps=fps, path=path)
+    if pos.shape[0] < 4:
+        raise InputError(f"has {pos.shape[0]} frames at {fps:g} fps, too short", path=path)
+    return pos
+
+
+@dataclass
+class Motion:
+    """One scored take: its joint positions and the skeleton they came from."""
+
+    positions: np.ndarray  # (T, 15, 3) at params.fps
+    skeleton: Skeleton
+    bone_turn: float = 0.0  # largest bone direction change when put on the reference bones
+
+
+def bvh_files(folder: Path, *, what: str) -> dict[str, Path]:
+    """The ``<stem>.bvh`` files of a folder by stem (an error if there is none)."""
+    if not folder.is_dir():
+        raise InputError(f"{what} is not a folder", path=folder, hint="give a folder of .bvh files")
+    files = {p.stem: p for p in sorted(folder.glob("*.bvh")) if p.is_file()}
+    if not files:
+        raise InputError(f"{what} holds no .bvh file", path=folder)
+    return files
+
+
+def load_reference(files: dict[str, Path], *, fps: float) -> dict[str, Motion]:
+    """The reference takes, each on its own skeleton."""
+    out = {}
+    for stem, path in files.items():
+        motion = read_bvh(path)
+        out[stem] = Motion(_scored_positions(motion, fps=fps, path=path), motion.skeleton)
+    return out
+
+
+def load_system(
+    folder: Path, reference: dict[str, Motion], ref_files: dict[str, Path], params: ScoreParams
+) -> dict[str, Motion]:
+    """One system's takes, checked against the reference's names and skeletons."""
+    files = bvh_files(folder, what="prediction folder")
+    missing = [s for s in reference if s not in files]
+    if missing:
+        shown = ", ".join(missing[:5]) + (
+            f" and {len(missing) - 5} more" if len(missing) > 5 else ""
+        )
+        raise InputError(
+            f"lacks {len(missing)} of the reference's {len(reference)} takes: {shown}",
+            path=folder,
+            hint="run the system on every take of the reference folder (same file names)",
+        )
+    extra = [s for s in files if s not in reference]
+    if extra:
+        log.warning(
+            "%s: %d file(s) not in the reference are ignored: %s",
+            folder,
+            len(extra),
+            ", ".join(extra[:5]),
+        )
+    out = {}
+    for stem, ref in reference.items():
+        path = files[stem]
+        motion = read_bvh(path)
+        diff = skeleton_difference(ref.skeleton, motion.skeleton)
+        if diff is not None:
+            raise InputError(
+                f"has another skeleton than the reference {ref_files[stem]}: {diff}",
+                path=path,
+                hint="score motion of the reference's skeleton (same joint names and hierarchy)",
+            )
+        turn = 0.0
+        if params.bones == "reference":
+            motion, turn = _with_bones(motion, ref.skeleton)
+        pos = _scored_positions(motion, fps=params.fps, path=path)
+        out[stem] = Motion(pos, motion.skeleton, turn)
+    return out
+
+
+def train_positions(plan: EvalPlan, *, fps: float) -> list[np.ndarray]:
+    """The database's training motion: each training take's BVH, the part the database used."""
+    jobs = [(t, fps) for t in plan.train]
+    if len(jobs) > 4 and (os.cpu_count() or 1) > 1:
+        with ProcessPoolExecutor(max_workers=min(4, os.cpu_count() or 1)) as pool:
+            return list(pool.map(_train_take_positions, jobs))
+    return [_train_take_positions(j) for j in jobs]
+
+
+def _train_take_positions(job: tuple[PlanTake, float]) -> np.ndarray:
+    take, fps = job
+    motion = crop_rows(read_bvh(take.bvh), take, path=take.bvh)
+    return joint_positions(motion, fps=fps, path=take.bvh)
