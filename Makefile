@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
 	# torch first: the CPU build on disk; the project's torch range then pulls nothing more.
 	$(VENV)/bin/pip install -q torch==2.13.0
-	$(VENV)/bin/pip install -q -e '.[dev,render,align]'
+	$(VENV)/bin/pip install -q -e '.[dev,render,align,serve]'
 	touch $@
 
 install: $(STAMP)
@@ -97,6 +97,7 @@ bench: install
 	$(PY) bench/bench_match.py
 	$(PY) bench/bench_build.py
 	$(PY) bench/bench_render.py
+	$(PY) bench/bench_serve.py
 
 clean:
 	rm -rf out build .pytest_cache .ruff_cache

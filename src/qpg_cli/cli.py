@@ -649,3 +649,48 @@ def eval_summary(results: tuple[Path, ...], system: str, baseline: str, out: Pat
         with atomic_text(out) as fh:
             fh.write(json.dumps(summary, indent=1) + "\n")
         click.echo(f"wrote {out}")
+
+
+@main.command()
+@click.option("--db", type=click.Path(path_type=Path), help="Database [$QPG_DB or db/*.h5].")
+@click.option(
+    "--host",
+    default="127.0.0.1",
+    show_default=True,
+    help="Address to listen on (0.0.0.0: every interface).",
+)
+@click.option("--port", default=8000, show_default=True, help="Port (0: any free one).")
+@click.option("--workers", default=1, show_default=True, help="Worker processes.")
+@click.option("--max-seconds", default=300.0, show_default=True, help="Longest recording (s).")
+@click.option("--max-upload-mb", default=50.0, show_default=True, help="Largest request (MiB).")
+@click.option(
+    "--queue", default=8, show_default=True, help="Requests waiting per worker (503 beyond)."
+)
+def serve(
+    db: Path | None,
+    host: str,
+    port: int,
+    workers: int,
+    max_seconds: float,
+    max_upload_mb: float,
+    queue: int,
+) -> None:
+    """Serve gestures over HTTP, with a page to try and watch them at http://HOST:PORT/.
+
+    POST /v1/match takes the form fields speech, transcript and the options of qpg match
+    (seed, fps, no_audio, no_text, no_phase) and returns the BVH; see /docs. SIGTERM or Ctrl-C
+    lets the requests in flight finish, then exits 0.
+    """
+    from .serve import serve as run_server
+
+    run_server(
+        db,
+        host=host,
+        port=port,
+        workers=workers,
+        max_seconds=max_seconds,
+        max_upload_mb=max_upload_mb,
+        queue=queue,
+        echo=lambda line: click.echo(line, err=True),
+        log_level="debug" if log.level <= logging.DEBUG else "info",
+    )

@@ -1,0 +1,402 @@
+"""``qpg serve`` through real uvicorn processes: what an application that posts speech relies on.
+
+The servers run the installed ``qpg serve`` on free loopback ports with the tiny test database;
+every answer is checked against what ``qpg match`` does with the same files.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+import soundfile as sf
+
+from serve_helpers import QPG, ServerProcess
+
+pytestmark = pytest.mark.slow
+
+TIMEOUT = httpx.Timeout(300.0)
+
+
+@pytest.fixture(scope="module")
+def take(demo_corpus: Path) -> Path:
+    """A take of the test corpus (``.wav`` and ``.TextGrid`` beside this stem)."""
+    return sorted(demo_corpus.glob("*/*.wav"))[0].with_suffix("")
+
+
+@pytest.fixture(scope="module")
+def tmp_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The TMPDIR of the main server: it must hold nothing but its empty upload folder."""
+    return tmp_path_factory.mktemp("server-tmp")
+
+
+@pytest.fixture(scope="module")
+def server(demo_db: Path, tmp_dir: Path):
+    """One worker, no queue (a second request while one runs gets 503), small limits."""
+    proc = ServerProcess(
+        ["--db", str(demo_db), "--queue", "0", "--max-upload-mb", "3", "--max-seconds", "45"],
+        env={"TMPDIR": str(tmp_dir)},
+    )
+    yield proc
+    proc.stop()
+
+
+def _cli_match(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [QPG, "match", *args], cwd=cwd, capture_output=True, text=True, timeout=600
+    )
+
+
+def _files(take: Path, transcript: bool = True) -> dict:
+    files = {"speech": (take.name + ".wav", take.with_suffix(".wav").read_bytes())}
+    if transcript:
+        files["transcript"] = (take.name + ".TextGrid", take.with_suffix(".TextGrid").read_bytes())
+    return files
+
+
+def _upload_folders(tmp_dir: Path) -> list[Path]:
+    return [p for p in tmp_dir.rglob("*") if p.is_dir()]
+
+
+def test_match_is_byte_identical_to_qpg_match(server, take, demo_db, tmp_path):
+    options = {"seed": "3", "fps": "30", "no_phase": "1"}
+    r = httpx.post(f"{server.url}/v1/match", files=_files(take), data=options, timeout=TIMEOUT)
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"].startswith("text/plain")
+    cli = _cli_match(
+        [
+            str(take.with_suffix(".wav")),
+            str(take.with_suffix(".TextGrid")),
+            "--db",
+            str(demo_db.resolve()),
+            "--seed",
+            "3",
+            "--fps",
+            "30",
+            "--no-phase",
+            "-o",
+            "cli.bvh",
+            "--trace",
+            "cli.json",
+        ],
+        tmp_path,
+    )
+    assert cli.returncode == 0, cli.stderr
+    assert r.content == (tmp_path / "cli.bvh").read_bytes()
+    # ?trace=1: the same BVH and the trace qpg match --trace writes
+    r = httpx.post(
+        f"{server.url}/v1/match?trace=1", files=_files(take), data=options, timeout=TIMEOUT
+    )
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["bvh"].encode() == (tmp_path / "cli.bvh").read_bytes()
+    assert body["trace"] == json.loads((tmp_path / "cli.json").read_text())
+
+
+def test_transcript_as_text_equals_a_text_file(server, take, demo_db, tmp_path):
+    words = "this is a small family of words we say"
+    (tmp_path / "words.txt").write_text(words + "\n")
+    files = {"speech": (take.name + ".wav", take.with_suffix(".wav").read_bytes())}
+    r = httpx.post(
+        f"{server.url}/v1/match", files=files, data={"transcript": words}, timeout=TIMEOUT
+    )
+    assert r.status_code == 200, r.text
+    cli = _cli_match(
+        [str(take.with_suffix(".wav")), "words.txt", "--db", str(demo_db), "-o", "cli.bvh"],
+        tmp_path,
+    )
+    assert cli.returncode == 0, cli.stderr
+    assert r.content == (tmp_path / "cli.bvh").read_bytes()
+
+
+def test_bad_input_gets_the_line_qpg_match_prints(server, take, demo_db, tmp_path, monkeypatch):
+    from click.testing import CliRunner
+
+    from qpg_cli.cli import main
+
+    wav = take.with_suffix(".wav").read_bytes()
+    grid = take.with_suffix(".TextGrid").read_bytes()
+    cases = {  # what is uploaded as (speech, transcript): the CLI gets the same files
+        "undecodable audio": (("speech.wav", grid), None),
+        "empty upload": (("empty.wav", b""), None),
+        "transcript of the wrong encoding": (
+            ("speech.wav", wav),
+            ("words.txt", b"caf\xe9 ol\xe9\n"),
+        ),
+        "empty transcript": (("speech.wav", wav), ("words.TextGrid", b"")),
+    }
+    for what, (speech, transcript) in cases.items():
+        folder = tmp_path / what.replace(" ", "-")
+        folder.mkdir()
+        (folder / speech[0]).write_bytes(speech[1])
+        args = [speech[0]]
+        files = {"speech": speech}
+        if transcript is not None:
+            (folder / transcript[0]).write_bytes(transcript[1])
+            args.append(transcript[0])
+            files["transcript"] = transcript
+        with monkeypatch.context() as m:  # the CLI in this process: its imports are done
+            m.chdir(folder)
+            cli = CliRunner().invoke(main, ["match", *args, "--db", str(demo_db), "-o", "o.bvh"])
+        assert cli.exit_code == 2, (what, cli.output)
+        r = httpx.post(f"{server.url}/v1/match", files=files, timeout=TIMEOUT)
+        assert r.status_code == 400, (what, r.text)
+        assert r.json()["error"] == cli.stderr.strip(), what
+    # a path in the uploaded name never reaches the disk or the message
+    r = httpx.post(
+        f"{server.url}/v1/match", files={"speech": ("../../x/evil.wav", grid)}, timeout=TIMEOUT
+    )
+    assert r.status_code == 400
+    assert r.json()["error"].startswith("error: evil.wav: cannot be decoded as audio")
+    # requests the CLI cannot even express: one line each, 400
+    speech = {"speech": ("speech.wav", wav)}
+    bad = [
+        ({"files": speech, "data": {"speed": "2"}}, "error: unknown option 'speed'"),
+        (
+            {"files": speech, "data": {"fps": "0"}},
+            "error: fps 0 is outside 1 to 1000 frames per second",
+        ),
+        ({"files": speech, "data": {"seed": "one"}}, "error: seed 'one' is not a whole number"),
+        ({"files": speech, "data": {"no_text": "maybe"}}, "error: no_text must be true or false"),
+        ({"data": {"seed": "1"}, "files": {"other": ("a", b"a")}}, "error: unknown option 'other'"),
+        ({"data": {"seed": "1"}}, "error: the request is not a multipart form"),
+        ({"files": {"transcript": ("w.txt", b"hello")}}, "error: no speech recording"),
+    ]
+    for kwargs, start in bad:
+        r = httpx.post(f"{server.url}/v1/match", timeout=TIMEOUT, **kwargs)
+        assert r.status_code == 400, (kwargs, r.text)
+        assert r.json()["error"].startswith(start), r.json()
+        assert "\n" not in r.json()["error"]
+    r = httpx.post(f"{server.url}/v1/match?format=x", files=speech, timeout=TIMEOUT)
+    assert r.status_code == 400
+    assert r.json()["error"].startswith("error: unknown query parameter 'format'")
+    # and it keeps serving
+    r = httpx.post(f"{server.url}/v1/match", files=_files(take), timeout=TIMEOUT)
+    assert r.status_code == 200 and r.content.startswith(b"HIERARCHY")
+
+
+def test_too_large_or_too_long_gets_413(server, take, tmp_path):
+    noise = np.random.default_rng(0).integers(0, 256, 4 * 2**20, dtype=np.uint8).tobytes()
+    r = httpx.post(f"{server.url}/v1/match", files={"speech": ("big.wav", noise)}, timeout=TIMEOUT)
+    assert r.status_code == 413
+    assert r.json()["error"].startswith("error: the request is over 3 MiB")
+
+    def chunks():  # no Content-Length: the limit holds while the body streams
+        yield b'--b\r\nContent-Disposition: form-data; name="speech"; filename="a.wav"\r\n\r\n'
+        for _ in range(8):
+            yield noise[: 2**19]
+        yield b"\r\n--b--\r\n"
+
+    r = httpx.post(
+        f"{server.url}/v1/match",
+        content=chunks(),
+        headers={"content-type": "multipart/form-data; boundary=b"},
+        timeout=TIMEOUT,
+    )
+    assert r.status_code == 413
+    # 50 s of speech (the server takes 45 s at most) in 1.6 MB
+    wav, sr = sf.read(take.with_suffix(".wav"), dtype="int16")
+    long = tmp_path / "long.wav"
+    sf.write(long, np.concatenate([wav, wav[: 10 * sr]]), sr, subtype="PCM_16")
+    r = httpx.post(
+        f"{server.url}/v1/match",
+        files={"speech": ("long.wav", long.read_bytes())},
+        timeout=TIMEOUT,
+    )
+    assert r.status_code == 413
+    assert r.json()["error"].startswith("error: long.wav: is 50.0 s long, this server takes")
+    r = httpx.post(f"{server.url}/v1/match", files=_files(take), timeout=TIMEOUT)
+    assert r.status_code == 200
+
+
+def test_full_queue_gets_503_with_retry_after(server, take):
+    # the first request aligns a plain-text transcript and computes the view: seconds of work
+    first: dict = {}
+
+    def post() -> None:
+        files = {"speech": (take.name + ".wav", take.with_suffix(".wav").read_bytes())}
+        data = {"transcript": "a few words to align " * 10}
+        first["r"] = httpx.post(
+            f"{server.url}/v1/match?view=1", files=files, data=data, timeout=TIMEOUT
+        )
+
+    thread = threading.Thread(target=post)
+    thread.start()
+    deadline = time.monotonic() + 60
+    while httpx.get(f"{server.url}/readyz").json()["running"] == 0:
+        assert time.monotonic() < deadline and thread.is_alive(), "the first request never ran"
+        time.sleep(0.02)
+    r = httpx.post(f"{server.url}/v1/match", files=_files(take), timeout=TIMEOUT)
+    thread.join()
+    assert r.status_code == 503
+    assert int(r.headers["retry-after"]) >= 1
+    assert r.json()["error"].startswith("error: the server is busy")
+    assert first["r"].status_code == 200, first["r"].text
+    r = httpx.post(f"{server.url}/v1/match", files=_files(take), timeout=TIMEOUT)
+    assert r.status_code == 200
+
+
+def test_view_is_the_forward_kinematics_of_the_bvh(server, take, tmp_path):
+    from qpg_cli.bvh import read_bvh
+    from qpg_cli.features import UPPER_BODY_JOINTS, joint_positions
+    from qpg_cli.transcript import read_transcript
+
+    r = httpx.post(
+        f"{server.url}/v1/match?view=1", files=_files(take), data={"fps": "30"}, timeout=TIMEOUT
+    )
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert "trace" not in body
+    (tmp_path / "out.bvh").write_text(body["bvh"])
+    motion = read_bvh(tmp_path / "out.bvh")
+    view = body["view"]
+    assert view["fps"] == 30 and view["frames"] == motion.num_frames
+    assert view["joints"] == motion.skeleton.names
+    pos = np.frombuffer(base64.b64decode(view["positions"]), dtype="<i2")
+    pos = pos.reshape(view["frames"], len(view["joints"]), 3) / 10.0  # mm -> cm
+    expected = joint_positions(motion, joints=UPPER_BODY_JOINTS, hip_centric=True)
+    index = [view["joints"].index(n) for n in UPPER_BODY_JOINTS]
+    assert view["upper_body"] == index
+    np.testing.assert_allclose(pos[:, index], expected, atol=0.051)
+    assert np.ptp(pos[:, index], axis=0).max() > 1.0  # the arms move
+    words = read_transcript(take.with_suffix(".TextGrid")).words
+    assert [w[2] for w in view["words"]] == [w.text for w in words]
+    assert view["words"][0][:2] == [round(words[0].start, 4), round(words[0].end, 4)]
+
+
+def test_info_health_readiness_and_docs(server, demo_db):
+    from qpg_cli import __version__
+    from qpg_cli.database import database_summary, open_database
+
+    with open_database(demo_db) as db:
+        summary = database_summary(db)
+    info = httpx.get(f"{server.url}/v1/info").json()
+    assert info["qpg_version"] == __version__
+    assert {k: info[k] for k in summary} == json.loads(json.dumps(summary))
+    assert info["limits"]["max_seconds"] == 45 and info["limits"]["queue"] == 0
+    assert httpx.get(f"{server.url}/healthz").json() == {"ok": True}
+    ready = httpx.get(f"{server.url}/readyz").json()
+    assert ready["ready"] is True and ready["capacity"] == 1
+    assert httpx.get(f"{server.url}/docs").status_code == 200
+    spec = httpx.get(f"{server.url}/openapi.json").json()
+    body = spec["paths"]["/v1/match"]["post"]["requestBody"]["content"]["multipart/form-data"]
+    assert {"speech", "transcript", "seed", "fps", "no_audio"} <= set(body["schema"]["properties"])
+    r = httpx.get(f"{server.url}/nowhere")
+    assert r.status_code == 404 and r.json()["error"] == "error: /nowhere: not found"
+
+
+def test_page_and_its_assets_come_from_the_package(server):
+    r = httpx.get(f"{server.url}/")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+    assert "default-src 'self'" in r.headers["content-security-policy"]
+    html = r.text
+    for asset in ("/static/app.js", "/static/style.css"):
+        assert asset in html
+        a = httpx.get(f"{server.url}{asset}")
+        assert a.status_code == 200 and len(a.content) > 1000
+    assert "http://" not in html and "https://" not in html  # nothing from elsewhere
+    assert "https://" not in httpx.get(f"{server.url}/static/app.js").text
+    assert httpx.get(f"{server.url}/static/../serve.py").status_code == 404
+
+
+def test_uploads_are_removed_and_nothing_else_is_written(server, take, tmp_dir):
+    httpx.post(f"{server.url}/v1/match", files=_files(take), timeout=TIMEOUT)
+    httpx.post(f"{server.url}/v1/match", files={"speech": ("x.wav", b"no")}, timeout=TIMEOUT)
+    folders = _upload_folders(tmp_dir)
+    assert [p.name[:10] for p in folders] == ["qpg-serve-"], folders
+    assert not any(folders[0].iterdir())  # every request's folder is gone
+    assert [p.name for p in tmp_dir.iterdir()] == [folders[0].name]
+
+
+def test_binds_to_loopback_by_default_and_says_so(server):
+    assert any("http://127.0.0.1:" in line for line in server.lines)
+    assert any("loopback" in line for line in server.lines)
+
+
+def test_port_in_use_or_missing_database_is_one_line(server, demo_db, tmp_path):
+    port = server.url.rsplit(":", 1)[1]
+    r = subprocess.run(
+        [QPG, "serve", "--db", str(demo_db), "--port", port],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 2
+    assert r.stderr.startswith(f"error: cannot listen on 127.0.0.1:{port}: ")
+    assert len(r.stderr.strip().splitlines()) == 1
+    r = subprocess.run(
+        [QPG, "serve", "--db", str(tmp_path / "none.h5")], capture_output=True, text=True
+    )
+    assert r.returncode == 2 and r.stderr.startswith("error: ")
+    assert "none.h5" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_sigterm_lets_the_request_in_flight_finish_then_exits_0(demo_db, take, tmp_path):
+    proc = ServerProcess(["--db", str(demo_db)], env={"TMPDIR": str(tmp_path)})
+    result: dict = {}
+
+    def post() -> None:
+        files = {"speech": (take.name + ".wav", take.with_suffix(".wav").read_bytes())}
+        data = {"transcript": "a few words to align " * 10}
+        result["r"] = httpx.post(
+            f"{proc.url}/v1/match?view=1", files=files, data=data, timeout=TIMEOUT
+        )
+
+    thread = threading.Thread(target=post)
+    thread.start()
+    deadline = time.monotonic() + 60
+    while httpx.get(f"{proc.url}/readyz").json()["running"] == 0:
+        assert time.monotonic() < deadline and thread.is_alive(), "the request never ran"
+        time.sleep(0.02)
+    proc.proc.send_signal(signal.SIGTERM)
+    thread.join()
+    assert proc.wait() == 0, proc.log()
+    assert result["r"].status_code == 200, result["r"].text
+    assert result["r"].json()["bvh"].startswith("HIERARCHY")
+    with pytest.raises(httpx.ConnectError):
+        httpx.get(f"{proc.url}/healthz")
+    assert list(tmp_path.iterdir()) == []  # the upload folder went with the worker
+    assert proc.lines[-1] == "qpg serve: stopped"
+
+
+def test_replicas_and_workers_give_identical_bvh(server, demo_db, take):
+    """The load-balancing example: a second server with two workers on another port answers
+    every request with the same bytes as the first (no state between requests)."""
+    other = ServerProcess(["--db", str(demo_db), "--workers", "2"])
+    try:
+        expected = httpx.post(
+            f"{server.url}/v1/match", files=_files(take), data={"seed": "5"}, timeout=TIMEOUT
+        ).content
+        answers: list[bytes] = []
+
+        def post() -> None:
+            r = httpx.post(
+                f"{other.url}/v1/match", files=_files(take), data={"seed": "5"}, timeout=TIMEOUT
+            )
+            answers.append(r.content)
+
+        threads = [threading.Thread(target=post) for _ in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert expected.startswith(b"HIERARCHY")
+        assert answers == [expected] * 4
+        assert any("2 workers" in line for line in other.lines)
+    finally:
+        assert other.stop() == 0, other.log()
+
+
+def test_serve_help_names_the_options():
+    r = subprocess.run([QPG, "serve", "--help"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0
+    for option in ("--db", "--host", "--port", "--workers", "--max-seconds", "--max-upload-mb"):
+        assert option in r.stdout
