@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import soundfile as sf
+import torch
 from click.testing import CliRunner
 
 from qpg_cli.audio import load_audio
@@ -142,6 +143,25 @@ def test_same_seed_gives_a_byte_identical_bvh_and_other_seeds_differ(demo_db, te
         assert result.exit_code == 0, result.output
     assert paths[0].read_bytes() == paths[1].read_bytes()
     assert paths[0].read_bytes() != paths[2].read_bytes()
+
+
+@pytest.mark.parametrize("threads", [2, 4])
+def test_the_bvh_does_not_depend_on_the_machine_s_thread_count(
+    demo_db, test_take, tmp_path, threads
+):
+    # torch splits a convolution over its threads and sums in another order: the decoder runs
+    # on one thread so that a 2-core laptop and a 16-core server write the same bytes
+    wav, grid = test_take.with_suffix(".wav"), test_take.with_suffix(".TextGrid")
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        match_speech(wav, grid, out=tmp_path / "one.bvh", db=demo_db)
+        torch.set_num_threads(threads)
+        match_speech(wav, grid, out=tmp_path / "many.bvh", db=demo_db)
+        assert torch.get_num_threads() == threads  # restored after the decode
+    finally:
+        torch.set_num_threads(before)
+    assert (tmp_path / "one.bvh").read_bytes() == (tmp_path / "many.bvh").read_bytes()
 
 
 @pytest.mark.parametrize("seconds", [0.3, 3.0, 60.0])
