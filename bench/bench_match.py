@@ -44,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
+from qpg_cli.constants import CODE_SECONDS
 from qpg_cli.search import (
     CODES_PER_STEP,
     Query,
@@ -61,7 +62,6 @@ from qpg_cli.tokens.windows import ENTRIES, GROUPS, audio_windows, code_token, w
 
 CODEBOOK = 512
 TAKE_CODES = 450  # a 60-s take: 450 codes of 2/15 s
-CODE_SECONDS = 2 / 15
 PHASE_COLUMNS = 16  # phase and amplitude of 8 phase channels
 CONTEXTS_PER_CODE = 0.5  # ~2.5 words/s enter and leave a ±0.47-s context: a new one every 2 codes
 TABLE_FIELDS = (

@@ -23,7 +23,7 @@ from qpg_cli.audio import load_audio
 from qpg_cli.beat_skeleton import beat_skeleton
 from qpg_cli.bvh import BvhMotion, write_bvh
 from qpg_cli.cli import main
-from qpg_cli.errors import AudioError, InputError
+from qpg_cli.errors import AudioError, InputError, TranscriptError
 from qpg_cli.transcript import read_transcript
 
 QPG = [sys.executable, "-c", "from qpg_cli.cli import main; main()"]
@@ -110,6 +110,23 @@ def test_match_refuses_far_more_words_than_the_speech_holds(demo_db, clip, tmp_p
     result = invoke("match", clip, words, "--db", demo_db, "-o", out)
     assert_one_error_line(result, f"{words}: has 600 words for 3.0 s of speech, more than 10")
     assert not out.exists()
+
+
+def test_match_refuses_a_timed_transcript_with_far_more_words_than_the_speech(
+    demo_db, clip, tmp_path
+):
+    words = tmp_path / "words.tsv"
+    words.write_text("".join(f"{i / 200:.3f}\t{(i + 1) / 200:.3f}\tword\n" for i in range(600)))
+    out = tmp_path / "out.bvh"
+    result = invoke("match", clip, words, "--db", demo_db, "-o", out)
+    assert_one_error_line(result, f"{words}: has 600 words for 3.0 s of speech, more than 10")
+    assert not out.exists()
+
+
+def test_a_transcript_that_never_ends_is_read_only_up_to_the_limit():
+    # a device (or a pipe) reports no size: the read itself is bounded
+    with pytest.raises(TranscriptError, match="too large for a transcript"):
+        read_transcript(Path("/dev/zero"))
 
 
 def test_deeply_nested_json_transcript_is_one_line(tmp_path):

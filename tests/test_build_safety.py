@@ -129,6 +129,20 @@ def test_a_corpus_error_leaves_no_scratch_behind(tmp_path, small_corpus, how):
     assert _leftovers(out_dir, out) == []  # no db.h5.partial, no db.h5.lock, no temporary
 
 
+def test_a_link_named_like_the_lock_file_is_not_followed(tmp_path, small_corpus):
+    # the lock file is truncated when taken and removed when the build ends: through a link
+    # that would destroy the file it points to
+    victim = tmp_path / "notes.txt"
+    victim.write_text("keep me\n")
+    out = tmp_path / "db.h5"
+    (tmp_path / "db.h5.lock").symlink_to(victim)
+    result = CliRunner().invoke(main, ["build-db", str(small_corpus), "-o", str(out), *SETTINGS])
+    assert result.exit_code == 2, result.output
+    assert "lock file db.h5.lock" in _error_line(result.output)
+    assert victim.read_text() == "keep me\n"
+    assert not out.exists()
+
+
 def test_an_error_after_a_finished_stage_keeps_it_and_says_so(tmp_path, small_corpus):
     """Takes of 3 s pass the features stage but are too short for the VQ-VAE: the features are
     kept, and the one error line says where and that --resume reuses them."""

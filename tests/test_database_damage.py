@@ -24,10 +24,11 @@ import pytest
 from click.testing import CliRunner
 
 from qpg_cli.cli import main
-from qpg_cli.database import open_database
+from qpg_cli.database import _TOKENIZER_ENTRIES, open_database
 from qpg_cli.errors import DatabaseError
 from qpg_cli.models.vqvae import GestureVQVAE
 from qpg_cli.models.weights import load_module
+from qpg_cli.tokens import tokenizer_from_arrays, tokenizer_kinds
 
 Damage = Callable[[h5py.File, Path], None]
 
@@ -288,3 +289,15 @@ def test_a_database_open_for_writing_elsewhere_is_reported_in_use_not_damaged(
         holder.wait(timeout=60)
     assert holder.returncode == 0
     assert invoke("info", db).exit_code == 0  # once the writer has closed it, the same file opens
+
+
+def test_the_check_at_open_knows_every_tokenizer_and_counts_its_entries_as_it_does(demo_db):
+    # the check reads a tokenizer's entry count from its arrays without building it (that would
+    # import torch for `qpg info`): it must agree with the tokenizer itself, for every kind
+    assert set(_TOKENIZER_ENTRIES) == set(tokenizer_kinds())
+    with h5py.File(demo_db, "r") as h5:
+        group = h5["audio/tokenizer"]
+        kind = group.attrs["name"]
+        arrays = {key: group[key][()] for key in group}
+        key, _, entries = _TOKENIZER_ENTRIES[kind]
+        assert entries(group[key].shape) == tokenizer_from_arrays(kind, arrays).entries

@@ -321,6 +321,7 @@ def test_match_many_refuses_to_overwrite_a_recording_or_a_transcript(recording):
     # --traces writes OUT_DIR/in.json: the recording's own transcript
     res = run("match-many", recording, "-d", sl, "--traces", "--db", sl / "db.h5")
     refused(res, "in.json", "input")
+    assert snapshot(sl) == before
     # a "recording" named x.bvh would be replaced by its own output OUT_DIR/x.bvh
     (sl / "x.bvh").write_bytes(b"RIFF")
     before = snapshot(sl)

@@ -517,7 +517,8 @@ def align_transcript(
     Parameters
     ----------
     transcript : Transcript
-        Untimed (plain text) words; a timed transcript is returned unchanged.
+        Untimed (plain text) words; a timed transcript is returned unchanged (once its word
+        count has been checked).
     wav : np.ndarray, shape (S,)
         The speech, mono float; resampled to 16 kHz if ``sr`` differs.
     sr : int
@@ -535,27 +536,32 @@ def align_transcript(
     TranscriptError
         When there are more than :data:`MAX_WORDS_PER_SECOND` words a second of speech (plus 10).
     """
+    wav = np.asarray(wav, dtype=np.float32)
+    if wav.ndim != 1:
+        raise ValueError(f"expected mono audio of shape (S,), got shape {wav.shape}")
+    duration = wav.size / sr
+    # Refused, not placed, timed or not: 330k words over 20 s took 2 minutes and 1.4 GB to
+    # place and embed, and a generated TextGrid can hold as many. Timed words past the end of
+    # the speech are not counted: they are clipped (a long take's TextGrid on a part of it).
+    words = transcript.words
+    count = sum(w.start < duration for w in words) if transcript.timed else len(words)
+    if count > MAX_WORDS_PER_SECOND * duration + 10:
+        raise TranscriptError(
+            f"has {count} words for {duration:.1f} s of speech, more than "
+            f"{MAX_WORDS_PER_SECOND:g} a second, so it is not the transcript of this recording",
+            path=transcript.path,
+            hint="give the recording's own transcript, or none",
+        )
     if transcript.timed:
         return transcript, "timed"
     if not transcript.words:
         return replace(transcript, timed=True), "syllable-spread"  # nothing to place
-    wav = np.asarray(wav, dtype=np.float32)
-    if wav.ndim != 1:
-        raise ValueError(f"expected mono audio of shape (S,), got shape {wav.shape}")
     if sr != SAMPLE_RATE:
         from .audio import resample_audio
 
         wav = resample_audio(wav, orig_sr=sr, sr=SAMPLE_RATE)
     duration = wav.size / SAMPLE_RATE
     texts = [_ascii(w.text) for w in transcript.words]
-    if len(texts) > MAX_WORDS_PER_SECOND * duration + 10:
-        # refused, not spread: 330k words over 20 s took 2 minutes and 1.4 GB to place and embed
-        raise TranscriptError(
-            f"has {len(texts)} words for {duration:.1f} s of speech, more than "
-            f"{MAX_WORDS_PER_SECOND:g} a second, so it is not the transcript of this recording",
-            path=transcript.path,
-            hint="give the recording's own transcript, or none",
-        )
     method = "pocketsphinx"
     try:
         spans = _fill_gaps(_pocketsphinx_spans(texts, wav), duration)

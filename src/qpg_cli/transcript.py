@@ -116,17 +116,19 @@ def _read_text(path: Path) -> str:
     if path.is_dir():
         raise TranscriptError("is a folder, expected a transcript file", path=path)
     try:
-        size = path.stat().st_size
-        if size > MAX_TRANSCRIPT_BYTES:
-            raise TranscriptError(
-                f"is {size / 2**20:.0f} MiB, too large for a transcript "
-                f"(at most {MAX_TRANSCRIPT_BYTES // 2**20} MiB)",
-                path=path,
-                hint="give the words of one recording",
-            )
-        raw = path.read_bytes()
+        # Read at most one byte past the limit: the size a stat reports says nothing for a pipe
+        # (`<(...)`) or a device (/dev/zero would be read until memory runs out), and a file
+        # can grow between a stat and the read.
+        with open(path, "rb") as file:
+            raw = file.read(MAX_TRANSCRIPT_BYTES + 1)
     except OSError as exc:
         raise TranscriptError(f"cannot be read: {exc.strerror}", path=path) from None
+    if len(raw) > MAX_TRANSCRIPT_BYTES:
+        raise TranscriptError(
+            f"is over {MAX_TRANSCRIPT_BYTES // 2**20} MiB, too large for a transcript",
+            path=path,
+            hint="give the words of one recording",
+        )
     # Praat writes UTF-16 (with a byte-order mark) as soon as a label is not ASCII.
     if raw.startswith((b"\xff\xfe", b"\xfe\xff")):
         encoding = "utf-16"

@@ -112,10 +112,10 @@ def build_database(
         raise InputError("--device cuda was asked for but no CUDA device is available")
     if device not in DEVICES:
         raise InputError(f"unknown device {device!r}", hint=f"use {' or '.join(DEVICES)}")
+    if not Path(corpus).is_dir():  # before check_writable, which creates the output's folder
+        raise CorpusError("is not a folder", path=corpus, hint="give the corpus root folder")
     out_path = check_writable(out if out is not None else default_output(corpus))
     corpus = Path(corpus)
-    if not corpus.is_dir():
-        raise CorpusError("is not a folder", path=corpus, hint="give the corpus root folder")
 
     takes = discover_takes(corpus, speakers=speakers, types=types, warn=warn)
     splits = split_takes(takes, rule=split, warn=warn)

@@ -12,6 +12,7 @@ import fcntl
 import json
 import os
 import re
+import stat
 from pathlib import Path
 
 import h5py
@@ -36,13 +37,22 @@ class _BuildLock:
         self.path = path
         for _ in range(100):
             try:
-                fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+                # O_NOFOLLOW: a link named <db>.lock must not lead the truncate below (and the
+                # removal at the end) to someone else's file
+                fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o666)
             except OSError as exc:
                 raise OutputError(
                     f"cannot create the build's lock file {path.name}: {exc.strerror}",
                     path=out_path,
-                    hint="choose another -o",
+                    hint="remove it if it is not a build's lock file, or choose another -o",
                 ) from None
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
+                os.close(fd)
+                raise OutputError(
+                    f"{path.name}, the build's lock file, is not a regular file",
+                    path=out_path,
+                    hint="remove it, or choose another -o",
+                )
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:

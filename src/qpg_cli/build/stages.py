@@ -179,11 +179,11 @@ def _take_audio(take: Take, n_frames: int) -> np.ndarray:
     return segment
 
 
-def _take_words(take: Take, n_frames: int) -> list | None:
+def _take_words(take: Take, n_frames: int, *, warn: Callable[[str], None]) -> list | None:
     """Timed words of the take in the cropped time frame, or None without a transcript."""
     if take.transcript is None:
         return None
-    transcript = read_transcript(take.transcript)
+    transcript = read_transcript(take.transcript, warn=warn)
     if not transcript.timed:
         return None
     offset = 0.0 if take.span is None else take.span[0]
@@ -546,7 +546,8 @@ def _stroke_lessons(
     takes without word times are added to ``untimed``."""
     for index, features in zip(ctx.train_ids, _training_audio_features(ctx, cache), strict=True):
         take = ctx.takes[index][1]
-        words = _take_words(take, ctx.n_codes(index) * FRAMES_PER_CODE)
+        # silent here: the text stage reads the same transcripts and passes their warnings on
+        words = _take_words(take, ctx.n_codes(index) * FRAMES_PER_CODE, warn=lambda _: None)
         if words is None:
             untimed.append(take.stem)
         speed = ctx.h5[f"work/hand_speed/{index}"][()]
@@ -564,7 +565,7 @@ def text_stage(ctx: StageContext) -> str:
     for index in ctx.train_ids:
         take = ctx.takes[index][1]
         n_codes = ctx.n_codes(index)
-        words = _take_words(take, n_codes * FRAMES_PER_CODE)
+        words = _take_words(take, n_codes * FRAMES_PER_CODE, warn=ctx.warn)
         if words is None:
             missing += 1
             contexts += [""] * n_codes

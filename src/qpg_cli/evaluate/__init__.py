@@ -65,41 +65,7 @@ _SOURCES: dict[str, str] = {
     "summarize_runs": "summary",
 }
 
-__all__ = [
-    "BONES",
-    "MATCH_SYSTEMS",
-    "PAPER_RESULTS",
-    "RANDOM_SEGMENT_CODES",
-    "SUMMARY_METRICS",
-    "SYSTEMS",
-    "EvalPlan",
-    "FgdExtractor",
-    "PlanTake",
-    "ScoreParams",
-    "ScoreResult",
-    "default_out_dir",
-    "evaluate",
-    "format_makefile",
-    "format_markdown",
-    "format_summary",
-    "format_table",
-    "load_extractor",
-    "plan_evaluation",
-    "random_codes",
-    "read_plan",
-    "run_plan",
-    "run_take",
-    "save_extractor",
-    "score_and_write",
-    "score_folders",
-    "skeleton_difference",
-    "stale_outputs",
-    "summarize_runs",
-    "take_prerequisites",
-    "train_extractor",
-    "write_plan",
-    "write_results",
-]
+__all__ = ["SYSTEMS", *_SOURCES]  # one table: a new name is added in one place
 
 
 def __getattr__(name: str) -> Any:
