@@ -129,7 +129,12 @@ def test_match_many_in_python_reports_each_recording_and_goes_on(
     assert failure.message == (
         f"{c}: cannot be used: ValueError: unforeseen (check {c}; --debug shows where)"
     )
-    assert sorted(p.name for p in out.iterdir()) == ["a.bvh", "a.json", "b.bvh", "b.json"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "a.bvh",
+        "a.trace.json",
+        "b.bvh",
+        "b.trace.json",
+    ]
     with pytest.raises(ValueError, match="unforeseen"):  # debug: the traceback, not a report
         match_many([c], out_dir=tmp_path / "out2", db=demo_db, debug=True)
 

@@ -318,9 +318,10 @@ def test_match_many_refuses_to_overwrite_a_recording_or_a_transcript(recording):
     (sl / "in.TextGrid").unlink()  # the first transcript looked for: then in.json is the one
     (sl / "in.json").write_text('{"transcript": "so", "words": []}')
     before = snapshot(sl)
-    # --traces writes OUT_DIR/in.json: the recording's own transcript
+    # --traces into the recordings' folder writes in.trace.json, never in.json (the recording's
+    # gentle transcript): the outputs pass their check and the run goes on to the database
     res = run("match-many", recording, "-d", sl, "--traces", "--db", sl / "db.h5")
-    refused(res, "in.json", "input")
+    assert "is also" not in refused(res, "db.h5")
     assert snapshot(sl) == before
     # a "recording" named x.bvh would be replaced by its own output OUT_DIR/x.bvh
     (sl / "x.bvh").write_bytes(b"RIFF")

@@ -107,6 +107,24 @@ class Skeleton:
             [c for c, ch in zip(cols, j.channels, strict=True) if ch.endswith("rotation")]
         )
 
+    def bone_offsets(self) -> np.ndarray:
+        """Every OFFSET of the hierarchy: each joint's, then each End Site's (in joint order),
+        shape (J + end sites, 3), float64."""
+        sites = [j.end_site for j in self.joints if j.end_site is not None]
+        return np.array([j.offset for j in self.joints] + sites, dtype=np.float64).reshape(-1, 3)
+
+    def with_bone_offsets(self, offsets: np.ndarray) -> Skeleton:
+        """This skeleton with the OFFSETs of :meth:`bone_offsets` replaced by ``offsets``."""
+        offsets = np.asarray(offsets, dtype=np.float64)
+        if offsets.shape != self.bone_offsets().shape:
+            raise ValueError(
+                f"expected {self.bone_offsets().shape} bone offsets, got {offsets.shape}"
+            )
+        rows = iter(tuple(float(v) for v in row) for row in offsets)
+        joints = [replace(j, offset=next(rows)) for j in self.joints]
+        joints = [j if j.end_site is None else replace(j, end_site=next(rows)) for j in joints]
+        return Skeleton(tuple(joints))
+
     def same_topology(self, other: Skeleton) -> bool:
         """True when names, parents and channel lists agree (offsets may differ)."""
         return [(j.name, j.parent, j.channels) for j in self.joints] == [

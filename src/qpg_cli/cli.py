@@ -239,6 +239,11 @@ def _matching_options(command):
         click.option("--no-text", is_flag=True, help="Ablation: no text matching."),
         click.option("--no-phase", is_flag=True, help="Ablation: no phase guidance."),
         click.option(
+            "--speaker",
+            type=int,
+            help="Search only this speaker's takes; write on their skeleton (qpg info lists them).",
+        ),
+        click.option(
             "--fps",
             default=float(FEATURE_FPS),
             show_default=True,
@@ -268,6 +273,7 @@ def match(
     no_audio: bool,
     no_text: bool,
     no_phase: bool,
+    speaker: int | None,
     engine: str,
     fps: float,
     trace: Path | None,
@@ -307,6 +313,7 @@ def match(
         engine=engine,
         fps=fps,
         trace=trace,
+        speaker=speaker,
     )
     if to_stdout:
         _copy_to_stdout(bvh, what="the BVH")
@@ -361,7 +368,7 @@ def _copy_to_stdout(path: Path, *, what: str) -> None:
     "-d", "--out-dir", required=True, type=click.Path(path_type=Path), help="Folder for the BVHs."
 )
 @_matching_options
-@click.option("--traces", is_flag=True, help="Also write OUT_DIR/<stem>.json for each.")
+@click.option("--traces", is_flag=True, help="Also write OUT_DIR/<stem>.trace.json for each.")
 def match_many(
     speech: tuple[Path, ...],
     out_dir: Path,
@@ -370,6 +377,7 @@ def match_many(
     no_audio: bool,
     no_text: bool,
     no_phase: bool,
+    speaker: int | None,
     fps: float,
     traces: bool,
 ) -> None:
@@ -407,6 +415,7 @@ def match_many(
         traces=traces,
         debug=bool(click.get_current_context().obj.get("debug")),  # --debug: tracebacks
         on_done=say,
+        speaker=speaker,
     )
     if report.failures:
         failed = ", ".join(str(f.speech) for f in report.failures)

@@ -24,13 +24,13 @@ import numpy as np
 
 from . import __version__
 from .bvh import BvhMotion, parse_hierarchy
-from .constants import SPLITS
-from .errors import BvhError, DatabaseError
+from .constants import FRAMES_PER_CODE, SPLITS
+from .errors import BvhError, DatabaseError, InputError
 from .features import FEATURE_DIM
 from .text import EMBEDDING_DIM
 from .tokens.windows import window_offsets, windows_pack
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 GROUPS = ("takes", "gesture", "phase", "audio", "text", "models", "skeleton")
 
 
@@ -232,6 +232,55 @@ class GestureDatabase:
         rest = g["rest"][()].astype(np.float32)[None, :]
         return BvhMotion(skeleton, float(g.attrs["frame_time"]), rest)
 
+    # speakers ------------------------------------------------------------------------------
+    @cached_property
+    def speakers(self) -> list[int]:
+        """The speakers with searchable (training) takes, ascending."""
+        return [int(s) for s in self._array("skeleton/speakers")]
+
+    @cached_property
+    def _speaker_offsets(self) -> np.ndarray:
+        return self._array("skeleton/offsets").astype(np.float64)
+
+    def check_speaker(self, speaker: int) -> int:
+        """``speaker`` as an int, or an :class:`InputError` listing the database's speakers."""
+        listed = ", ".join(map(str, self.speakers))
+        hint = "choose one of them with --speaker, or leave it out to search them all"
+        try:
+            value = int(speaker)
+        except (TypeError, ValueError):
+            value = None
+        if value is None or isinstance(speaker, bool) or value != speaker:
+            raise InputError(
+                f"speaker {speaker!r} is not a whole number (the database's speakers: {listed})",
+                hint=hint,
+            )
+        if value not in self.speakers:
+            raise InputError(
+                f"has no speaker {value} (its speakers with searchable takes: {listed})",
+                path=self.path,
+                hint=hint,
+            )
+        return value
+
+    def speaker_template(self, speaker: int | None = None) -> BvhMotion:
+        """The output skeleton of ``speaker`` (:attr:`template` with that speaker's bone
+        offsets); None: :attr:`template` itself."""
+        if speaker is None:
+            return self.template
+        offsets = self._speaker_offsets[self.speakers.index(self.check_speaker(speaker))]
+        template = self.template
+        skeleton = template.skeleton.with_bone_offsets(offsets)
+        return BvhMotion(skeleton, template.frame_time, template.values)
+
+    def speaker_candidates(self, speaker: int | None = None) -> np.ndarray:
+        """The continuation starts (:attr:`candidates`) in ``speaker``'s takes; None: all."""
+        if speaker is None:
+            return self.candidates
+        speaker = self.check_speaker(speaker)
+        of_take = np.array([t.speaker == speaker for t in self.takes], dtype=bool)
+        return self.candidates[of_take[self.code_take[self.candidates]]]
+
 
 # The schema ------------------------------------------------------------------------------------
 # One description of every dataset and attribute the reader relies on, checked in one pass when
@@ -253,6 +302,8 @@ DIMENSIONS = {
     "W": "symbols per audio window",
     "A": "distinct indexed audio symbols",
     "CH": "skeleton channels",
+    "S": "speakers with searchable takes",
+    "B": "skeleton offsets (joints and end sites)",
 }
 """What the symbols of the shape and value rules stand for (error messages name them). ``F``,
 ``T`` and ``W`` are fixed by this version and ``E`` is read from the stored tokenizer; every other
@@ -339,6 +390,10 @@ TABLES: tuple[Table, ...] = (
     Table("models/vqvae/quantizer.codebook", "float32", ("K", "*")),
     Table("skeleton/hierarchy", "str", (), hand_over=False),
     Table("skeleton/rest", "float32", ("CH",), finite=True, hand_over=False),
+    # per speaker with searchable takes (ascending), the bone offsets of their first training
+    # take: the output skeleton of qpg match --speaker
+    Table("skeleton/speakers", "int64", ("S",), low=-1, nonempty=True),
+    Table("skeleton/offsets", "float64", ("S", "B", 3), finite=True),
 )
 """Every dataset the reader uses, in checking order (a symbol is defined before it is used)."""
 
@@ -787,6 +842,20 @@ class _Validator:
                     f"dataset /skeleton/rest holds {self.dims['CH']} values, the skeleton's "
                     f"hierarchy declares {skeleton.num_channels} channels"
                 )
+            bones = len(skeleton.bone_offsets())
+            if "B" in self.dims and self.dims["B"] != bones:
+                self.fail(
+                    f"dataset /skeleton/offsets holds {self.dims['B']} offsets per speaker, the "
+                    f"skeleton's hierarchy has {bones} (joints and end sites)"
+                )
+        if "skeleton/speakers" in r and "takes/speaker" in r and "takes/db_start" in r:
+            stored = r["skeleton/speakers"]
+            searchable = np.unique(r["takes/speaker"][r["takes/db_start"] >= 0])
+            if not np.array_equal(stored, searchable):
+                self.fail(
+                    f"dataset /skeleton/speakers holds {stored.tolist()}, the speakers with "
+                    f"searchable takes are {searchable.tolist()}"
+                )
 
 
 def _index_text(i: int, shape: tuple[int, ...]) -> str:
@@ -885,10 +954,12 @@ def database_summary(db: GestureDatabase) -> dict:
     -------
     dict
         ``database``, ``schema_version``, ``qpg_version``, ``fingerprint``, ``preset``; ``splits``
-        (per split: takes, hours, takes per speaker); ``codes`` (searchable codes, continuation
-        starts, codebook size and use, perplexity); ``vqvae`` and ``phase`` (model quality, or
-        None when not recorded); ``audio`` (tokenizer, distinct window symbols, how windows are
-        compared); ``text`` (distinct contexts, share of codes from takes with text).
+        (per split: takes, hours, takes per speaker); ``speakers`` (per speaker with searchable
+        takes, for ``--speaker``: its searchable takes and hours of searchable motion); ``codes``
+        (searchable codes, continuation starts, codebook size and use, perplexity); ``vqvae``
+        and ``phase`` (model quality, or None when not recorded); ``audio`` (tokenizer, distinct
+        window symbols, how windows are compared); ``text`` (distinct contexts, share of codes
+        from takes with text).
     """
     fps = float(db.config.get("feature_fps", 60))
     by: dict[tuple[str, int], list[int]] = {}
@@ -902,6 +973,11 @@ def database_summary(db: GestureDatabase) -> dict:
             "hours": sum(sum(f) for _, f in rows) / fps / 3600,
             "speakers": [{"speaker": spk, "takes": len(f)} for spk, f in rows],
         }
+    speakers = []
+    for speaker in db.speakers:
+        own = [t for t in db.takes if t.db_start >= 0 and t.speaker == speaker]
+        frames = sum(t.n_codes for t in own) * FRAMES_PER_CODE  # trimmed to whole codes
+        speakers.append({"speaker": speaker, "takes": len(own), "hours": frames / fps / 3600})
     usage = db.usage
     vq = db.h5["models/vqvae"].attrs
     vqvae = None
@@ -934,6 +1010,7 @@ def database_summary(db: GestureDatabase) -> dict:
         "fingerprint": db.fingerprint,
         "preset": str(db.config.get("preset", "?")),
         "splits": splits,
+        "speakers": speakers,
         "codes": {
             "searchable": len(db.codes),
             "continuation_starts": len(db.candidates),
@@ -977,6 +1054,11 @@ def describe_database(db: GestureDatabase) -> list[str]:
             continue
         per = ", ".join(f"speaker {r['speaker']}: {r['takes']}" for r in row["speakers"])
         lines.append(f"{split:<9} {row['takes']} takes, {row['hours']:.2f} h ({per})")
+    per = ", ".join(
+        f"{r['speaker']} ({r['hours']:.3g} h, {r['takes']} take{'' if r['takes'] == 1 else 's'})"
+        for r in s["speakers"]
+    )
+    lines.append(f"speakers  {len(s['speakers'])} with searchable motion (--speaker): {per}")
     c = s["codes"]
     lines.append(
         f"codes     {c['searchable']} searchable ({c['continuation_starts']} continuation starts); "

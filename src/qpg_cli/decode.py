@@ -71,8 +71,11 @@ def decode_motion(
     duration: float,
     fps: float = FEATURE_FPS,
     model: GestureVQVAE | None = None,
+    template: BvhMotion | None = None,
 ) -> BvhMotion:
-    """Decode codes to BVH motion of ``round(duration · fps)`` frames on the database skeleton."""
+    """Decode codes to BVH motion of ``round(duration · fps)`` frames on the database skeleton
+    (``template``, e.g. a speaker's :meth:`GestureDatabase.speaker_template`; None: the database's
+    :attr:`~GestureDatabase.template`)."""
     n_out = max(1, int(round(duration * fps)))
     n60 = max(1, int(round(duration * FEATURE_FPS)))
     feats = decode_features(db, codes, n_frames=n60, model=model)
@@ -83,4 +86,5 @@ def decode_motion(
     if len(feats) < n_out:  # resampling rounding: hold the last pose
         feats = np.concatenate([feats, np.repeat(feats[-1:], n_out - len(feats), axis=0)])
     compat = bool(db.config.get("compat_euler", False))
-    return features_to_motion(feats[:n_out], template=db.template, fps=fps, compat_euler=compat)
+    template = template if template is not None else db.template
+    return features_to_motion(feats[:n_out], template=template, fps=fps, compat_euler=compat)

@@ -26,13 +26,12 @@ import numpy as np
 from . import __version__
 from .align import align_transcript
 from .atomic import atomic_text, check_writable
-from .audio import SAMPLE_RATE, load_audio
+from .audio import load_audio
 from .bvh import write_bvh
-from .constants import FRAMES_PER_CODE
+from .constants import CODE_SECONDS, FEATURE_FPS, FRAMES_PER_CODE, SAMPLE_RATE
 from .database import GestureDatabase, locate_database, open_database
 from .decode import decode_motion, load_vqvae
 from .errors import DatabaseError, InputError, QpgError, check_range, check_seed
-from .features import FEATURE_FPS
 from .outputs import check_outputs
 from .search import (
     ENGINES,
@@ -50,7 +49,6 @@ from .transcript import Transcript, read_transcript
 
 log = logging.getLogger("qpg")
 
-CODE_SECONDS = FRAMES_PER_CODE / FEATURE_FPS
 
 FPS_RANGE = (1.0, 1000.0)
 """Output frame rates accepted: the decoded motion is allocated at this rate."""
@@ -71,15 +69,23 @@ class MatchReport:
     warnings: list[str] = field(default_factory=list)
 
 
-def load_search_tables(db: GestureDatabase) -> SearchTables:
+def load_search_tables(db: GestureDatabase, speaker: int | None = None) -> SearchTables:
     """The path-independent search tables of a database.
 
     The phase table is read from the file as the search needs it (two 8-row slices per step), so
-    keep the database open while searching.
+    keep the database open while searching. With ``speaker``, the candidates are those in that
+    speaker's takes only (the other tables stay whole: they are indexed by database position).
     """
+    candidates = db.speaker_candidates(speaker)
+    if not len(candidates):
+        raise InputError(
+            f"speaker {speaker} has no take of at least {4 * CODE_SECONDS:.2f} s to search",
+            path=db.path,
+            hint="choose another --speaker",
+        )
     tables = SearchTables(
         codes=db.codes,
-        candidates=db.candidates,
+        candidates=candidates,
         code_distance=db.code_distance,
         usage=db.usage,
         phase=db.h5["phase/features"],  # read two 8-row slices per step, never loaded whole
@@ -88,8 +94,9 @@ def load_search_tables(db: GestureDatabase) -> SearchTables:
         text_index=db.text_index,
     )
     # stored by build-db, except for windows of a small alphabet (the stroke tokenizer's), which
-    # the search compares once per distinct window; older files are indexed on first use
-    if db.audio_index is not None:
+    # the search compares once per distinct window; older files are indexed on first use, and
+    # so are one speaker's candidates (the stored index covers every speaker's)
+    if db.audio_index is not None and speaker is None:
         try:
             tables.use_index(SymbolIndex.from_arrays(db.audio_index))
         except (KeyError, ValueError) as exc:
@@ -133,7 +140,12 @@ def speech_query(
 
 
 def _trace(
-    report: MatchReport, db: GestureDatabase, seed: int, flags: dict[str, bool], engine: str
+    report: MatchReport,
+    db: GestureDatabase,
+    seed: int,
+    flags: dict[str, bool],
+    engine: str,
+    speaker: int | None = None,
 ) -> dict:
     takes = db.takes
     steps = []
@@ -147,6 +159,7 @@ def _trace(
                 "end": round(min((st.query_code + 4) * CODE_SECONDS, report.duration), 4),
                 "winner": st.winner,
                 "take": take.stem,
+                "speaker": take.speaker,
                 "take_time": round(q * CODE_SECONDS, 4),
                 "codes": st.codes,
                 "audio_distance": st.audio_distance,
@@ -166,6 +179,7 @@ def _trace(
         "codes": report.n_codes,
         "seed": seed,
         "engine": engine,
+        "speaker": speaker,  # None: every speaker's takes searched, the template skeleton
         "aligner": report.aligner,
         **{f"use_{k}": v for k, v in flags.items()},
         "steps": steps,
@@ -186,6 +200,7 @@ def match_speech(
     fps: float = FEATURE_FPS,
     trace: str | os.PathLike[str] | None = None,
     warn: Callable[[str], None] | None = None,
+    speaker: int | None = None,
 ) -> MatchReport:
     """Generate gestures for a speech recording and write them as BVH.
 
@@ -210,6 +225,9 @@ def match_speech(
         Output frame rate.
     trace : path, optional
         A JSON file saying, per step, what was chosen and why.
+    speaker : int, optional
+        Search only this speaker's takes and write the output on their skeleton (their bone
+        offsets); None: every speaker's takes, on the database's template skeleton.
 
     Returns
     -------
@@ -239,6 +257,7 @@ def match_speech(
             fps=fps,
             trace=trace,
             warn=warn,
+            speaker=speaker,
         )
 
 
@@ -259,7 +278,7 @@ def _check_match_outputs(
 
 def _check_options(engine: str, fps: float, seed: int) -> None:
     if engine not in ENGINES:
-        raise ValueError(f"engine must be one of {ENGINES}")
+        raise InputError(f"unknown engine {engine!r}", hint=f"use {' or '.join(ENGINES)}")
     check_range(fps, "fps", *FPS_RANGE, unit=" frames per second")
     check_seed(seed)
 
@@ -286,7 +305,7 @@ class Matcher:
 
     def __init__(self, db: str | os.PathLike[str] | None = None) -> None:
         self.database = open_database(locate_database(db))
-        self._tables: SearchTables | None = None
+        self._tables: dict[int | None, SearchTables] = {}  # by speaker (None: all of them)
         self._tokenizer: AudioTokenizer | None = None
         self._embedder: SentenceEmbedder | None = None
         self._model = None  # the VQ-VAE, loaded (with torch) at the first decode
@@ -315,10 +334,13 @@ class Matcher:
         fps: float = FEATURE_FPS,
         trace: str | os.PathLike[str] | None = None,
         warn: Callable[[str], None] | None = None,
+        speaker: int | None = None,
     ) -> MatchReport:
         """Generate gestures for one recording; the arguments are those of :func:`match_speech`."""
         warn = warn or (lambda msg: log.warning(msg))
         _check_options(engine, fps, seed)
+        if speaker is not None:  # before any work: an unknown speaker lists the known ones
+            speaker = self.database.check_speaker(speaker)
         _check_match_outputs(
             out, trace, speech=speech, transcript=transcript, db=self.database.path
         )
@@ -357,12 +379,12 @@ class Matcher:
         )
         seconds["features"] = time.perf_counter() - t1
         t1 = time.perf_counter()
-        if self._tables is None:
-            self._tables = load_search_tables(database)
+        if speaker not in self._tables:
+            self._tables[speaker] = load_search_tables(database, speaker)
         seconds["tables"] = time.perf_counter() - t1
         t1 = time.perf_counter()
         result = search_codes(
-            self._tables,
+            self._tables[speaker],
             query,
             seed=seed,
             use_audio=use_audio,
@@ -375,7 +397,12 @@ class Matcher:
         if self._model is None:
             self._model = load_vqvae(database)
         motion = decode_motion(
-            database, result.codes, duration=duration, fps=fps, model=self._model
+            database,
+            result.codes,
+            duration=duration,
+            fps=fps,
+            model=self._model,
+            template=database.speaker_template(speaker),
         )
         write_bvh(out, motion)
         seconds["decode"] = time.perf_counter() - t1
@@ -393,7 +420,7 @@ class Matcher:
         if trace is not None:
             flags = {"audio": use_audio, "text": words is not None, "phase": use_phase}
             with atomic_text(trace) as fh:
-                json.dump(_trace(report, database, seed, flags, engine), fh, indent=1)
+                json.dump(_trace(report, database, seed, flags, engine, speaker), fh, indent=1)
                 fh.write("\n")
         seconds["total"] = time.perf_counter() - t0
         return report
@@ -404,6 +431,8 @@ class Matcher:
 
 #: Transcript suffixes :func:`match_many` looks for beside each recording, in this order.
 TRANSCRIPT_SUFFIXES = (".TextGrid", ".tsv", ".json", ".txt")
+#: The name :func:`match_many` gives a recording's trace (never one of TRANSCRIPT_SUFFIXES).
+TRACE_SUFFIX = ".trace.json"
 
 #: What a parser can still raise on input nobody foresaw: :func:`match_many` reports it as that
 #: recording's failure and goes on (``debug=True`` re-raises it, to show where it came from).
@@ -463,6 +492,7 @@ def match_many(
     debug: bool = False,
     on_done: Callable[[RecordingResult | RecordingFailure], None] | None = None,
     warn: Callable[[str], None] | None = None,
+    speaker: int | None = None,
 ) -> MatchManyReport:
     """Generate gestures for many recordings, with the database and models loaded once.
 
@@ -475,11 +505,11 @@ def match_many(
     speech : paths
         The recordings; no two may have the same stem (they would write the same output).
     out_dir : path
-        Where ``<stem>.bvh`` (and ``<stem>.json`` with ``traces``) go; made if missing.
-    db, seed, use_audio, use_text, use_phase, engine, fps, warn
+        Where ``<stem>.bvh`` (and ``<stem>.trace.json`` with ``traces``) go; made if missing.
+    db, seed, use_audio, use_text, use_phase, engine, fps, warn, speaker
         As for :func:`match_speech`.
     traces : bool
-        Also write each recording's trace, ``out_dir/<stem>.json``.
+        Also write each recording's trace, ``out_dir/<stem>.trace.json``.
     debug : bool
         Re-raise an unforeseen error (:data:`UNFORESEEN_ERRORS`) instead of reporting it.
     on_done : callable, optional
@@ -496,7 +526,7 @@ def match_many(
     QpgError
         Before any recording is matched: for options out of range, two recordings with one
         stem, an output that is an input (a recording, a transcript, the database) or cannot
-        be written, and a database that cannot be opened.
+        be written, a database that cannot be opened, and a speaker it does not hold.
     """
     _check_options(engine, fps, seed)
     recordings = [Path(p) for p in speech]
@@ -510,7 +540,8 @@ def match_many(
             )
         stems[path.stem] = path
     transcripts = {p: transcript_beside(p) if use_text else None for p in recordings}
-    suffixes = (".bvh", ".json") if traces else (".bvh",)
+    # traces are <stem>.trace.json: a <stem>.json beside a recording is its gentle transcript
+    suffixes = (".bvh", TRACE_SUFFIX) if traces else (".bvh",)
     outputs = [out_dir / f"{stem}{ext}" for stem in stems for ext in suffixes]
     # before any work: no output may be a recording, a transcript or the database
     check_outputs(outputs, [*recordings, *transcripts.values(), locate_database(db)])
@@ -519,6 +550,8 @@ def match_many(
     results: list[RecordingResult] = []
     failures: list[RecordingFailure] = []
     with Matcher(db) as matcher:
+        if speaker is not None:  # refused once, before any recording
+            speaker = matcher.database.check_speaker(speaker)
         for path in recordings:
             words = transcripts[path]
             outcome: RecordingResult | RecordingFailure
@@ -533,8 +566,9 @@ def match_many(
                     use_phase=use_phase,
                     engine=engine,
                     fps=fps,
-                    trace=out_dir / f"{path.stem}.json" if traces else None,
+                    trace=out_dir / f"{path.stem}{TRACE_SUFFIX}" if traces else None,
                     warn=warn,
+                    speaker=speaker,
                 )
             except QpgError as exc:
                 outcome = RecordingFailure(path, words, exc, str(exc))

@@ -18,10 +18,11 @@ import numpy as np
 
 from .. import __version__
 from ..atomic import atomic_path
-from ..bvh import BvhMotion, format_hierarchy, read_bvh
+from ..bvh import BvhMotion, Skeleton, format_hierarchy, read_bvh
 from ..corpus import Take
 from ..database import SCHEMA_VERSION, open_database
 from ..features import FEATURE_FPS
+from ..inspect import bvh_summary
 from ..search import CODES_PER_STEP, SymbolIndex, candidate_windows
 from ..tokens.windows import windows_pack
 from .scratch import Layers, Scratch
@@ -99,6 +100,7 @@ def write_final(
         )
     first_train = next(take for split, take in ordered if split == "train")
     template = read_bvh(first_train.bvh)
+    speakers, offsets = _speaker_offsets(ordered, template.skeleton, warn=warn)
 
     with atomic_path(out_path) as tmp:
         with h5py.File(tmp, "w") as out:
@@ -114,6 +116,8 @@ def write_final(
                 _copy_fresh(h5[f"models/{name}"], models, name)
             _write_audio_index(out, tables)
             _write_skeleton(out, template, source=first_train.stem)
+            out["skeleton"].create_dataset("speakers", data=speakers)
+            out["skeleton"].create_dataset("offsets", data=offsets)
         # Validate before the rename: a database that does not open is never left behind.
         with open_database(tmp):
             pass
@@ -169,7 +173,7 @@ def _write_takes(out: h5py.File, ordered: list[tuple[str, Take]], tables: _CodeT
     )
     splits = np.array([split for split, _ in ordered], dtype=h5py.string_dtype())
     group.create_dataset("split", data=splits)
-    speakers = [take.name.speaker if take.name is not None else -1 for _, take in ordered]
+    speakers = [_speaker(take) for _, take in ordered]
     group.create_dataset("speaker", data=np.array(speakers, dtype=np.int64))
     group.create_dataset("n_frames", data=tables.n_frames)
     group.create_dataset("n_codes", data=tables.n_codes)
@@ -204,6 +208,38 @@ def _write_audio_index(out: h5py.File, tables: _CodeTables) -> None:
     group = out.create_group("audio/index")
     for name, data in SymbolIndex.build(windows).to_arrays().items():
         group.create_dataset(name, data=data)
+
+
+def _speaker(take: Take) -> int:
+    """The take's BEAT speaker id, -1 if its name does not parse (as ``/takes/speaker``)."""
+    return take.name.speaker if take.name is not None else -1
+
+
+def _speaker_offsets(
+    ordered: list[tuple[str, Take]], template: Skeleton, *, warn: Callable[[str], None]
+) -> tuple[np.ndarray, np.ndarray]:
+    """``/skeleton/speakers`` and ``/skeleton/offsets``: every speaker with a training take
+    (ascending) and the bone offsets (:meth:`Skeleton.bone_offsets`) of their first one.
+
+    A speaker whose skeleton has other joints than the template's keeps the template's offsets
+    (with a warning): the decoded motion is written into the template's joints.
+    """
+    first: dict[int, Take] = {}
+    for split, take in ordered:
+        if split == "train":
+            first.setdefault(_speaker(take), take)
+    speakers = sorted(first)
+    offsets = []
+    for speaker in speakers:
+        skeleton = bvh_summary(first[speaker].bvh).skeleton  # the header only
+        if not skeleton.same_topology(template):
+            warn(
+                f"{first[speaker].bvh}: its skeleton's joints or channels differ from the "
+                f"template's; speaker {speaker}'s output uses the template's bone offsets"
+            )
+            skeleton = template
+        offsets.append(skeleton.bone_offsets())
+    return np.array(speakers, dtype=np.int64), np.stack(offsets).astype(np.float64)
 
 
 def _write_skeleton(out: h5py.File, template: BvhMotion, *, source: str) -> None:
