@@ -30,7 +30,7 @@ from .constants import (
     SYSTEMS,
 )
 from .errors import QpgError
-from .evaluate.params import BONES, ScoreParams
+from .evaluate.defaults import BONES, SCORE_DEFAULTS
 
 log = logging.getLogger("qpg")
 
@@ -546,12 +546,9 @@ def eval_take(plan: Path, system: str, stem: str) -> None:
     click.echo(f"wrote {out}")
 
 
-_SCORE_DEFAULTS = ScoreParams()
-
-
 def _score_option(name: str, **kwargs):
-    """An option of ``qpg score`` whose default is the :class:`ScoreParams` field of its name."""
-    default = getattr(_SCORE_DEFAULTS, name.removeprefix("--").replace("-", "_"))
+    """An option of ``qpg score`` whose default is the ScoreParams field of its name."""
+    default = SCORE_DEFAULTS[name.removeprefix("--").replace("-", "_")]
     if default is not None and not kwargs.get("is_flag"):
         kwargs["show_default"] = True
     return click.option(name, default=default, **kwargs)
@@ -615,7 +612,7 @@ def score(
     Every GT_DIR/<take>.bvh needs a <take>.bvh of the same skeleton in each PRED_DIR. Writes
     results.json, results.md, results.txt and speed_<system>.png into the results folder.
     """
-    from .evaluate import format_table, score_and_write
+    from .evaluate import ScoreParams, format_table, score_and_write
 
     if log.level > logging.INFO:
         log.setLevel(logging.INFO)  # say when the FGD extractor is trained or reused

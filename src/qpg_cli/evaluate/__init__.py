@@ -31,7 +31,7 @@ from ..constants import SYSTEMS
 
 #: The submodule that defines each public name.
 _SOURCES: dict[str, str] = {
-    "BONES": "params",
+    "BONES": "defaults",
     "ScoreParams": "params",
     "EvalPlan": "plan",
     "PlanTake": "plan",

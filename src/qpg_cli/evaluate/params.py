@@ -1,19 +1,16 @@
 """The parameters of the scores (``qpg score``): one frozen dataclass holding every default.
 
-Standard library only (with qpg's constants and errors), so that the CLI takes the defaults of
-``qpg score``'s options from here without importing numpy or torch. The values and where they
-come from: docs/metrics.md §8.
+Standard library only (with qpg's constants and errors), so that the scores' light paths import
+no numpy or torch. The defaults themselves are in :mod:`qpg_cli.evaluate.defaults`, which the
+command line reads; the values and where they come from: docs/metrics.md §8.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..constants import FEATURE_FPS
 from ..errors import InputError, check_seed
-
-#: Bone lengths of the scores' forward kinematics (``qpg score --bones``), the default first.
-BONES: tuple[str, ...] = ("reference", "own")
+from .defaults import BONES, SCORE_DEFAULTS
 
 
 @dataclass(frozen=True)
@@ -54,27 +51,27 @@ class ScoreParams:
         Window stride of the extractor's training clips (default ``clip_stride``).
     """
 
-    fps: float = float(FEATURE_FPS)
-    bones: str = BONES[0]
-    clip_length: int = 60
-    clip_stride: int = 30
-    min_std: float = 0.01
-    bin_width: float = 1.0
-    max_speed: float = 49.0
-    clip_overflow: bool = False
-    per_joint: bool = False
-    sigma: float = 0.3
-    order: int | None = None
-    min_speed: float = 0.1
-    trim: float = 2.0
-    shifts: int = 20
-    min_shift: float = 3.0
-    seed: int = 0
-    fgd_epochs: int = 50
-    fgd_batch: int = 64
-    fgd_lr: float = 5e-4
-    fgd_latent: int = 32
-    fgd_train_stride: int | None = None
+    fps: float = SCORE_DEFAULTS["fps"]
+    bones: str = SCORE_DEFAULTS["bones"]
+    clip_length: int = SCORE_DEFAULTS["clip_length"]
+    clip_stride: int = SCORE_DEFAULTS["clip_stride"]
+    min_std: float = SCORE_DEFAULTS["min_std"]
+    bin_width: float = SCORE_DEFAULTS["bin_width"]
+    max_speed: float = SCORE_DEFAULTS["max_speed"]
+    clip_overflow: bool = SCORE_DEFAULTS["clip_overflow"]
+    per_joint: bool = SCORE_DEFAULTS["per_joint"]
+    sigma: float = SCORE_DEFAULTS["sigma"]
+    order: int | None = SCORE_DEFAULTS["order"]
+    min_speed: float = SCORE_DEFAULTS["min_speed"]
+    trim: float = SCORE_DEFAULTS["trim"]
+    shifts: int = SCORE_DEFAULTS["shifts"]
+    min_shift: float = SCORE_DEFAULTS["min_shift"]
+    seed: int = SCORE_DEFAULTS["seed"]
+    fgd_epochs: int = SCORE_DEFAULTS["fgd_epochs"]
+    fgd_batch: int = SCORE_DEFAULTS["fgd_batch"]
+    fgd_lr: float = SCORE_DEFAULTS["fgd_lr"]
+    fgd_latent: int = SCORE_DEFAULTS["fgd_latent"]
+    fgd_train_stride: int | None = SCORE_DEFAULTS["fgd_train_stride"]
 
     def __post_init__(self) -> None:
         if self.bones not in BONES:
