@@ -217,23 +217,28 @@ def test_too_large_or_too_long_gets_413(server, take, tmp_path):
     assert r.status_code == 200
 
 
-def test_full_queue_gets_503_with_retry_after(server, take):
-    # the first request aligns a plain-text transcript and computes the view: seconds of work
-    first: dict = {}
+def _start_slow_request(url: str, take: Path) -> tuple[threading.Thread, dict]:
+    """Send, from a thread, a request of seconds of work (a plain-text transcript to align and
+    the view to compute), and return once the server is running it; ``result["r"]`` is its
+    response once the thread has ended."""
+    result: dict = {}
 
     def post() -> None:
         files = {"speech": (take.name + ".wav", take.with_suffix(".wav").read_bytes())}
         data = {"transcript": "a few words to align " * 10}
-        first["r"] = httpx.post(
-            f"{server.url}/v1/match?view=1", files=files, data=data, timeout=TIMEOUT
-        )
+        result["r"] = httpx.post(f"{url}/v1/match?view=1", files=files, data=data, timeout=TIMEOUT)
 
     thread = threading.Thread(target=post)
     thread.start()
     deadline = time.monotonic() + 60
-    while httpx.get(f"{server.url}/readyz").json()["running"] == 0:
-        assert time.monotonic() < deadline and thread.is_alive(), "the first request never ran"
+    while httpx.get(f"{url}/readyz").json()["running"] == 0:
+        assert time.monotonic() < deadline and thread.is_alive(), "the request never ran"
         time.sleep(0.02)
+    return thread, result
+
+
+def test_full_queue_gets_503_with_retry_after(server, take):
+    thread, first = _start_slow_request(server.url, take)
     r = httpx.post(f"{server.url}/v1/match", files=_files(take), timeout=TIMEOUT)
     thread.join()
     assert r.status_code == 503
@@ -341,21 +346,7 @@ def test_port_in_use_or_missing_database_is_one_line(server, demo_db, tmp_path):
 
 def test_sigterm_lets_the_request_in_flight_finish_then_exits_0(demo_db, take, tmp_path):
     proc = ServerProcess(["--db", str(demo_db)], env={"TMPDIR": str(tmp_path)})
-    result: dict = {}
-
-    def post() -> None:
-        files = {"speech": (take.name + ".wav", take.with_suffix(".wav").read_bytes())}
-        data = {"transcript": "a few words to align " * 10}
-        result["r"] = httpx.post(
-            f"{proc.url}/v1/match?view=1", files=files, data=data, timeout=TIMEOUT
-        )
-
-    thread = threading.Thread(target=post)
-    thread.start()
-    deadline = time.monotonic() + 60
-    while httpx.get(f"{proc.url}/readyz").json()["running"] == 0:
-        assert time.monotonic() < deadline and thread.is_alive(), "the request never ran"
-        time.sleep(0.02)
+    thread, result = _start_slow_request(proc.url, take)
     proc.proc.send_signal(signal.SIGTERM)
     thread.join()
     assert proc.wait() == 0, proc.log()
