@@ -7,6 +7,7 @@ import shutil
 from pathlib import Path
 
 import h5py
+import httpx
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -26,6 +27,7 @@ from qpg_cli.match import (
     speech_query,
 )
 from qpg_cli.search import search_codes
+from serve_helpers import ServerProcess
 
 SPEAKERS = (1, 2)
 
@@ -258,3 +260,22 @@ def test_bone_offsets_round_trip():
     assert skeleton.with_bone_offsets(other.bone_offsets()) == other
     with pytest.raises(ValueError):
         skeleton.with_bone_offsets(offsets[:-1])
+
+
+def test_the_service_takes_a_speaker_as_qpg_match_does(two_db, speech, tmp_path):
+    server = ServerProcess(["--db", str(two_db)])
+    try:
+        files = {"speech": (speech.name, speech.read_bytes())}
+        response = httpx.post(
+            f"{server.url}/v1/match", files=files, data={"speaker": "2"}, timeout=300
+        )
+        assert response.status_code == 200, response.text
+        match_speech(speech, out=tmp_path / "two.bvh", db=two_db, speaker=2)
+        assert response.content == (tmp_path / "two.bvh").read_bytes()
+        unknown = httpx.post(
+            f"{server.url}/v1/match", files=files, data={"speaker": "7"}, timeout=300
+        )
+        assert unknown.status_code == 400
+        assert "has no speaker 7 (its speakers with searchable takes: 1, 2)" in unknown.text
+    finally:
+        server.stop()

@@ -24,12 +24,13 @@ from .constants import (
     DEVICES,
     ENGINES,
     FEATURE_FPS,
+    FPS_RANGE,
     PRESET_NAMES,
     SPLIT_RULES,
     SPLITS,
     SYSTEMS,
 )
-from .errors import QpgError
+from .errors import QpgError, check_range
 from .evaluate.defaults import BONES, SCORE_DEFAULTS
 
 log = logging.getLogger("qpg")
@@ -210,9 +211,6 @@ def info(db: Path) -> None:
 def _match_fps(ctx: click.Context, param: click.Parameter, value: float) -> float:
     # the API's own check, run while parsing: match-many refuses before it opens the database
     # or makes OUT_DIR, and says it once, not once per recording
-    from .errors import check_range
-    from .match import FPS_RANGE
-
     return check_range(value, "fps", *FPS_RANGE, unit=" frames per second")
 
 

@@ -20,6 +20,8 @@ TOKEN_RATE = SAMPLE_RATE // HOP_LENGTH
 FEATURE_FPS = 60
 #: Motion frames per gesture code (the VQ-VAE's 3 stride-2 stages).
 FRAMES_PER_CODE = 8
+#: Output frame rates ``qpg match --fps`` takes (a 1e9 fps would exhaust memory).
+FPS_RANGE = (1.0, 1000.0)
 #: Seconds of motion one code covers (2/15 s).
 CODE_SECONDS = FRAMES_PER_CODE / FEATURE_FPS
 #: Audio tokens per gesture code are 40/3 (8 frames at 60 fps, 100 tokens per second): code q

@@ -28,7 +28,7 @@ from .align import align_transcript
 from .atomic import atomic_text, check_writable
 from .audio import load_audio
 from .bvh import write_bvh
-from .constants import CODE_SECONDS, FEATURE_FPS, FRAMES_PER_CODE, SAMPLE_RATE
+from .constants import CODE_SECONDS, FEATURE_FPS, FPS_RANGE, FRAMES_PER_CODE, SAMPLE_RATE
 from .database import GestureDatabase, locate_database, open_database
 from .decode import decode_motion, load_vqvae
 from .errors import DatabaseError, InputError, QpgError, check_range, check_seed
@@ -50,7 +50,6 @@ from .transcript import Transcript, read_transcript
 log = logging.getLogger("qpg")
 
 
-FPS_RANGE = (1.0, 1000.0)
 """Output frame rates accepted: the decoded motion is allocated at this rate."""
 
 

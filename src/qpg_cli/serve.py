@@ -47,7 +47,8 @@ from typing import Any
 
 import numpy as np
 
-from .errors import MAX_SEED, InputError, QpgError
+from .constants import DEFAULT_ENGINE, ENGINES, FEATURE_FPS, FPS_RANGE
+from .errors import MAX_SEED, InputError, QpgError, check_range, check_seed
 
 try:  # the ``serve`` extra; FastAPI reads the handlers' annotations, so these are module names
     from fastapi import FastAPI, Request
@@ -146,8 +147,6 @@ def _flag(name: str, text: str) -> bool:
 
 
 def _seed(name: str, text: str) -> int:
-    from .errors import check_seed
-
     try:
         value: object = int(text.strip())
     except ValueError:
@@ -156,9 +155,6 @@ def _seed(name: str, text: str) -> int:
 
 
 def _fps(name: str, text: str) -> float:
-    from .errors import check_range
-    from .match import FPS_RANGE
-
     try:
         value: object = float(text.strip())
     except ValueError:
@@ -167,23 +163,30 @@ def _fps(name: str, text: str) -> float:
 
 
 def _engine(name: str, text: str) -> str:
-    from .search import ENGINES
-
     value = text.strip()
     if value not in ENGINES:
         raise _bad(f"{name} must be one of {', '.join(ENGINES)}, not {text!r}")
     return value
 
 
+def _speaker(name: str, text: str) -> int:
+    # whether the database has that speaker is the matcher's check, with the CLI's line
+    try:
+        return int(text.strip())
+    except ValueError:
+        raise _bad(f"{name} must be a speaker id (a whole number), not {text!r}") from None
+
+
 #: Form field -> (parser, keyword of :meth:`qpg_cli.match.Matcher.match`, default). A capability
 #: that adds a ``qpg match`` option adds its field here, under the option's name.
 MATCH_OPTIONS: dict[str, tuple[Callable[[str, str], Any], str, Any]] = {
     "seed": (_seed, "seed", 0),
-    "fps": (_fps, "fps", 60.0),
+    "fps": (_fps, "fps", float(FEATURE_FPS)),
     "no_audio": (lambda n, t: not _flag(n, t), "use_audio", True),
     "no_text": (lambda n, t: not _flag(n, t), "use_text", True),
     "no_phase": (lambda n, t: not _flag(n, t), "use_phase", True),
-    "engine": (_engine, "engine", "fast"),
+    "engine": (_engine, "engine", DEFAULT_ENGINE),
+    "speaker": (_speaker, "speaker", None),
 }
 
 #: Query parameters of ``POST /v1/match``.
@@ -717,7 +720,6 @@ def create_app(
     from . import __version__
     from .audio import audio_info
     from .errors import AudioError
-    from .match import FPS_RANGE
 
     settings = ServeSettings(
         db=str(db),
