@@ -15,6 +15,7 @@ import click
 from . import __version__
 from .constants import (
     AUDIO_TOKENS,
+    BONES,
     DEFAULT_AUDIO_TOKENS,
     DEFAULT_DEVICE,
     DEFAULT_ENGINE,
@@ -26,12 +27,12 @@ from .constants import (
     FEATURE_FPS,
     FPS_RANGE,
     PRESET_NAMES,
+    SCORE_DEFAULTS,
     SPLIT_RULES,
     SPLITS,
     SYSTEMS,
 )
 from .errors import QpgError, check_range
-from .evaluate.defaults import BONES, SCORE_DEFAULTS
 
 log = logging.getLogger("qpg")
 

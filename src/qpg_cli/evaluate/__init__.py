@@ -27,11 +27,10 @@ from __future__ import annotations
 from importlib import import_module
 from typing import Any
 
-from ..constants import SYSTEMS
+from ..constants import BONES, SYSTEMS
 
 #: The submodule that defines each public name.
 _SOURCES: dict[str, str] = {
-    "BONES": "defaults",
     "ScoreParams": "params",
     "EvalPlan": "plan",
     "PlanTake": "plan",
@@ -65,7 +64,7 @@ _SOURCES: dict[str, str] = {
     "summarize_runs": "summary",
 }
 
-__all__ = ["SYSTEMS", *_SOURCES]  # one table: a new name is added in one place
+__all__ = ["BONES", "SYSTEMS", *_SOURCES]  # one table: a new name is added in one place
 
 
 def __getattr__(name: str) -> Any:

@@ -1,16 +1,16 @@
 """The parameters of the scores (``qpg score``): one frozen dataclass holding every default.
 
 Standard library only (with qpg's constants and errors), so that the scores' light paths import
-no numpy or torch. The defaults themselves are in :mod:`qpg_cli.evaluate.defaults`, which the
-command line reads; the values and where they come from: docs/metrics.md §8.
+no numpy or torch. The defaults themselves are in :mod:`qpg_cli.constants`, which the command
+line reads; the values and where they come from: docs/metrics.md §8.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+from ..constants import BONES, SCORE_DEFAULTS
 from ..errors import InputError, check_seed
-from .defaults import BONES, SCORE_DEFAULTS
 
 
 @dataclass(frozen=True)
