@@ -32,7 +32,7 @@ from .constants import (
     SPLITS,
     SYSTEMS,
 )
-from .errors import QpgError, check_range
+from .errors import InputError, OutputError, QpgError, check_range, check_seed
 
 log = logging.getLogger("qpg")
 
@@ -216,8 +216,6 @@ def _match_fps(ctx: click.Context, param: click.Parameter, value: float) -> floa
 
 
 def _match_seed(ctx: click.Context, param: click.Parameter, value: int) -> int:
-    from .errors import check_seed
-
     return check_seed(value)
 
 
@@ -340,8 +338,6 @@ def _copy_to_stdout(path: Path, *, what: str) -> None:
     import contextlib
     import os
 
-    from .errors import OutputError
-
     stream = sys.stdout.buffer
     try:
         sys.stdout.flush()  # anything printed before goes first
@@ -387,7 +383,6 @@ def match_many(
     exactly what `qpg match` writes for the same arguments. A recording that fails is reported
     and the others go on; the exit code is then 2.
     """
-    from .errors import InputError
     from .match import RecordingResult
     from .match import match_many as match_recordings
 
@@ -459,7 +454,6 @@ def render(
     sheet: Path | None,
 ) -> None:
     """Render MOTION (a BVH) as a stick-figure video with its speech, or a contact sheet."""
-    from .errors import InputError
     from .render import parse_size, render_sheet, render_video
 
     if out is None and sheet is None:

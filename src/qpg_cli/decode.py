@@ -8,15 +8,12 @@ order into the database's skeleton template (Hips fixed, other joints at their r
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Iterator
-
 import numpy as np
-import torch
 
 from .bvh import BvhMotion
 from .database import GestureDatabase
 from .features import FEATURE_FPS, features_to_motion, resample_rotations
+from .models.training import torch_threads
 from .models.vqvae import GestureVQVAE, decode_codes
 from .models.weights import load_module
 from .rotations import rotation_project
@@ -25,22 +22,6 @@ from .rotations import rotation_project
 def load_vqvae(db: GestureDatabase) -> GestureVQVAE:
     """The database's gesture VQ-VAE, in eval mode, from its plain-array weights."""
     return load_module(db.h5["models/vqvae"], GestureVQVAE).eval()
-
-
-@contextlib.contextmanager
-def _one_thread() -> Iterator[None]:
-    """Run torch on one thread for the block.
-
-    A convolution split over several threads sums in another order, so the decoded angles
-    differed in the last bits (up to 5e-5°) with the machine's core count: with one thread the
-    same codes give the same bytes everywhere, and on 2 busy cores it is also faster.
-    """
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(threads)
 
 
 def decode_features(
@@ -59,7 +40,8 @@ def decode_features(
     np.ndarray, shape (n_frames, 135), float32
     """
     model = model if model is not None else load_vqvae(db)
-    with _one_thread():
+    # one thread: the same codes give the same bytes on any machine (tested)
+    with torch_threads(1):
         x = decode_codes(model, np.asarray(codes, dtype=np.int64))[:n_frames]
     return (x * db.norm_std + db.norm_mean).astype(np.float32)
 

@@ -30,6 +30,7 @@ from ..constants import (
 )
 from ..corpus import Take, corpus_fingerprint, discover_takes, split_takes
 from ..errors import CorpusError, InputError, QpgError, check_seed
+from ..models.training import torch_threads
 from ..outputs import check_outputs
 from ..text import MODEL_NAME
 from .final import write_final
@@ -152,40 +153,32 @@ def build_database(
     report = BuildReport(path=out_path)
     report.takes = dict(config["takes"])
     torch.manual_seed(seed)
-    # Flush-to-zero is a per-thread CPU flag and PyTorch sets it on the calling thread only: its
-    # worker threads would grind through the denormal gradients of near-constant channels (one
-    # epoch 30x slower, measured). Small models train faster on one thread anyway.
-    threads = torch.get_num_threads()
-    torch.set_flush_denormal(True)
-    if device == "cpu":
-        torch.set_num_threads(1)
-    scratch = Scratch(out_path, config, resume=resume)  # takes <db>.lock, or refuses
-    try:
-        run_stages(
-            StageContext(
-                scratch=scratch,
-                takes=ordered,
-                preset=hyper_parameters,
-                config=config,
-                report=report,
-                device=device,
-                seed=seed,
-                workers=workers,
-                progress=progress,
-                warn=warn,
+    with torch_threads(1 if device == "cpu" else None, flush_denormal=True):
+        scratch = Scratch(out_path, config, resume=resume)  # takes <db>.lock, or refuses
+        try:
+            run_stages(
+                StageContext(
+                    scratch=scratch,
+                    takes=ordered,
+                    preset=hyper_parameters,
+                    config=config,
+                    report=report,
+                    device=device,
+                    seed=seed,
+                    workers=workers,
+                    progress=progress,
+                    warn=warn,
+                )
             )
-        )
-        write_final(scratch, out_path, ordered, config, warn=warn)
-    except BaseException as exc:
-        kept = scratch.abort(interrupted=isinstance(exc, KeyboardInterrupt))
-        if kept is not None:
-            note = f"{scratch.path} keeps {kept}: the same command with --resume continues"
-            if isinstance(exc, QpgError):  # its one line says so
-                exc.hint = f"{exc.hint}; {note}" if exc.hint else note
-            else:
-                warn(note)
-        raise
-    finally:
-        torch.set_num_threads(threads)
+            write_final(scratch, out_path, ordered, config, warn=warn)
+        except BaseException as exc:
+            kept = scratch.abort(interrupted=isinstance(exc, KeyboardInterrupt))
+            if kept is not None:
+                note = f"{scratch.path} keeps {kept}: the same command with --resume continues"
+                if isinstance(exc, QpgError):  # its one line says so
+                    exc.hint = f"{exc.hint}; {note}" if exc.hint else note
+                else:
+                    warn(note)
+            raise
     scratch.remove()
     return report

@@ -214,6 +214,35 @@ def _store_model(h5: Layers, name: str, model: torch.nn.Module, history: list) -
     return group
 
 
+def _train_and_store(
+    ctx: StageContext,
+    train: Callable[..., tuple[torch.nn.Module, list]],
+    train_data: object,
+    val_data: object,
+    *,
+    name: str,
+    label: str,
+    epochs: int,
+    options: dict,
+) -> tuple[torch.nn.Module, list, h5py.Group]:
+    """Train one model (``vqvae.train_vqvae``, ``pae.train_pae``) with the build's seed, device,
+    progress bar and log, and store it under ``/models/<name>``: (model on the CPU in eval mode,
+    training history, its group)."""
+    bar = _TrainingBar(label, epochs, ctx.progress)
+    model, history = train(
+        train_data,
+        val_data,
+        **options,
+        seed=ctx.seed,
+        device=ctx.device,
+        progress=bar,
+        log=log.debug,
+    )
+    bar.close()
+    model = model.to("cpu").eval()
+    return model, history, _store_model(ctx.h5, name, model, history)
+
+
 def _progress(total: int, desc: str, enabled: bool) -> tqdm:
     return tqdm(
         total=total, desc=desc, unit="it", disable=not enabled, leave=False, dynamic_ncols=True
@@ -328,19 +357,16 @@ def vqvae_stage(ctx: StageContext) -> str:
     if len(train_windows) == 0:
         raise CorpusError("no training take is 4 s long or more; the VQ-VAE needs 240 frames")
     del train_sequences
-    bar = _TrainingBar("vq-vae", preset.vq_epochs, ctx.progress)
-    model, history = vqvae.train_vqvae(
+    model, _, vqvae_group = _train_and_store(
+        ctx,
+        vqvae.train_vqvae,
         train_windows,
         val_windows,
-        **preset.vqvae_kwargs(),
-        seed=ctx.seed,
-        device=ctx.device,
-        progress=bar,
-        log=log.debug,
+        name="vqvae",
+        label="vq-vae",
+        epochs=preset.vq_epochs,
+        options=preset.vqvae_kwargs(),
     )
-    bar.close()
-    model = model.to("cpu").eval()
-    vqvae_group = _store_model(h5, "vqvae", model, history)
     # Encode every take (all splits) in one pass each; searchable tables from training takes.
     all_codes = []
     for index, (split, _) in enumerate(ctx.takes):
@@ -417,19 +443,16 @@ def phase_stage(ctx: StageContext) -> str:
     h5, preset = ctx.h5, ctx.preset
     train_sequences = [ctx.normalized(index) for index in ctx.train_ids]
     val_sequences = [ctx.normalized(index) for index in ctx.val_ids]
-    bar = _TrainingBar("phase", preset.pae_epochs, ctx.progress)
-    model, history = pae.train_pae(
+    model, history, pae_group = _train_and_store(
+        ctx,
+        pae.train_pae,
         train_sequences,
         val_sequences or None,
-        **preset.pae_kwargs(),
-        seed=ctx.seed,
-        device=ctx.device,
-        progress=bar,
-        log=log.debug,
+        name="pae",
+        label="phase",
+        epochs=preset.pae_epochs,
+        options=preset.pae_kwargs(),
     )
-    bar.close()
-    model = model.to("cpu").eval()
-    pae_group = _store_model(h5, "pae", model, history)
     rows = []
     bar = _progress(len(ctx.train_ids), "phase", ctx.progress)
     for index in ctx.train_ids:

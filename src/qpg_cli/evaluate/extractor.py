@@ -18,7 +18,6 @@ from pathlib import Path
 
 import h5py
 import numpy as np
-import torch
 
 from .. import __version__
 from ..atomic import atomic_path, check_writable
@@ -26,6 +25,7 @@ from ..errors import DatabaseError, InputError
 from ..features import UPPER_BODY_JOINTS
 from ..metrics import clip_windows, joint_mean_speed, pose_stats
 from ..models.motion_ae import MotionAE, embed_windows, train_motion_ae
+from ..models.training import torch_threads
 from ..models.weights import load_module, save_module
 from .motion import Motion, train_positions
 from .params import ScoreParams
@@ -124,12 +124,7 @@ def train_extractor(
             f"{params.clip_length} frames; it needs at least 2",
             hint="use more training motion or a shorter --clip-length",
         )
-    threads = torch.get_num_threads()
-    # One thread: the result must not depend on the machine's core count, and this small
-    # network trains about as fast on one (flush-to-zero avoids slow denormal arithmetic).
-    torch.set_num_threads(1)
-    torch.set_flush_denormal(True)
-    try:
+    with torch_threads(1, flush_denormal=True):
         model, history = train_motion_ae(
             clips.reshape(len(clips), params.clip_length, -1).astype(np.float32),
             epochs=params.fgd_epochs,
@@ -138,8 +133,6 @@ def train_extractor(
             seed=params.seed,
             latent=params.fgd_latent,
         )
-    finally:
-        torch.set_num_threads(threads)
     return FgdExtractor(
         model=model,
         mean=mean,

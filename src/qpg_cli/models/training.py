@@ -7,10 +7,11 @@ selection of the returned epoch and the shape of the history are the same for bo
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import numpy as np
 import torch
@@ -18,6 +19,27 @@ import torch
 from ..errors import QpgError
 
 ProgressFn = Callable[[int, int, int], None]
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int | None, *, flush_denormal: bool = False) -> Iterator[None]:
+    """Run torch on ``threads`` threads for the block (None: as it is), then restore the count.
+
+    One thread makes a result independent of the machine's core count (a computation split
+    over threads sums in another order) and is as fast for these small networks.
+    ``flush_denormal`` sets flush-to-zero, left on afterwards: it is a per-thread CPU flag that
+    PyTorch sets on the calling thread only, and without it the denormal gradients of
+    near-constant channels made a training epoch 30x slower (measured).
+    """
+    before = torch.get_num_threads()
+    if flush_denormal:
+        torch.set_flush_denormal(True)
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def fit_epochs(
