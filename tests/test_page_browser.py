@@ -12,6 +12,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import httpx
 import pytest
 
 from serve_helpers import ServerProcess
@@ -140,5 +141,27 @@ def test_page_plays_gestures_in_step_with_the_speech(browser, demo_db, demo_corp
         # the only console entry is the network's note of the 400 itself
         logged = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
         assert all("400" in e["message"] for e in logged), logged
+
+        # the speaker picker lists the database's speakers and searches only the chosen one's
+        from selenium.webdriver.support.ui import Select
+
+        picker = Select(browser.find_element(By.ID, "speaker"))
+        speakers = [s["speaker"] for s in httpx.get(f"{server.url}/v1/info").json()["speakers"]]
+        assert [o.get_attribute("value") for o in picker.options] == ["", *map(str, speakers)]
+        browser.find_element(By.CSS_SELECTOR, "details summary").click()  # open the options
+        picker.select_by_value(str(speakers[-1]))
+        browser.find_element(By.ID, "speech").send_keys(str(take.with_suffix(".wav")))
+        browser.find_element(By.ID, "generate").click()
+        status = _wait(browser, "['ready', 'error'].includes(qpg.status) && qpg.status", 300)
+        assert status == "ready", browser.execute_script("return qpg.error")
+        trace = browser.execute_script("return qpg.trace")  # what "download trace" saves
+        assert trace["speaker"] == speakers[-1]
+        assert {step["speaker"] for step in trace["steps"]} == {speakers[-1]}
+
+        # the API page renders from the bundled Swagger UI (this machine's network is closed:
+        # a CDN script would not load)
+        browser.get(server.url + "/docs")
+        title = _wait(browser, "document.querySelector('.swagger-ui .info .title')", 30)
+        assert "qpg" in title.text
     finally:
         assert server.stop() == 0, server.log()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import base64
 import json
+import re
 import signal
 import subprocess
 import threading
@@ -290,7 +291,13 @@ def test_info_health_readiness_and_docs(server, demo_db):
     assert httpx.get(f"{server.url}/healthz").json() == {"ok": True}
     ready = httpx.get(f"{server.url}/readyz").json()
     assert ready["ready"] is True and ready["capacity"] == 1
-    assert httpx.get(f"{server.url}/docs").status_code == 200
+    docs = httpx.get(f"{server.url}/docs")
+    assert docs.status_code == 200
+    # the API page's scripts and styles come from the server itself, never from a CDN
+    assets = re.findall(r'(?:src|href)="([^"]+)"', docs.text)
+    assert assets and all(a.startswith("/") for a in assets), assets
+    for asset in assets:
+        assert httpx.get(f"{server.url}{asset}").status_code == 200, asset
     spec = httpx.get(f"{server.url}/openapi.json").json()
     body = spec["paths"]["/v1/match"]["post"]["requestBody"]["content"]["multipart/form-data"]
     assert {"speech", "transcript", "seed", "fps", "no_audio"} <= set(body["schema"]["properties"])

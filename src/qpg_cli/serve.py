@@ -53,6 +53,7 @@ from .errors import MAX_SEED, InputError, QpgError, check_range, check_seed
 try:  # the ``serve`` extra; FastAPI reads the handlers' annotations, so these are module names
     from fastapi import FastAPI, Request
     from fastapi.responses import JSONResponse, Response
+    from fastapi_offline import FastAPIOffline
     from starlette.exceptions import HTTPException
 except ImportError as exc:  # pragma: no cover - only without the extra
     raise QpgError(
@@ -738,7 +739,9 @@ def create_app(
         finally:
             worker.stop()
 
-    app = FastAPI(
+    # FastAPI's own /docs and /redoc pages load their scripts from a CDN; FastAPIOffline serves
+    # the same pages with the scripts bundled in its package, so they work offline
+    app = FastAPIOffline(
         title="qpg",
         version=__version__,
         summary="Speech-driven gestures by quantized, phase-guided motion matching.",

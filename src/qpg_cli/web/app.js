@@ -12,6 +12,7 @@
     pose: "", // checksum of the points last drawn (changes when the drawn pose does)
     draws: 0,
     error: "",
+    trace: null, // the trace of the motion shown (what "download trace" saves)
   };
   window.qpg = state;
 
@@ -57,6 +58,13 @@
       const train = info.splits && info.splits.train;
       const hours = train ? `${train.hours.toFixed(2)} h of training motion` : "";
       $("db").textContent = `database ${info.database} (${info.preset} preset, ${hours})`;
+      // the speakers whose takes can be searched alone (qpg match --speaker)
+      for (const s of info.speakers || []) {
+        const option = document.createElement("option");
+        option.value = String(s.speaker);
+        option.textContent = `speaker ${s.speaker} (${s.hours.toFixed(2)} h)`;
+        $("speaker").appendChild(option);
+      }
     })
     .catch(() => {});
 
@@ -162,6 +170,7 @@
     }
     form.append("seed", $("seed").value || "0");
     form.append("fps", $("fps").value || "60");
+    if ($("speaker").value) form.append("speaker", $("speaker").value);
     for (const flag of ["no_audio", "no_text", "no_phase"]) {
       if ($(flag).checked) form.append(flag, "1");
     }
@@ -231,6 +240,7 @@
     const traceUrl = URL.createObjectURL(new Blob([traceText], { type: "application/json" }));
     const audioUrl = URL.createObjectURL(speech);
     urls = [bvhUrl, traceUrl, audioUrl];
+    state.trace = result.trace;
     $("download-bvh").href = bvhUrl;
     $("download-bvh").download = `${stem}.bvh`;
     $("download-trace").href = traceUrl;
