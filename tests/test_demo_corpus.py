@@ -142,7 +142,14 @@ def test_bvh_wav_textgrid_agree(corpus):
         ]
         assert np.all(motion.values[:, legs] == 0.0)
         fingers = motion.skeleton.channel_columns("RightHandIndex2")
-        assert np.ptp(motion.values[:, fingers], axis=0).max() == 0.0
+        assert np.ptp(motion.values[:, fingers], axis=0).max() > 1.0  # the fingers move
+        tips = [
+            c
+            for n in motion.skeleton.names
+            if n.endswith("4")
+            for c in motion.skeleton.channel_columns(n)
+        ]
+        assert len(tips) == 30 and np.all(motion.values[:, tips] == 0.0)  # they carry End Sites
 
         info = sf.info(stem.with_suffix(".wav"))
         assert (info.samplerate, info.channels, info.subtype) == (16000, 1, "PCM_16")
@@ -316,6 +323,180 @@ def test_no_shakes_the_head():
     during = yaw[round(onset * 120) : round(end * 120)]
     assert np.ptp(during) > 15.0
     assert np.ptp(yaw[:60]) < 10.0  # the lead-in is calm
+
+
+# ---------------------------------------------------------------------------------------------
+# hands, fingers and shoulders
+
+FINGERS = ("Index", "Middle", "Ring", "Pinky")
+#: A real BEAT take (2_scott_0_1_1 at 15 fps, docs/history.md §5): per joint group, the median
+#: over its joints (both sides) of the largest Euler channel's std (deg), and the median angular
+#: speed (largest channel change per frame x 15, deg/s).
+REAL_BEAT = {
+    "upper arms": (("Arm",), 17.8, 50.0),
+    "wrists": (("Hand",), 9.8, 26.0),
+    "finger bases": (("HandIndex1", "HandMiddle1", "HandRing1", "HandPinky1"), 5.4, 11.0),
+    "finger middles and tips": (
+        tuple(f"Hand{f}{k}" for f in FINGERS for k in (2, 3)),
+        4.9,
+        6.0,
+    ),
+    "thumbs": (("HandThumb1", "HandThumb2", "HandThumb3"), 2.5, 5.0),
+    "shoulders": (("Shoulder",), 2.5, 5.0),
+}
+HAND_SECONDS = 40.0
+
+
+@pytest.fixture(scope="module")
+def hand_takes() -> list[tuple[dc.TakePlan, np.ndarray]]:
+    """Two takes each of a pinching right-handed, a fist-beating and a left-handed speaker."""
+    plans = [dc.plan_take(s, t, seconds=HAND_SECONDS) for s in (1, 2, 3) for t in (9, 10)]
+    return [(plan, dc.synthesize_motion(plan)) for plan in plans]
+
+
+def _flexion(plan: dc.TakePlan, values: np.ndarray, joint: str) -> np.ndarray:
+    """Flexion (Z, sign of the right hand) of a joint of the dominant hand, e.g. "Index1"."""
+    side = plan.speaker.hand.capitalize()
+    z = values[:, dc.demo_skeleton(plan.speaker).rotation_columns(f"{side}Hand{joint}")[2]]
+    return z if side == "Right" else -z
+
+
+def _hand_shape(plan: dc.TakePlan, values: np.ndarray) -> dict[str, np.ndarray]:
+    """Per frame, measures of the dominant hand's shape (see the assertions that use them)."""
+    skel = dc.demo_skeleton(plan.speaker)
+    side = plan.speaker.hand.capitalize()
+    others = sum(_flexion(plan, values, f + "1") for f in FINGERS[1:]) / 3.0
+    # thumb and index tips in the wrist's frame (forward kinematics of the hand alone)
+    names = [f"{side}Hand{j}" for j in ("", "Index", *(f"Index{k}" for k in range(1, 5)))]
+    names += [f"{side}HandThumb{k}" for k in range(1, 5)]
+    joints = [skel.index(name) for name in names]
+    rotations = euler_to_matrix(
+        np.stack([values[:, skel.rotation_columns(name)] for name in names], axis=1), "XYZ"
+    )
+    rotations[:, 0] = np.eye(3)
+    pos = forward_kinematics(
+        parents=np.array([-1] + [joints.index(skel.parents[j]) for j in joints[1:]]),
+        offsets=skel.offsets[joints],
+        rotations=rotations,
+        root_positions=np.zeros((len(values), 3)),
+    )
+    tip = {f: pos[:, names.index(f"{side}Hand{f}4")] for f in ("Thumb", "Index")}
+    y = {f: values[:, skel.rotation_columns(f"{side}Hand{f}1")[1]] for f in ("Index", "Pinky")}
+    return {
+        "pointing": others - _flexion(plan, values, "Index1"),  # index straight, others bent
+        "curl": others,
+        "pinch": np.linalg.norm(tip["Thumb"] - tip["Index"], axis=1),  # cm
+        "spread": (y["Index"] - y["Pinky"]) * (1.0 if side == "Right" else -1.0),
+    }
+
+
+def _frames(plan: dc.TakePlan, kinds: tuple[str, ...]) -> np.ndarray:
+    """The mid-word frames of the semantic gestures of ``kinds``, the stroke frames of beats."""
+    out = []
+    for s in plan.strokes:
+        if s.kind in kinds:
+            w = plan.words[s.word]
+            out.append(s.time if s.kind == "beat" else (w.start + w.end) / 2)
+    return np.round(np.array(out) * 120).astype(int)
+
+
+def _elsewhere(plan: dc.TakePlan) -> np.ndarray:
+    """Frames inside phrases and over 0.8 s from every semantic gesture."""
+    t = np.arange(plan.num_frames) / 120
+    inside = np.zeros(t.shape, bool)
+    for a, b in plan.phrases:
+        inside |= (t > a) & (t < b)
+    for s in plan.strokes:
+        if s.kind != "beat":
+            inside &= np.abs(t - s.time) > 0.8
+    return np.flatnonzero(inside)
+
+
+def test_hands_fingers_and_shoulders_move_as_in_real_beat(hand_takes):
+    stds: dict[str, list[float]] = {g: [] for g in REAL_BEAT}
+    speeds: dict[str, list[np.ndarray]] = {g: [] for g in REAL_BEAT}
+    for plan, values in hand_takes:
+        skel = dc.demo_skeleton(plan.speaker)
+        v = values[::8]  # 15 fps, as measured on the real take
+        for group, (suffixes, _, _) in REAL_BEAT.items():
+            for joint in (side + s for side in ("Right", "Left") for s in suffixes):
+                c = v[:, skel.rotation_columns(joint)]
+                stds[group].append(float(c.std(axis=0).max()))
+                speeds[group].append(np.abs(np.diff(c, axis=0)).max(axis=1) * 15)
+        # every joint of the hands that bends moves (only the tips, which carry End Sites, not)
+        for joint in skel.names:
+            if "Hand" in joint and not joint.endswith("4"):
+                assert values[:, skel.rotation_columns(joint)].std(axis=0).max() > 0.5, joint
+    for group, (_, real_std, real_speed) in REAL_BEAT.items():
+        std, speed = np.median(stds[group]), np.median(np.concatenate(speeds[group]))
+        assert real_std / 2 < std < 2 * real_std, (group, std)
+        assert real_speed / 3 < speed < 3 * real_speed, (group, speed)
+    # the arms do not rest still between strokes (the corpus without idle sway: 7 deg/s)
+    assert np.median(np.concatenate(speeds["upper arms"])) > 20.0
+
+
+def test_fingers_curl_together_the_tips_least(hand_takes):
+    plan, values = hand_takes[0]
+    for finger in FINGERS:
+        base, middle, tip = (_flexion(plan, values, f"{finger}{k}") for k in (1, 2, 3))
+        assert np.corrcoef(base, middle)[0, 1] > 0.95 and np.corrcoef(middle, tip)[0, 1] > 0.95
+        assert base.std() > middle.std() > tip.std() > 1.0
+    # one synergy per finger, not a single curl of the whole hand
+    index, pinky = (_flexion(plan, values, f + "1") for f in ("Index", "Pinky"))
+    assert np.corrcoef(index, pinky)[0, 1] < 0.9
+
+
+@pytest.fixture(scope="module")
+def hand_shapes(hand_takes) -> list[dict[str, np.ndarray]]:
+    return [_hand_shape(plan, values) for plan, values in hand_takes]
+
+
+def test_hand_shapes_belong_to_the_gesture(hand_takes, hand_shapes):
+    for (plan, _), shape in zip(hand_takes, hand_shapes, strict=True):
+        other = _elsewhere(plan)
+        point, big, small = (_frames(plan, k) for k in (("you", "me", "up"), ("big",), ("small",)))
+        assert point.size and other.size > 1000
+        # an index finger points at "you", "me" and "up"
+        assert shape["pointing"][point].min() > np.percentile(shape["pointing"][other], 95) + 10
+        # open spread palms for "big": fingers straight and apart
+        if big.size:
+            curl, spread = shape["curl"][other], shape["spread"][other]
+            assert np.median(shape["curl"][big]) < np.percentile(curl, 5)
+            assert shape["curl"][big].max() < np.median(curl)
+            assert shape["spread"][big].min() > np.percentile(spread, 95)
+        # thumb and index pinched together for "small"
+        if small.size:
+            pinch = shape["pinch"][other]
+            assert np.median(shape["pinch"][small]) < min(3.0, np.percentile(pinch, 5))
+            assert shape["pinch"][small].max() < 4.0 < np.median(pinch)
+    assert sum(_frames(p, ("big",)).size for p, _ in hand_takes) >= 3
+    assert sum(_frames(p, ("small",)).size for p, _ in hand_takes) >= 3
+
+
+def test_speakers_have_their_own_hand_style(hand_takes, hand_shapes):
+    """Speaker 1 pinches on beats, speaker 2 makes a loose fist: each take says which."""
+    at_beats = []
+    for (plan, _), shape in zip(hand_takes[:4], hand_shapes[:4], strict=True):
+        beats = _frames(plan, ("beat",))
+        assert beats.size >= 10
+        at_beats.append((np.median(shape["pinch"][beats]), np.median(shape["curl"][beats])))
+    (p1, c1), (p1b, c1b), (p2, c2), (p2b, c2b) = at_beats
+    assert {dc.demo_speaker(1).hands.beat, dc.demo_speaker(2).hands.beat} == {"pinch", "fist"}
+    assert {s.hands.beat for s in dc.SPEAKERS} == set(dc.BEAT_HANDS)
+    assert len({s.hands for s in dc.SPEAKERS}) == len(dc.SPEAKERS)
+    assert max(p1, p1b) + 1.5 < min(p2, p2b)  # thumb and index closer (cm)
+    assert max(c1, c1b) + 5.0 < min(c2, c2b)  # the other fingers more bent (deg)
+    assert abs(p1 - p1b) < 1.0 and abs(c1 - c1b) < 3.0  # a style, the same in every take
+
+
+def test_shoulders_lift_with_the_gestures(hand_takes):
+    for plan, values in hand_takes:
+        side = plan.speaker.hand.capitalize()
+        z = values[:, dc.demo_skeleton(plan.speaker).rotation_columns(side + "Shoulder")[2]]
+        lift = -z if side == "Right" else z
+        up = _frames(plan, ("up",))
+        assert np.median(lift[up]) > np.median(lift[_elsewhere(plan)]) + 3.0
+        assert np.median(lift[_frames(plan, ("beat",))]) > np.median(lift) + 0.5
 
 
 def _word_patterns(stem: Path) -> list[tuple[str, np.ndarray]]:

@@ -49,24 +49,35 @@ Planted relations (what the tests of the whole project check):
   stressed onset: "big" spreads both arms (wrists about a metre apart), "small" brings both hands
   close together in front, "me" puts the dominant hand on the chest, "you" points forward with
   the dominant arm, "up" raises the dominant hand above the head, "no" shakes the head.
+* **Hand shapes** (:mod:`.hands`, :data:`SEMANTIC_HANDS`): the fingers curl by one synergy per
+  finger (all its joints together, the outer ones less) and the hand takes the gesture's
+  shape: open spread palms for "big", thumb and index pinched for "small", the index finger
+  pointing for "you", "me" and "up", the speaker's beat shape (a pinch or a loose fist) around
+  each beat with a tightening of the fingers and a flick of the wrist at the stroke, a slightly
+  opened hand in gesture space and a relaxed curl at rest. The shoulders lift with the strokes
+  (most for "up"). Wrists, fingers, shoulders and arms move by about the amounts and speeds of a
+  real BEAT take (docs/history.md §5); the arms sway and the elbows swivel between strokes, as
+  real arms are almost never still. The finger tips (``*4``) and the legs are still.
 * **Style and variation.** Per speaker (:class:`DemoSpeaker`): pitch, tempo, vocal-tract length,
-  gesture amplitude, handedness, two-handed rate and bone scale. Per take: random phrase choice,
-  order and pause lengths, stroke amplitude and direction jitter, hold-position drift, idle sway,
-  so no two takes are copies. Fingers keep a relaxed constant pose and the legs are still.
+  gesture amplitude, handedness, two-handed rate, bone scale and hand style
+  (:class:`HandStyle`: beat shape, finger tension and spread, wrist pose, restlessness). Per
+  take: random phrase choice, order and pause lengths, stroke amplitude and direction jitter,
+  hold-position drift, idle sway, so no two takes are copies.
 
 The ground truth is not written to disk (the tool never needs it): :func:`plan_take` regenerates
 it from ``(speaker, take, seconds, seed)``, and :func:`stressed_onsets` recomputes the stressed
 onsets from any transcript of vocabulary words (which of them are accented only the plan knows).
 Each take draws its random numbers from ``SeedSequence([seed, speaker id, take, stream])``
-(stream 0 plan, 1 audio, 2 motion), so the same arguments always give byte-identical files and
-one take can be regenerated alone.
+(stream 0 plan, 1 audio, 2 body and arms, 3 hands and shoulders), so the same arguments always
+give byte-identical files and one take can be regenerated alone.
 
 Files: :mod:`.speakers` (the ten styles), :mod:`.phones` and :mod:`.lexicon` (the sounds and
 words), :mod:`.plan` (take numbers and the ground truth of a take), :mod:`.randomness` (the
-seeded streams), :mod:`.speech` and :mod:`.motion` (the two synthesizers), :mod:`.write` (the
-files).
+seeded streams), :mod:`.speech` and :mod:`.motion` (the two synthesizers; :mod:`.hands` for the
+hands and shoulders), :mod:`.write` (the files).
 """
 
+from .hands import SEMANTIC_HANDS
 from .lexicon import (
     FUNCTION_WORDS,
     PHRASE_TEMPLATES,
@@ -87,20 +98,23 @@ from .plan import (
     demo_takes,
     plan_take,
 )
-from .speakers import SPEAKERS, DemoSpeaker, demo_speaker
+from .speakers import BEAT_HANDS, SPEAKERS, DemoSpeaker, HandStyle, demo_speaker
 from .speech import synthesize_speech
 from .write import FRAME_TIME_TEXT, write_demo_corpus, write_demo_take
 
 __all__ = [
     "ACCENT_RATE",
+    "BEAT_HANDS",
     "FPS",
     "FRAME_TIME_TEXT",
     "FUNCTION_WORDS",
     "PHRASE_TEMPLATES",
     "SEMANTIC_GESTURES",
+    "SEMANTIC_HANDS",
     "SPEAKERS",
     "VOCABULARY",
     "DemoSpeaker",
+    "HandStyle",
     "PlannedWord",
     "Stroke",
     "TakePlan",

@@ -1,7 +1,8 @@
 """The motion synthesizer of the demo corpus: BEAT-skeleton gestures driven by a take's plan.
 
 Beats and semantic gestures are wrist targets (two-bone IK on each arm) over a body that sways,
-breathes and nods with the beats; fingers keep a relaxed pose and the legs are still.
+breathes and nods with the beats; the arms sway a little and the elbows swivel between strokes,
+the hands and shoulders move as :mod:`.hands` says, and the legs are still.
 """
 
 from __future__ import annotations
@@ -9,15 +10,15 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 from scipy.special import ndtr
 
 from ..beat_skeleton import beat_skeleton
 from ..bvh import Skeleton
 from ..kinematics import forward_kinematics, forward_kinematics_rotations
 from ..rotations import euler_to_matrix, matrix_to_euler
+from .hands import hand_motion, shoulder_motion
 from .plan import FPS, TakePlan
-from .randomness import MOTION_STREAM, smooth_white, take_rng
+from .randomness import HAND_STREAM, MOTION_STREAM, smooth_noise, take_rng
 from .speakers import DemoSpeaker, demo_speaker
 
 # Wrist targets relative to the shoulder joint, in arm lengths (upper arm + forearm), world axes
@@ -36,50 +37,14 @@ _PREPARATION = 1.0  # seconds for the hands to rise into gesture space (or retur
 _REST_GAP = 0.6  # pauses at least this long (s) let the hands return to rest
 _STROKE_RISE = 0.035  # s, spread of the stroke's descent (its speed peak is ~1/(2.5 of it))
 _STROKE_RECOVERY = (0.3, 0.13)  # s, delay and spread of the slower return
+_SWAY = (0.015, 0.035, 0.25)  # idle sway at rest and in gesture space (arm lengths), time scale (s)
 _POLE = np.array([-0.45, -0.55, -0.7])  # elbows point back, down and out
-
-# Relaxed finger pose (degrees, XYZ) for the right hand; the left hand mirrors it (X, -Y, -Z).
-_FINGERS_RIGHT = {
-    "RightHand": (0.0, 0.0, 8.0),
-    "RightHandMiddle1": (2.0, -4.0, 20.0),
-    "RightHandMiddle2": (0.0, 0.0, 24.0),
-    "RightHandMiddle3": (0.0, 0.0, 14.0),
-    "RightHandRing": (-5.0, -1.5, -1.0),
-    "RightHandRing1": (1.0, -6.0, 24.0),
-    "RightHandRing2": (-1.0, 0.0, 26.0),
-    "RightHandRing3": (0.0, 0.0, 14.0),
-    "RightHandPinky": (-5.0, -2.0, -1.0),
-    "RightHandPinky1": (-2.0, -6.0, 26.0),
-    "RightHandPinky2": (-3.0, 0.0, 28.0),
-    "RightHandPinky3": (-3.0, 0.0, 18.0),
-    "RightHandIndex": (-3.0, 5.0, 1.0),
-    "RightHandIndex1": (8.0, -16.0, 14.0),
-    "RightHandIndex2": (1.0, 0.0, 18.0),
-    "RightHandIndex3": (1.0, 0.0, 12.0),
-    "RightHandThumb1": (45.0, 4.0, 2.0),
-    "RightHandThumb2": (0.0, -4.0, 4.0),
-    "RightHandThumb3": (3.0, -5.0, 9.0),
-}
+_SWIVEL = (20.0, 0.25)  # elbow swivel about the shoulder-wrist line: std (deg), time scale (s)
 
 
 def _mirror(side: str, v: np.ndarray) -> np.ndarray:
     """A right-arm vector for ``side`` (mirror x for the left arm)."""
     return v if side == "right" else v * np.array([-1.0, 1.0, 1.0])
-
-
-def _smooth_noise(
-    rng: np.random.Generator, n: int, *, seconds: float, fps: int, channels: int = 1
-) -> np.ndarray:
-    """Unit-variance noise smoothed over about ``seconds``, shape (n, channels).
-
-    Smoothed on a coarse grid (10 points per ``seconds``) and interpolated by a cubic spline,
-    which is much cheaper than a long Gaussian kernel at the frame rate.
-    """
-    step = seconds / 10.0
-    m = int(n / (fps * step)) + 42
-    white = rng.standard_normal((m, channels))
-    coarse = smooth_white(white, 10.0)[20:-20]
-    return CubicSpline(np.arange(coarse.shape[0]) * step, coarse, axis=0)(np.arange(n) / fps)
 
 
 def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -114,9 +79,18 @@ def _blocks(spans: Sequence[tuple[float, float]], *, gap: float) -> list[tuple[f
 
 
 def _two_bone_ik(
-    shoulder: np.ndarray, target: np.ndarray, pole: np.ndarray, l1: float, l2: float
+    shoulder: np.ndarray,
+    target: np.ndarray,
+    pole: np.ndarray,
+    l1: float,
+    l2: float,
+    swivel: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Elbow and (reachable) wrist positions, both (T, 3), for wrist targets (T, 3)."""
+    """Elbow and (reachable) wrist positions, both (T, 3), for wrist targets (T, 3).
+
+    The elbow lies in the plane of the shoulder-wrist line and ``pole`` (3,), turned about that
+    line by ``swivel`` (T,) radians when given.
+    """
     d = target - shoulder
     dist = np.linalg.norm(d, axis=1, keepdims=True)
     u = d / np.maximum(dist, 1e-9)
@@ -125,6 +99,8 @@ def _two_bone_ik(
     r = np.sqrt(np.maximum(l1**2 - x**2, 0.0))
     p = pole - (u @ pole)[:, None] * u
     p /= np.maximum(np.linalg.norm(p, axis=1, keepdims=True), 1e-9)
+    if swivel is not None:
+        p = np.cos(swivel)[:, None] * p + np.sin(swivel)[:, None] * np.cross(u, p)
     return shoulder + x * u + r * p, shoulder + dist * u
 
 
@@ -173,9 +149,9 @@ def synthesize_motion(plan: TakePlan) -> np.ndarray:
     root = np.zeros((n, 3))
 
     # Body: a slight forward lean, slow sway, breathing; the head nods with the beats.
-    sway_root = _smooth_noise(rng, n, seconds=1.5, fps=FPS, channels=2)
+    sway_root = smooth_noise(rng, n, seconds=1.5, fps=FPS, channels=2)
     root[:, 0], root[:, 2] = 0.5 * sway_root[:, 0], 0.3 * sway_root[:, 1]
-    angles[:, idx["Hips"], 1] = 1.5 * _smooth_noise(rng, n, seconds=2.0, fps=FPS)[:, 0]
+    angles[:, idx["Hips"], 1] = 1.5 * smooth_noise(rng, n, seconds=2.0, fps=FPS)[:, 0]
     breath = np.sin(2 * np.pi * 0.25 * t + rng.uniform(0, 2 * np.pi))
     beat_times = np.array([s.time for s in plan.strokes if s.kind == "beat"])
     nod = np.zeros(n)
@@ -183,27 +159,39 @@ def synthesize_motion(plan: TakePlan) -> np.ndarray:
         # Gaussian bumps just after each stroke (sum over strokes near each frame).
         d = t[None, :] - (beat_times[:, None] + 0.05)
         nod = np.exp(-0.5 * (d / 0.08) ** 2).sum(axis=0)
-    spine = _smooth_noise(rng, n, seconds=1.2, fps=FPS, channels=9).reshape(n, 3, 3)
+    spine = smooth_noise(rng, n, seconds=1.2, fps=FPS, channels=9).reshape(n, 3, 3)
     for k, (name, lean, sway) in enumerate(
         (("Spine", 3.0, 1.0), ("Spine1", 2.0, 0.6), ("Spine2", 1.0, 0.4))
     ):
         angles[:, idx[name]] = sway * spine[:, k] * (1.0, 1.0, 0.5)
         angles[:, idx[name], 0] += lean + 0.4 * nod
     angles[:, idx["Spine3"], 0] = 0.6 * breath
-    head = _smooth_noise(rng, n, seconds=0.8, fps=FPS, channels=9).reshape(n, 3, 3)
+    head = smooth_noise(rng, n, seconds=0.8, fps=FPS, channels=9).reshape(n, 3, 3)
     for k, (name, amp) in enumerate((("Neck", 2.0), ("Neck1", 1.5), ("Head", 1.5))):
         angles[:, idx[name]] = amp * head[:, k]
     angles[:, idx["Head"], 0] += 4.0 * nod - 2.0
     for onset, end in plan.head_shakes:
         env = ndtr((t - onset) / 0.05) * (1.0 - ndtr((t - (end + 0.15)) / 0.08))
         angles[:, idx["Neck1"], 1] += 14.0 * np.sin(2 * np.pi * 3.2 * (t - onset)) * env
-    angles[:, idx["RightShoulder"], 2] = 4.0
-    angles[:, idx["LeftShoulder"], 2] = -4.0
+    # Gesture space: the hands rise before a phrase and rest in long pauses.
+    spans = [(a - 0.15, b + 0.2) for a, b in plan.phrases]
+    env = {
+        dominant: _envelope(t, _blocks(spans, gap=_REST_GAP), _PREPARATION),
+        other: _envelope(
+            t,
+            _blocks(
+                [s for s, two in zip(spans, plan.two_handed, strict=True) if two], gap=_REST_GAP
+            ),
+            _PREPARATION,
+        ),
+    }
 
-    # Fingers: a constant relaxed pose, mirrored for the left hand.
-    for name, (x, y, z) in _FINGERS_RIGHT.items():
-        angles[:, idx[name]] = (x, y, z)
-        angles[:, idx["Left" + name[5:]]] = (x, -y, -z)
+    # Shoulders lift with the strokes; wrists and fingers take the gesture's hand shapes.
+    hand_rng = take_rng(plan.speaker, plan.take, plan.seed, HAND_STREAM)
+    for name, values in shoulder_motion(plan, env, hand_rng).items():
+        angles[:, idx[name]] = values
+    for name, values in hand_motion(plan, env, hand_rng).items():
+        angles[:, idx[name]] = values
 
     # Hips, spine and shoulders are final now: place the shoulder joints (forward kinematics
     # of that chain alone; the arms hang from it).
@@ -217,18 +205,6 @@ def synthesize_motion(plan: TakePlan) -> np.ndarray:
     glob = {name: glob_chain[:, k] for k, name in enumerate(_SHOULDER_CHAIN)}
     pos = {name: pos_chain[:, k] for k, name in enumerate(_SHOULDER_CHAIN)}
 
-    # Gesture space: the hands rise before a phrase and rest in long pauses.
-    spans = [(a - 0.15, b + 0.2) for a, b in plan.phrases]
-    env = {
-        dominant: _envelope(t, _blocks(spans, gap=_REST_GAP), _PREPARATION),
-        other: _envelope(
-            t,
-            _blocks(
-                [s for s, two in zip(spans, plan.two_handed, strict=True) if two], gap=_REST_GAP
-            ),
-            _PREPARATION,
-        ),
-    }
     hold = np.zeros((n, 3))
     if plan.phrases:
         centres = np.array([(a + b) / 2 for a, b in plan.phrases])
@@ -245,7 +221,10 @@ def synthesize_motion(plan: TakePlan) -> np.ndarray:
         g = env[side][:, None]
         base = _REST + g * (_HOLD - _REST + hold)
         target = _mirror(side, base)
-        target = target + 0.012 * _smooth_noise(rng, n, seconds=0.7, fps=FPS, channels=3)
+        target = target + 0.012 * smooth_noise(rng, n, seconds=0.7, fps=FPS, channels=3)
+        # Idle sway: real arms are almost never still, between strokes too.
+        sway = _SWAY[0] + (_SWAY[1] - _SWAY[0]) * g
+        target = target + sway * smooth_noise(rng, n, seconds=_SWAY[2], fps=FPS, channels=3)
         amp_side = 1.0 if side == dominant else 0.7
         for s in plan.strokes:
             if s.kind != "beat" or (side != dominant and s.hands != "both"):
@@ -267,8 +246,11 @@ def synthesize_motion(plan: TakePlan) -> np.ndarray:
             target = (1.0 - w[:, None]) * target + w[:, None] * goal
 
         shoulder = pos[arm]
+        # The elbow swivels about the shoulder-wrist line, which turns the upper arm without
+        # moving the wrist.
+        swivel = np.deg2rad(_SWIVEL[0]) * smooth_noise(rng, n, seconds=_SWIVEL[1], fps=FPS)[:, 0]
         elbow, wrist = _two_bone_ik(
-            shoulder, shoulder + length * target, _mirror(side, _POLE), l1, l2
+            shoulder, shoulder + length * target, _mirror(side, _POLE), l1, l2, swivel
         )
         g_sh = glob[sh]
         rest_arm = skel.offsets[idx[fore]] / l1
