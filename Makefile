@@ -12,6 +12,10 @@ $(STAMP): pyproject.toml
 	# torch first: the CPU build on disk; the project's torch range then pulls nothing more.
 	$(VENV)/bin/pip install -q torch==2.13.0
 	$(VENV)/bin/pip install -q -e '.[dev,render,align,serve]'
+	# librosa's numba kernels compiled into their cache now (26 s of CPU, measured), not by the
+	# first qpg command that aligns plain text or scores beats (3 s each once cached)
+	$(PY) -c "import numpy as np, librosa; y = np.zeros(16000, np.float32); \
+		librosa.feature.rms(y=y); librosa.onset.onset_detect(y=y, sr=16000, hop_length=160)"
 	touch $@
 
 install: $(STAMP)
@@ -98,6 +102,7 @@ bench: install
 	$(PY) bench/bench_build.py
 	$(PY) bench/bench_render.py
 	$(PY) bench/bench_serve.py
+	$(PY) bench/bench_decode.py
 
 clean:
 	rm -rf out build .pytest_cache .ruff_cache

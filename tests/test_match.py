@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import soundfile as sf
-import torch
 from click.testing import CliRunner
 
 from qpg_cli.audio import load_audio
@@ -154,18 +153,17 @@ def test_same_seed_gives_a_byte_identical_bvh_and_other_seeds_differ(demo_db, te
 def test_the_bvh_does_not_depend_on_the_machine_s_thread_count(
     demo_db, test_take, tmp_path, threads
 ):
-    # torch splits a convolution over its threads and sums in another order: the decoder runs
-    # on one thread so that a 2-core laptop and a 16-core server write the same bytes
+    # BLAS splits a matrix product over its threads and sums in another order: the numpy
+    # models run on one thread so that a 2-core laptop and a 16-core server write the same bytes
+    from threadpoolctl import threadpool_info, threadpool_limits
+
     wav, grid = test_take.with_suffix(".wav"), test_take.with_suffix(".TextGrid")
-    before = torch.get_num_threads()
-    try:
-        torch.set_num_threads(1)
+    with threadpool_limits(limits=1, user_api="blas"):
         match_speech(wav, grid, out=tmp_path / "one.bvh", db=demo_db)
-        torch.set_num_threads(threads)
+    with threadpool_limits(limits=threads, user_api="blas"):
         match_speech(wav, grid, out=tmp_path / "many.bvh", db=demo_db)
-        assert torch.get_num_threads() == threads  # restored after the decode
-    finally:
-        torch.set_num_threads(before)
+        blas = [p for p in threadpool_info() if p["user_api"] == "blas"]
+        assert all(p["num_threads"] == threads for p in blas)  # restored after the match
     assert (tmp_path / "one.bvh").read_bytes() == (tmp_path / "many.bvh").read_bytes()
 
 

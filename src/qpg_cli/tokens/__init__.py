@@ -7,7 +7,7 @@ the matcher (docs/method.md §3). The package, one topic per module:
 
 - :mod:`.frames`: the per-frame audio features both tokenizers read;
 - :mod:`.stroke`: the default tokenizer, a prosody classifier taught by the corpus's hand
-  strokes (2 groups × 3 entries; torch, for its training);
+  strokes (2 groups × 3 entries; numpy, and torch for its training in :mod:`.stroke_training`);
 - :mod:`.kmeans`: k-means codes of vq-wav2vec's shape (2 groups × 320 entries);
 - :mod:`.windows`: the per-code token windows the search compares (numpy only);
 - :mod:`.stored`: the error for a tokenizer's missing or inconsistent stored arrays.
@@ -66,8 +66,8 @@ class AudioTokenizer(Protocol):
 
 def tokenizer_kinds() -> dict[str, type]:
     """Every tokenizer kind this version reads, by its ``name`` (a database's config)."""
-    # here, not at the top: the stroke tokenizer imports torch, and this package is imported by
-    # every user of tokens.windows (the search, the database), which must not load it
+    # here, not at the top: this package is imported by every user of tokens.windows (the
+    # search, the database), which need neither tokenizer's feature code
     from .stroke import StrokeAudioTokenizer
 
     return {cls.name: cls for cls in (KMeansAudioTokenizer, StrokeAudioTokenizer)}

@@ -17,9 +17,13 @@ frames both tokenizers train on (:func:`reservoir_add`).
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
+from ..blas import one_blas_thread
 from ..constants import HOP_LENGTH, SAMPLE_RATE
+from .dsp import cepstrum, mel_filterbank, power_spectrogram, yin
 
 _N_FFT = 512
 _WIN = 400  # 25 ms analysis window
@@ -61,10 +65,18 @@ def _delta(x: np.ndarray, *, width: int = _DELTA_WIDTH) -> np.ndarray:
     return out / (2.0 * sum(k * k for k in range(1, width + 1)))
 
 
+@functools.cache
+def _mel_basis() -> np.ndarray:
+    """The 40 mel filters of the spectrum, (40, 257) float32 (computed once)."""
+    return mel_filterbank(
+        sr=SAMPLE_RATE, n_fft=_N_FFT, n_mels=_N_MELS, fmin=20.0, fmax=SAMPLE_RATE / 2
+    )
+
+
 def _voicing(wav: np.ndarray, f0: np.ndarray, n_frames: int) -> np.ndarray:
     """Normalised autocorrelation at the pitch period found by yin, per frame, (T,) in [0, 1].
 
-    librosa's ``yin`` returns only the period; this measures how periodic the frame really is,
+    YIN returns only the period; this measures how periodic the frame really is,
     which separates voiced speech from noise and silence (where yin still reports some period).
     """
     half = _YIN_FRAME // 2
@@ -98,8 +110,6 @@ def frame_features(wav: np.ndarray, *, sr: int = SAMPLE_RATE) -> np.ndarray:
     np.ndarray, shape (S // 160, len(FEATURE_NAMES)), float32
         Columns as in :data:`FEATURE_NAMES`. Frame ``t`` is analysed around sample ``160 t``.
     """
-    import librosa  # slow to import: only code that computes features loads it
-
     if sr != SAMPLE_RATE:
         raise ValueError(f"audio must be at {SAMPLE_RATE} Hz, got {sr} (resample first)")
     wav = np.asarray(wav, dtype=np.float32)
@@ -114,11 +124,18 @@ def frame_features(wav: np.ndarray, *, sr: int = SAMPLE_RATE) -> np.ndarray:
         # the analyses pad with zeros anyway: trailing zeros change none of the first n frames
         wav = np.pad(wav, (0, _YIN_FRAME - wav.shape[0]))
 
-    spec = librosa.stft(wav, n_fft=_N_FFT, hop_length=HOP_LENGTH, win_length=_WIN, center=True)
-    power = (np.abs(spec[:, :n]) ** 2).astype(np.float64)
-    mel = librosa.feature.melspectrogram(S=power, sr=sr, n_mels=_N_MELS, fmin=20.0, fmax=sr / 2)
+    with one_blas_thread():  # the filterbank product: the same bytes on any machine
+        return _frame_features(wav, n)
+
+
+def _frame_features(wav: np.ndarray, n: int) -> np.ndarray:
+    power = power_spectrogram(
+        wav, n_fft=_N_FFT, hop_length=HOP_LENGTH, win_length=_WIN, n_frames=n
+    )  # (257, T)
+    # the product as librosa.feature.melspectrogram writes it (the same bytes)
+    mel = np.einsum("...ft,mf->...mt", power, _mel_basis(), optimize=True)
     log_mel = 10.0 * np.log10(mel + 1e-10)
-    mfcc = librosa.feature.mfcc(S=log_mel, n_mfcc=_N_MFCC + 1)[1:].T  # (T, 12)
+    mfcc = cepstrum(log_mel, _N_MFCC + 1)[1:].T  # (T, 12)
 
     energy = 10.0 * np.log10(power.sum(axis=0) + 1e-10)
     loud = np.percentile(energy, 99)
@@ -127,9 +144,15 @@ def frame_features(wav: np.ndarray, *, sr: int = SAMPLE_RATE) -> np.ndarray:
     # cepstral mean over speech frames removes the microphone/room colouring of this recording
     mfcc = mfcc - mfcc[speech if speech.any() else slice(None)].mean(axis=0)
 
-    f0 = librosa.yin(
-        wav, fmin=_F0_MIN, fmax=_F0_MAX, sr=sr, frame_length=_YIN_FRAME, hop_length=HOP_LENGTH
-    )[:n].astype(np.float64)
+    f0 = yin(
+        wav,
+        fmin=_F0_MIN,
+        fmax=_F0_MAX,
+        sr=SAMPLE_RATE,
+        frame_length=_YIN_FRAME,
+        hop_length=HOP_LENGTH,
+        n_frames=n,
+    )
     voicing = _voicing(wav, f0, n)
     voiced = voicing > _VOICED
     semitones = 12.0 * np.log2(f0 / 100.0)

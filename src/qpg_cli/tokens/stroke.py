@@ -3,7 +3,7 @@
 The matcher compares audio only through symbol *equality* (an edit distance over 11 sparse
 tokens, docs/method.md §3.5), so a token helps gesture timing only if equal tokens mean "a stroke
 is likely here" on both sides. This tokenizer learns that from the database's own takes, where
-audio and motion are aligned: :class:`StrokeNet`, one hidden layer of 64 ReLU units, classifies
+audio and motion are aligned: a classifier with one hidden layer of 64 ReLU units classifies
 each 10-ms frame's prosody in a ±200 ms context (:func:`prosody_context`) as pause, word, or word
 within 100 ms of a hand-speed peak (:func:`stroke_labels`, :func:`hand_speed_peaks`). Group 0 of a
 token is 1 in speech and 0 in pauses; group 1 grades the stroke probability in speech into 3
@@ -20,23 +20,23 @@ pauses, and the tokens degrade to that; the build reports how many frames each l
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Sequence
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
-import torch
-from scipy.ndimage import maximum_filter1d, percentile_filter, uniform_filter1d
-from torch import nn
 
+from ..blas import one_blas_thread
 from ..constants import SAMPLE_RATE, TOKEN_RATE
 from ..errors import CorpusError, DatabaseError
-from ..models.training import ProgressFn, fit_epochs
+from .dsp import running_max, running_mean, running_percentile
 from .frames import FEATURE_NAMES, FLOOR_DB, GROUP_COLUMNS, frame_features, reservoir_add
 from .stored import stored_tokenizer_tables
+
+if TYPE_CHECKING:
+    from ..models.training import ProgressFn
 
 __all__ = [
     "CONTEXT_OFFSETS",
     "StrokeAudioTokenizer",
-    "StrokeNet",
     "energy_speech",
     "hand_speed_peaks",
     "prosody_context",
@@ -84,10 +84,10 @@ def prosody_context(features: np.ndarray) -> np.ndarray:
     energy, pitch = f[:, _ENERGY], f[:, _PITCH]
     local = np.column_stack(
         [
-            energy - maximum_filter1d(energy, _ENERGY_REACH, mode="nearest"),
-            energy - uniform_filter1d(energy, _ENERGY_REACH, mode="nearest"),
-            pitch - percentile_filter(pitch, 10, size=_PITCH_REACH, mode="nearest"),
-            pitch - uniform_filter1d(pitch, _PITCH_REACH, mode="nearest"),
+            energy - running_max(energy, _ENERGY_REACH),
+            energy - running_mean(energy, _ENERGY_REACH),
+            pitch - running_percentile(pitch, 10, _PITCH_REACH),
+            pitch - running_mean(pitch, _PITCH_REACH),
         ]
     )
     x = np.column_stack([f[:, _PROSODY], local])
@@ -195,27 +195,6 @@ def stroke_targets(
     return stroke_labels(n, speech=speech, peaks=hand_speed_peaks(hand_speed, fps=fps))
 
 
-class StrokeNet(nn.Module):
-    """Per-frame classifier: prosody context -> logits of (pause, word, word near a stroke).
-
-    Parameters
-    ----------
-    inputs : int
-        Width of :func:`prosody_context` rows.
-    hidden : int
-        Hidden ReLU units.
-    """
-
-    def __init__(self, *, inputs: int = CONTEXT_WIDTH, hidden: int = 64) -> None:
-        super().__init__()
-        self.hidden = nn.Linear(inputs, hidden)
-        self.out = nn.Linear(hidden, CLASSES)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """``(B, inputs)`` standardised contexts -> ``(B, 3)`` logits."""
-        return self.out(torch.relu(self.hidden(x)))
-
-
 def _softmax(z: np.ndarray) -> np.ndarray:
     z = z - z.max(axis=1, keepdims=True)
     e = np.exp(z)
@@ -225,8 +204,10 @@ def _softmax(z: np.ndarray) -> np.ndarray:
 class StrokeAudioTokenizer:
     """Audio tokenizer from a stroke classifier (see the module docstring).
 
-    Build it with :meth:`fit`; persist it with :meth:`to_arrays` / :meth:`from_arrays`. Inference
-    is plain numpy in float64, so tokens do not depend on torch's thread count.
+    Build it with :meth:`fit` (torch, :mod:`.stroke_training`); persist it with
+    :meth:`to_arrays` / :meth:`from_arrays`. Inference is plain numpy in float64 on one BLAS
+    thread, so tokens do not depend on the machine's core count, and matching never imports
+    torch.
 
     Parameters
     ----------
@@ -271,7 +252,8 @@ class StrokeAudioTokenizer:
         """P(pause), P(word), P(word near a stroke) per frame, shape (T, 3), from frame features."""
         x = (prosody_context(features).astype(np.float64) - self.mean) / self.std
         w1, b1, w2, b2 = self.weights
-        return _softmax(np.maximum(x @ w1.T + b1, 0.0) @ w2.T + b2)
+        with one_blas_thread():
+            return _softmax(np.maximum(x @ w1.T + b1, 0.0) @ w2.T + b2)
 
     def tokenize_features(self, features: np.ndarray) -> np.ndarray:
         """Tokens from a recording's :func:`frame_features` (T, F): what :meth:`tokenize` gives."""
@@ -379,33 +361,20 @@ class StrokeAudioTokenizer:
         mean = x.mean(axis=0)
         std = x.std(axis=0)
         std = np.where(std > 1e-6, std, 1.0)
-        xt = torch.from_numpy(((x - mean) / std).astype(np.float32))
-        yt = torch.from_numpy(y)
-        generator = torch.Generator().manual_seed(seed)
-        torch.manual_seed(seed)
-        model = StrokeNet(inputs=xt.shape[1], hidden=hidden)
-        optimiser = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
-        loss_fn = nn.CrossEntropyLoss()
+        # torch only here, for training: tokenizing never imports it
+        from .stroke_training import train_stroke_net
 
-        def batch_loss(idx: np.ndarray) -> torch.Tensor:
-            index = torch.from_numpy(idx)
-            return loss_fn(model(xt[index]), yt[index])
-
-        fit_epochs(
-            model,
-            optimiser,
-            label="stroke tokens",
-            title="stroke tokenizer",
+        weights = train_stroke_net(
+            (x - mean) / std,
+            y,
+            classes=CLASSES,
+            hidden=hidden,
             epochs=epochs,
-            n_items=len(y),
             batch_size=batch_size,
-            generator=generator,
-            batch_loss=batch_loss,
+            lr=lr,
+            weight_decay=weight_decay,
+            seed=seed,
             progress=progress,
             log=log,
         )
-        weights = [
-            p.detach().numpy().astype(np.float64)
-            for p in (model.hidden.weight, model.hidden.bias, model.out.weight, model.out.bias)
-        ]
         return cls(mean=mean, std=std, weights=weights)
