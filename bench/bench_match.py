@@ -1,7 +1,8 @@
 """Time the search and ``qpg match`` (targets: 24 s of speech on 100,000 windows in under 0.5 s).
 
 Usage: .venv/bin/python bench/bench_match.py [--sizes 10k,100k,500k,2M] [--quick] [--db DB.h5]
-       [--reference-steps N] [--repeat 3] [--seconds 24] [--no-match] [--tokens stroke|kmeans]
+       [--reference-steps N] [--repeat 3] [--runs 3] [--speaker-windows 108k] [--tables DIR]
+       [--seconds 24] [--no-match] [--tokens stroke|kmeans]
 
 1. **Search against database size.** For every size, search tables with the shapes of a real
    database are generated (``size`` candidate windows in 60-s takes of 450 codes, 512 codes with
@@ -9,11 +10,16 @@ Usage: .venv/bin/python bench/bench_match.py [--sizes 10k,100k,500k,2M] [--quick
    100 Hz — the default stroke tokenizer's 4 symbols, or with ``--tokens kmeans`` 2 × 320
    k-means entries — one distinct 384-d context vector per two codes on the text grid (int16), phase
    (8P, 16) float32 memory-mapped from its file as ``qpg match`` reads it from the database),
-   written to a temporary folder, and searched for a 24-s utterance (180 codes, 45 steps) by a
-   fresh subprocess that loads them. It prints the time to prepare the tables, the first search
-   and the warm one (best of ``--repeat`` up to 200k windows, one run above), the audio and
-   text distances of the warm search timed alone, the search's working memory (tracemalloc peak)
-   and the subprocess's resident memory after its imports and at its peak (``VmHWM``).
+   written to a temporary folder (or kept in ``--tables DIR`` and reused), and searched for a
+   24-s utterance (180 codes, 45 steps) by ``--runs`` fresh subprocesses (3 by default; the
+   first search of a process is what ``qpg match`` runs) that load them. It prints, as the range
+   over the runs with the load average at each run's start, the time to prepare the tables, the
+   first search and the warm one (best of ``--repeat`` up to 200k windows, one run above), the
+   audio and text distances of the warm search timed alone, the search's working memory
+   (tracemalloc peak) and the subprocess's resident memory after its imports and at its peak
+   (``VmHWM``). At the largest size the same runs search one speaker's share of the windows
+   (``--speaker-windows``, 108k by default: a 4-hour BEAT speaker), as ``qpg match --speaker``
+   does: the candidates of consecutive takes, the other tables whole.
 2. **Fast against reference engine**, on the same database (the size nearest 100,000) and the same
    input, in the same run: the reference engine loops over every window in Python, so it runs on
    the first ``--reference-steps`` steps of the utterance (all 45 by default, 4 with ``--quick``),
@@ -31,6 +37,7 @@ demo database build).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import resource
@@ -54,7 +61,6 @@ from qpg_cli.search import (
     candidate_windows,
     search_codes,
     text_minima_bulk,
-    text_products_bulk,
     to_text_grid,
 )
 from qpg_cli.text import EMBEDDING_DIM
@@ -221,6 +227,9 @@ def synthetic_tables(
         rows = context_rows(int(n), rng=rng, start=n_rows)
         text_index[start : start + n] = rows
         n_rows = int(rows[-1]) + 1
+    # build-db stores the distinct contexts sorted by their words: a take's rows lie all over
+    # the table, not together
+    text_index = rng.permutation(n_rows)[text_index]
     return {
         "codes": codes,
         "candidates": candidates,
@@ -297,17 +306,32 @@ def rss_mb(field: str = "VmHWM") -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
-    """Load the tables of ``folder``, time the searches and report as a dict."""
+def speaker_share(candidates: np.ndarray, windows: int) -> np.ndarray:
+    """The candidates of consecutive takes in the middle of the database holding about
+    ``windows`` of them: one speaker's share, as ``qpg match --speaker`` searches it (a BEAT
+    database lists a speaker's takes one after another)."""
+    take = np.asarray(candidates) // TAKE_CODES
+    n_takes = int(take[-1]) + 1
+    wanted = min(-(-windows // (TAKE_CODES - CODES_PER_STEP + 1)), n_takes)
+    first = (n_takes - wanted) // 2
+    return candidates[(take >= first) & (take < first + wanted)]
+
+
+def run_worker(folder: Path, *, repeat: int, reference_steps: int, speaker: int = 0) -> dict:
+    """Load the tables of ``folder``, time the searches and report as a dict. With ``speaker``,
+    only :func:`speaker_share` of about that many candidates is searched."""
+    load = os.getloadavg()[0]
     base_mb = rss_mb("VmRSS")
     arrays = read_arrays(folder, (*TABLE_FIELDS, "q_audio", "q_text"))
+    if speaker:
+        arrays["candidates"] = speaker_share(arrays["candidates"], speaker)
     t0 = time.perf_counter()
     # what qpg match does with a database: prepare the tables and hand them the stored symbol
     # index (k-means tokens; stroke tokens have none: the first search finds their distinct
-    # windows)
+    # windows; one speaker's search builds its own index, as load_search_tables does)
     tables = SearchTables(**{k: arrays.pop(k) for k in TABLE_FIELDS})
     index = None
-    if (folder / "index_cells.npy").exists():
+    if (folder / "index_cells.npy").exists() and not speaker:
         stored = read_arrays(folder, [f"index_{k}" for k in INDEX_FIELDS])
         index = SymbolIndex.from_arrays({k: stored[f"index_{k}"] for k in INDEX_FIELDS})
         tables.use_index(index)
@@ -315,26 +339,24 @@ def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
     query = _query(arrays, len(arrays["q_audio"]))
     steps = np.arange(-(-query.n_codes // CODES_PER_STEP)) * CODES_PER_STEP
 
-    # The first search runs under tracemalloc: its peak is the search's working memory (the
-    # tables were allocated before tracing began); tracing a few thousand numpy allocations
-    # costs milliseconds.
-    tracemalloc.start()
-    t0 = time.perf_counter()
+    # The first search as qpg match runs it: untraced (tracemalloc hooks every Python object's
+    # allocation, such as the window strings the first search makes, and added 0.3-0.5 s of CPU
+    # to it at 2M windows); its working memory is traced on fresh tables at the end.
+    t0, cpu0 = time.perf_counter(), time.process_time()
     first = search_codes(tables, query)
-    first_s = time.perf_counter() - t0
-    work_bytes = tracemalloc.get_traced_memory()[1]
-    tracemalloc.stop()
+    first_s, first_cpu_s = time.perf_counter() - t0, time.process_time() - cpu0
+    cpu0 = time.process_time()
     search_s, result = _timed(lambda: search_codes(tables, query), repeat)
+    search_cpu_s = (time.process_time() - cpu0) / repeat
     audio_s, _ = _timed(lambda: audio_minima_bulk(tables, query.audio_windows[steps]), 1)
     n = len(tables.candidates)
-    if index is not None:
-        share = np.mean([len(index.sharing(w)) for w in query.audio_windows[steps]]) / n
-        compared = np.mean([len(index.matches(w)[0]) for w in query.audio_windows[steps]]) / n
+    if tables.distinct_windows is None:
+        used = tables.symbol_index  # stored, or built by the first search
+        share = np.mean([len(used.sharing(w)) for w in query.audio_windows[steps]]) / n
+        compared = np.mean([len(used.matches(w)[0]) for w in query.audio_windows[steps]]) / n
     else:  # every distinct window is compared once
         share = compared = len(tables.distinct_windows[0]) / n
-    text_s, _ = _timed(
-        lambda: text_minima_bulk(tables, text_products_bulk(tables, query.text_vectors[steps])), 1
-    )
+    text_s, _ = _timed(lambda: text_minima_bulk(tables, query.text_vectors[steps]), 1)
     deterministic = bool(np.array_equal(first.codes, result.codes))
     peak_mb = rss_mb("VmHWM")
     # every array the tables hold (inputs and derived; the phase stays in its file), the window
@@ -344,13 +366,19 @@ def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
         for v in vars(tables).values()
         if isinstance(v, np.ndarray) and not isinstance(v, np.memmap)
     )
+    # what the search prepared on first use: the distinct windows' runs per code and the
+    # candidates' text blocks (their contexts, when copied: one speaker's)
+    for v in (*(tables._pairs or ()), *(vars(tables._text).values() if tables._text else ())):
+        if isinstance(v, np.ndarray) and v is not tables.text_vectors:
+            table_bytes += v.nbytes
     # the strings made so far (the searches convert only what they compare; strings() with no
     # rows would convert them all)
     made = tables.strings(tables.converted())
     table_bytes += sum(sys.getsizeof(s) for s in made)
     index_build_s = None
-    if index is not None:
-        table_bytes += index.symbols.nbytes + index.offsets.nbytes + index.cells.nbytes
+    if tables._index is not None:
+        used = tables._index  # stored, or built by the first search (one speaker's)
+        table_bytes += used.symbols.nbytes + used.offsets.nbytes + used.cells.nbytes
         # what preparing would cost without the stored index (after the peak: not part of it)
         t0 = time.perf_counter()
         SymbolIndex.build(candidate_windows(tables.codes, tables.candidates, tables.audio_windows))
@@ -361,20 +389,24 @@ def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
 
     out = {
         "windows": len(tables.candidates),
+        "speaker": speaker,
+        "load": load,
+        "codes_sha1": hashlib.sha1(first.codes.tobytes()).hexdigest(),
         "positions": len(tables.codes),
-        "contexts": len(tables.text_vectors),
+        "contexts": len(tables.text_blocks.vectors),
         "steps": len(steps),
         "prepare_s": prepare,
         "index_build_s": index_build_s,
         "first_s": first_s,
+        "first_cpu_s": first_cpu_s,
         "search_s": search_s,
+        "search_cpu_s": search_cpu_s,
         "audio_s": audio_s,
         "text_s": text_s,
         "share": float(share),
         "compared": float(compared),
         "deterministic": deterministic,
         "tables_mb": table_bytes / 2**20,
-        "work_mb": work_bytes / 2**20,
         "base_mb": base_mb,
         "peak_mb": peak_mb,
     }
@@ -389,45 +421,81 @@ def run_worker(folder: Path, *, repeat: int, reference_steps: int) -> dict:
             np.array_equal(ref.codes, fast.codes)
             and [s.position for s in ref.steps] == [s.position for s in fast.steps]
         )
+    # the working memory of a first search (what it prepares on first use included): a search
+    # on fresh tables under tracemalloc, after the peak was read (the tables were allocated
+    # before tracing began)
+    fresh = SearchTables(**{k: getattr(tables, k) for k in TABLE_FIELDS})
+    if index is not None:
+        fresh.use_index(index)
+    tracemalloc.start()
+    search_codes(fresh, query)
+    out["work_mb"] = tracemalloc.get_traced_memory()[1] / 2**20
+    tracemalloc.stop()
     return out
 
 
-def measure_size(
-    windows: int, *, seconds: float, repeat: int, reference_steps: int, seed: int, tokens: str
-) -> dict:
-    """Generate the tables of one size in a temporary folder and measure them in a subprocess."""
+def write_tables(folder: Path, windows: int, *, seconds: float, seed: int, tokens: str) -> float:
+    """Generate the tables of one size into ``folder``; seconds taken."""
     rng = np.random.default_rng(seed)
+    t0 = time.perf_counter()
+    tables = synthetic_tables(windows, rng=rng, tokens=tokens)
+    if not windows_pack(tables["audio_windows"]):
+        # the symbol index is built with the database (build-db stores it in /audio/index)
+        index = SymbolIndex.build(
+            candidate_windows(tables["codes"], tables["candidates"], tables["audio_windows"])
+        )
+        write_arrays(folder, {f"index_{k}": v for k, v in index.to_arrays().items()})
+        del index
+    write_arrays(folder, tables)
+    del tables
+    write_arrays(folder, synthetic_query(seconds, rng=rng, tokens=tokens))
+    (folder / "complete").write_text("")
+    return time.perf_counter() - t0
+
+
+def run_worker_process(folder: Path, *, repeat: int, reference_steps: int, speaker: int) -> dict:
+    cmd = [sys.executable, __file__, "--worker", str(folder), "--repeat", str(repeat)]
+    cmd += ["--reference-steps", str(reference_steps), "--speaker-windows", str(speaker)]
+    done = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise RuntimeError(f"worker for {folder} failed:\n{done.stderr}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def measure_size(
+    windows: int,
+    *,
+    seconds: float,
+    repeat: int,
+    runs: int,
+    reference_steps: int,
+    seed: int,
+    tokens: str,
+    speaker: int = 0,
+    keep: Path | None = None,
+) -> list[list[dict]]:
+    """Generate the tables of one size (or reuse them from ``keep``) and measure them in
+    ``runs`` fresh subprocesses each; with ``speaker``, as many more that search one speaker's
+    share. Returns the reports: one list of ``runs`` per kind (all windows, the speaker's)."""
     with tempfile.TemporaryDirectory(prefix="qpg-bench-match-") as work:
         folder = Path(work)
-        t0 = time.perf_counter()
-        tables = synthetic_tables(windows, rng=rng, tokens=tokens)
-        if not windows_pack(tables["audio_windows"]):
-            # the symbol index is built with the database (build-db stores it in /audio/index)
-            index = SymbolIndex.build(
-                candidate_windows(tables["codes"], tables["candidates"], tables["audio_windows"])
-            )
-            write_arrays(folder, {f"index_{k}": v for k, v in index.to_arrays().items()})
-            del index
-        write_arrays(folder, tables)
-        del tables
-        write_arrays(folder, synthetic_query(seconds, rng=rng, tokens=tokens))
-        generate_s = time.perf_counter() - t0
-        cmd = [
-            sys.executable,
-            __file__,
-            "--worker",
-            str(folder),
-            "--repeat",
-            str(repeat),
-            "--reference-steps",
-            str(reference_steps),
-        ]
-        done = subprocess.run(cmd, capture_output=True, text=True, check=False)
-        if done.returncode != 0:
-            raise RuntimeError(f"worker for {windows} windows failed:\n{done.stderr}")
-        report = json.loads(done.stdout.strip().splitlines()[-1])
-    report["generate_s"] = generate_s
-    return report
+        if keep is not None:
+            folder = keep / f"{tokens}-{windows}-seed{seed}-{seconds:g}s"
+            folder.mkdir(parents=True, exist_ok=True)
+        generate_s = 0.0
+        if not (folder / "complete").exists():
+            generate_s = write_tables(folder, windows, seconds=seconds, seed=seed, tokens=tokens)
+        kinds = [0, speaker] if speaker else [0]
+        reports: list[list[dict]] = [[] for _ in kinds]
+        for run in range(runs):  # alternate the kinds: a load change hits both alike
+            for k, share in enumerate(kinds):
+                steps = reference_steps if run == 0 and not share else 0
+                reports[k].append(
+                    run_worker_process(folder, repeat=repeat, reference_steps=steps, speaker=share)
+                )
+    for kind in reports:
+        kind[0]["generate_s"] = generate_s
+    return reports
 
 
 # ----------------------------------------------------------------------------------------------
@@ -595,44 +663,70 @@ def bench_qpg_match(db: Path | None, *, seconds: float, repeat: int) -> None:
 # ----------------------------------------------------------------------------------------------
 
 
-def print_size_table(reports: list[dict], seconds: float) -> None:
-    steps = reports[0]["steps"]
+def span(values: list[float], digits: int) -> str:
+    """``lo-hi`` of the values (one value if all are equal at that precision)."""
+    lo, hi = f"{min(values):.{digits}f}", f"{max(values):.{digits}f}"
+    return lo if lo == hi else f"{lo}-{hi}"
+
+
+def print_size_table(rows: list[list[dict]], seconds: float) -> None:
+    """One line per size (and per speaker share), each value the range over its runs."""
+    steps = rows[0][0]["steps"]
+    runs = max(len(r) for r in rows)
     print(
         f"search of {seconds:g} s of speech ({steps} steps, fast engine, both modalities, phase), "
-        f"time in s (warm: best of the repeats), memory in MB"
+        f"time in s (warm: best of the repeats), memory in MB; ranges over {runs} fresh "
+        "process(es) per row"
     )
     header = (
-        f"{'windows':>8} {'hours':>6} {'contexts':>9} {'share':>6} {'comp':>5} {'prepare':>8} "
-        f"{'index':>6} {'first':>7} "
-        f"{'search':>7} {'audio':>7} {'text':>7} {'loop':>6} {'tables':>7} {'work':>6} "
-        f"{'base':>5} {'peak':>6}"
+        f"{'windows':>13} {'hours':>5} {'contexts':>8} {'share':>6} {'comp':>5} {'load':>9} "
+        f"{'prepare':>9} {'index':>5} {'first':>11} {'cpu':>11} {'search':>11} {'cpu':>11} "
+        f"{'audio':>11} {'text':>11} {'loop':>5} {'tables':>6} {'work':>5} {'base':>4} "
+        f"{'peak':>9}"
     )
     print(header)
-    for r in reports:
+    for reports in rows:
+        r = reports[0]
+
+        def col(key: str, digits: int, reports=reports) -> str:
+            return span([x[key] for x in reports], digits)
+
         hours = r["positions"] * CODE_SECONDS / 3600
-        loop = max(r["search_s"] - r["audio_s"] - r["text_s"], 0.0)
+        loop = max(min(x["search_s"] - x["audio_s"] - x["text_s"] for x in reports), 0.0)
         index_s = "-" if r["index_build_s"] is None else f"{r['index_build_s']:.2f}"
+        name = format_size(r["windows"])
+        if r["speaker"]:
+            name = f"speaker {name}"
         print(
-            f"{format_size(r['windows']):>8} {hours:6.1f} {r['contexts']:9d} "
-            f"{100 * r['share']:5.1f}% {100 * r['compared']:4.1f}% "
-            f"{r['prepare_s']:8.2f} {index_s:>6} {r['first_s']:7.3f} "
-            f"{r['search_s']:7.3f} "
-            f"{r['audio_s']:7.3f} {r['text_s']:7.3f} {loop:6.3f} {r['tables_mb']:7.0f} "
-            f"{r['work_mb']:6.0f} {r['base_mb']:5.0f} {r['peak_mb']:6.0f}"
+            f"{name:>13} {hours:5.1f} {r['contexts']:8d} "
+            f"{100 * r['share']:5.1f}% {100 * r['compared']:4.1f}% {col('load', 2):>9} "
+            f"{col('prepare_s', 2):>9} {index_s:>5} {col('first_s', 3):>11} "
+            f"{col('first_cpu_s', 3):>11} {col('search_s', 3):>11} {col('search_cpu_s', 3):>11} "
+            f"{col('audio_s', 3):>11} {col('text_s', 3):>11} "
+            f"{loop:5.3f} {r['tables_mb']:6.0f} {r['work_mb']:5.0f} {r['base_mb']:4.0f} "
+            f"{col('peak_mb', 0):>9}"
         )
     print(
-        "  share: windows sharing an audio symbol with a query; comp: those compared (2+ equal "
-        "pairs);\n  with stroke tokens both are the distinct windows, each compared once;\n  "
-        "prepare: SearchTables() + reading the stored symbol index (k-means tokens; with stroke\n"
+        "  hours: motion of the database (a speaker's row: the same tables, its share of the\n"
+        "  candidates searched); contexts: those multiplied by the text term (a speaker's: the\n"
+        "  ones its candidates use); share: windows sharing an audio symbol with a query; comp:\n"
+        "  those compared (2+ equal pairs); with stroke tokens both are the distinct windows,\n"
+        "  each compared once; load: 1-minute load average at each run's start;\n"
+        "  prepare: SearchTables() + reading the stored symbol index (k-means tokens; with stroke\n"
         "  tokens the first search finds the distinct windows); index: building the index instead\n"
         "  (what a k-means database without /audio/index costs, not counted in prepare);\n"
-        "  first: first search (cold caches); search: warm; loop = search - audio - text;\n"
-        "  tables: arrays, index and the window strings converted; work: tracemalloc peak of\n"
-        "  one search; base: resident after the imports (numpy, rapidfuzz, torch);\n"
-        "  peak: peak resident memory of the measuring process (imports, tables, searches)"
+        "  first: first search (cold caches, what qpg match runs); search: warm; cpu: the\n"
+        "  process's CPU seconds (all threads) of each, what a busy machine stretches least;\n"
+        "  loop = search - audio - text (best run); tables: arrays, index, text blocks and the\n"
+        "  window strings converted; work: tracemalloc peak of a first search (on fresh tables,\n"
+        "  after the other measurements); base: resident after\n"
+        "  the imports (numpy, rapidfuzz, torch); peak: peak resident memory of the measuring\n"
+        "  process (imports, tables, searches)"
     )
-    if not all(r["deterministic"] for r in reports):
+    if not all(x["deterministic"] for reports in rows for x in reports):
         print("  WARNING: repeated searches gave different codes")
+    if any(len({x["codes_sha1"] for x in reports}) > 1 for reports in rows):
+        print("  WARNING: fresh processes gave different codes")
 
 
 def print_reference(r: dict) -> None:
@@ -657,6 +751,18 @@ def main() -> int:
     parser.add_argument("--db", type=Path, help="time qpg match on this database")
     parser.add_argument("--reference-steps", type=int, help="steps for the reference engine")
     parser.add_argument("--repeat", type=int, help="warm runs per measurement [3; 1 if --quick]")
+    parser.add_argument(
+        "--runs", type=int, help="fresh processes per size (first searches) [3; 1 if --quick]"
+    )
+    parser.add_argument(
+        "--speaker-windows",
+        default="108k",
+        help="at the largest size, also search one speaker's share of this many windows "
+        "[108k: a 4-hour speaker; 0: not]",
+    )
+    parser.add_argument(
+        "--tables", type=Path, help="keep the generated tables in this folder and reuse them"
+    )
     parser.add_argument("--seconds", type=float, default=24.0, help="utterance length [24]")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
@@ -669,12 +775,20 @@ def main() -> int:
     parser.add_argument("--worker", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
     repeat = args.repeat or (1 if args.quick else 3)
+    try:
+        speaker = parse_size(args.speaker_windows)
+    except ValueError:
+        parser.error(f"--speaker-windows takes a number like 108k, not {args.speaker_windows!r}")
     if args.worker is not None:
         report = run_worker(
-            args.worker, repeat=repeat, reference_steps=max(args.reference_steps or 0, 0)
+            args.worker,
+            repeat=repeat,
+            reference_steps=max(args.reference_steps or 0, 0),
+            speaker=speaker,
         )
         print(json.dumps(report))
         return 0
+    runs = max(args.runs or (1 if args.quick else 3), 1)
 
     try:
         sizes = [
@@ -693,24 +807,25 @@ def main() -> int:
         f"{os.cpu_count()} CPU(s), load average {os.getloadavg()[0]:.2f}; numpy {np.__version__}; "
         f"python {sys.version.split()[0]}"
     )
-    reports = []
+    rows = []
     for size in sizes:
         print(f"measuring {format_size(size)} windows ...", file=sys.stderr, flush=True)
-        reports.append(
-            measure_size(
-                size,
-                seconds=args.seconds,
-                # large tables: one warm run (the first, traced run has warmed the caches)
-                repeat=repeat if args.repeat or size <= 200_000 else 1,
-                reference_steps=ref_steps if size == ref_size else 0,
-                seed=args.seed,
-                tokens=args.tokens,
-            )
+        rows += measure_size(
+            size,
+            seconds=args.seconds,
+            # large tables: one warm run (the first, traced run has warmed the caches)
+            repeat=repeat if args.repeat or size <= 200_000 else 1,
+            runs=runs,
+            reference_steps=ref_steps if size == ref_size else 0,
+            seed=args.seed,
+            tokens=args.tokens,
+            speaker=speaker if size == max(sizes) and 0 < speaker < size else 0,
+            keep=args.tables,
         )
     print(f"audio tokens of the synthetic tables: {args.tokens}")
-    print_size_table(reports, args.seconds)
+    print_size_table(rows, args.seconds)
     print()
-    for r in reports:
+    for r in (x for reports in rows for x in reports):
         if "reference_s" in r:
             print_reference(r)
     if not args.no_match:

@@ -187,17 +187,24 @@ def test_text_grid_dot_products_are_exact(rng):
 
 @pytest.mark.parametrize("vocab", [12, 300, 3000])
 @pytest.mark.parametrize(("dense_share", "audio_group"), [(0.0, 8), (0.15, 1), (1.0, 3)])
-@pytest.mark.parametrize(("query_chunk", "segment_block"), [(2, 7), (3, 1), (64, 1 << 18)])
+@pytest.mark.parametrize(
+    ("query_chunk", "text_rows", "text_block", "workers"),
+    [(2, 7, 3, 1), (3, 1, 1, 3), (64, 1 << 15, 2048, 4)],
+)
 def test_bulk_blocks_do_not_change_the_result(
-    rng, monkeypatch, query_chunk, segment_block, dense_share, audio_group, vocab
+    rng, monkeypatch, query_chunk, text_rows, text_block, workers, dense_share, audio_group, vocab
 ):
-    """Chunks of steps, blocks of candidates, and comparing only the windows that share a symbol
-    (or all) are ways to compute the same numbers: codes, positions and distances stay the same."""
+    """Chunks of steps, blocks of contexts and their threads, and comparing only the windows that
+    share a symbol (or all) are ways to compute the same numbers: codes, positions and distances
+    stay the same."""
     tables = make_tables(rng, vocab=vocab)
     query = make_query(rng, tables, 41, vocab=vocab)
     ref = search_codes(tables, query, engine="reference")
     monkeypatch.setattr(search, "QUERY_CHUNK", query_chunk)
-    monkeypatch.setattr(search, "SEGMENT_BLOCK", segment_block)
+    monkeypatch.setattr(search, "TEXT_ROWS", text_rows)
+    monkeypatch.setattr(search, "TEXT_BLOCK", text_block)
+    monkeypatch.setattr(search, "TEXT_WORKERS", workers)
+    monkeypatch.setattr(search, "_available_cores", lambda: 4)
     monkeypatch.setattr(search, "DENSE_SHARE", dense_share)
     monkeypatch.setattr(search, "AUDIO_GROUP", audio_group)
     fast = search_codes(tables, query)
@@ -205,6 +212,71 @@ def test_bulk_blocks_do_not_change_the_result(
     assert [s.position for s in fast.steps] == [s.position for s in ref.steps]
     assert [s.audio_distance for s in fast.steps] == [s.audio_distance for s in ref.steps]
     assert [s.text_distance for s in fast.steps] == [s.text_distance for s in ref.steps]
+
+
+@pytest.mark.parametrize("workers", [1, 2, 3])
+def test_text_minima_are_the_exact_integer_maxima_on_any_thread_count(rng, monkeypatch, workers):
+    """The per-code text minima are the distances of the largest integer dot products, bit for
+    bit, whatever the blocks, threads (each with one BLAS thread) and BLAS threads around them:
+    checked against products in int64 arithmetic, with 384-d contexts so that the BLAS
+    blocks and sums for real."""
+    contexts = rng.normal(size=(900, 384))
+    contexts /= np.linalg.norm(contexts, axis=1, keepdims=True)
+    base = make_tables(rng, takes=10, codes_per_take=120)
+    tables = SearchTables(
+        **{
+            **{k: getattr(base, k) for k in ("codes", "candidates", "code_distance", "usage")},
+            "phase": base.phase,
+            "audio_windows": base.audio_windows,
+            "text_vectors": to_text_grid(contexts),
+            "text_index": rng.integers(0, 900, size=len(base.codes)),
+        }
+    )
+    queries = tables.text_vectors[rng.integers(0, 900, size=30)]
+    queries[7] = queries[3]  # a repeated query is computed once, and given to both steps
+    exact = queries.astype(np.int64) @ tables.text_vectors.astype(np.int64).T
+    per_candidate = exact[:, tables.sorted_rows]
+    truth = np.maximum.reduceat(per_candidate, tables.seg_start, axis=1)
+    monkeypatch.setattr(search, "TEXT_ROWS", 128)  # 8 blocks
+    monkeypatch.setattr(search, "TEXT_BLOCK", 50)
+    monkeypatch.setattr(search, "TEXT_WORKERS", workers)
+    monkeypatch.setattr(search, "_available_cores", lambda: 4)
+    found = search.text_minima_bulk(tables, queries)
+    assert np.array_equal(found.minimum, text_distance(truth))
+    for row, i in [(0, 0), (7, 5), (29, len(tables.present) - 1)]:
+        lo = tables.seg_start[i]
+        first = lo + int(np.flatnonzero(per_candidate[row, lo:] == truth[row, i])[0])
+        assert found.first(row, i) == first  # database order within the code
+
+
+def test_one_speakers_search_multiplies_only_its_contexts(rng):
+    """A search of some takes' candidates (qpg match --speaker) multiplies only the contexts
+    they use, so its cost follows their number, and chooses as the reference engine does."""
+    tables = make_tables(rng, takes=8, codes_per_take=60)
+    tables.text_index = np.arange(len(tables.codes)) // 3  # 160 contexts, 20 per take
+    contexts = rng.normal(size=(160, 16))
+    tables.text_vectors = to_text_grid(contexts / np.linalg.norm(contexts, axis=1, keepdims=True))
+    take = tables.candidates // 60
+    kept = {k: getattr(tables, k) for k in ("codes", "code_distance", "usage", "phase")}
+    kept |= {k: getattr(tables, k) for k in ("audio_windows", "text_vectors", "text_index")}
+    one = SearchTables(candidates=tables.candidates[take % 4 == 1], **kept)  # 2 of the 8 takes
+    assert len(one.text_blocks.vectors) == len(np.unique(one.text_index[one.candidates]))
+    assert len(one.text_blocks.vectors) < 0.3 * len(tables.text_vectors)
+    query = make_query(rng, one, 37)
+    fast = search_codes(one, query)
+    ref = search_codes(one, query, engine="reference")
+    assert [s.position for s in fast.steps] == [s.position for s in ref.steps]
+    assert [s.text_distance for s in fast.steps] == [s.text_distance for s in ref.steps]
+    assert {p // 60 for p in (s.position for s in fast.steps)} <= {1, 5}
+
+
+@pytest.mark.parametrize("n_keys", [7, 2**62])
+def test_stable_order_is_a_stable_argsort(rng, n_keys):
+    """The one-sort grouping (n_keys · N fits an int64) and the argsort it falls back to."""
+    keys = rng.integers(0, 7, size=1000)
+    order, ranked = search.stable_order(keys, n_keys)
+    assert np.array_equal(order, np.argsort(keys, kind="stable"))
+    assert np.array_equal(ranked, np.sort(keys))
 
 
 @pytest.mark.parametrize("vocab", [15, 60, 400])
@@ -313,3 +385,38 @@ def test_phase_may_be_any_sliceable_table(rng, tmp_path):
 
 def test_stable_rank_breaks_ties_by_position():
     assert stable_rank(np.array([2, 1, 2, 1])).tolist() == [2, 0, 3, 1]
+
+
+def test_the_context_table_is_mapped_from_the_open_file(demo_db, tmp_path):
+    """The 0.8-GB table of a full-BEAT database is not copied: it is mapped read-only from the
+    file handle the database holds (a file renamed over it since does not change it), with
+    the stored values, and searches the same as a copy in memory."""
+    h5py = pytest.importorskip("h5py")
+    from qpg_cli.database import open_database
+    from qpg_cli.match import load_search_tables
+
+    with h5py.File(demo_db, "r") as f:
+        stored = f["text/vectors"][()]
+    moved = tmp_path / "db.h5"
+    moved.write_bytes(demo_db.read_bytes())
+    with open_database(moved) as db:
+        other = tmp_path / "other.h5"
+        with h5py.File(other, "w") as f:
+            f["x"] = np.zeros(len(stored) * stored.shape[1] + 4096, np.int16) + 7
+        other.replace(moved)  # the path now names another file; the open one is unchanged
+        mapped = db.text_vectors
+        assert not mapped.flags.writeable and not mapped.flags.owndata
+        assert mapped.dtype == np.int16 and np.array_equal(mapped, stored)
+        tables = load_search_tables(db)
+        rng = np.random.default_rng(3)
+        query = Query(
+            n_codes=40,
+            audio_windows=db.audio_windows[rng.integers(0, len(db.codes), 40)],
+            text_vectors=stored[rng.integers(0, len(stored), 40)],
+        )
+        from_map = search_codes(tables, query)
+        tables.text_vectors = stored.copy()
+        tables._text = None
+        from_copy = search_codes(tables, query)
+    assert [s.position for s in from_map.steps] == [s.position for s in from_copy.steps]
+    assert [s.text_distance for s in from_map.steps] == [s.text_distance for s in from_copy.steps]

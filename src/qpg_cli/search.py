@@ -21,9 +21,10 @@ engines compare exactly the same numbers. Codes absent from the database are nev
 Two engines compute the same result:
 
 * ``"fast"`` (default): the audio and text distances of all steps do not depend on the path taken,
-  so they are computed in bulk, 64 steps at a time (``rapidfuzz.process.cdist`` over the windows
-  that share a symbol with the queries, one matrix product, one ``reduceat`` per query or block
-  of candidates), and only the cheap per-step choice runs sequentially;
+  so they are computed in bulk, 64 steps at a time (``rapidfuzz.process.cdist`` over the distinct
+  windows or those that share a symbol with the queries; matrix products of the distinct queries
+  with blocks of contexts, reduced to per-code maxima while the block is in cache), and only the
+  cheap per-step choice runs sequentially;
 * ``"reference"``: a plain loop over every database window at every step, kept as the correctness
   oracle and the benchmark baseline.
 
@@ -33,14 +34,17 @@ product exact whatever the summation order, so the two engines' text distances a
 
 from __future__ import annotations
 
-import itertools
+import os
+from abc import ABC, abstractmethod
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
 from rapidfuzz.distance import Levenshtein
 from rapidfuzz.process import cdist
 
+from .blas import one_blas_thread
 from .constants import ENGINES
 from .tokens.windows import windows_pack, windows_to_strings
 
@@ -52,8 +56,10 @@ TEXT_GRID = 2048
 QUERY_CHUNK = 64  # steps whose distances are computed together (bounds the working memory)
 AUDIO_GROUP = 8  # queries compared in one rapidfuzz call, with the union of their windows
 DENSE_SHARE = 0.5  # a group sharing symbols with more of the windows than this scans them all
-SEGMENT_BLOCK = 1 << 18  # candidates per reduction block (whole codes)
-TEXT_BLOCK = 16384  # contexts widened to float32 at a time (a few MB: stays in cache)
+TEXT_BLOCK = 1024  # contexts widened to float32 at a time (1.5 MB: stays in cache)
+TEXT_ROWS = 32768  # contexts per product block, reduced to per-code maxima while in cache
+TEXT_WORKERS = 4  # threads of the text products at most (one BLAS thread each)
+COMPACT_SHARE = 0.75  # candidates using fewer of the contexts than this: multiply only those
 
 
 def to_text_grid(vectors: np.ndarray) -> np.ndarray:
@@ -77,6 +83,36 @@ def to_text_grid(vectors: np.ndarray) -> np.ndarray:
     return np.clip(scaled, -TEXT_GRID, TEXT_GRID).astype(np.int16)
 
 
+def stable_order(keys: np.ndarray, n_keys: int) -> tuple[np.ndarray, np.ndarray]:
+    """``argsort(keys, kind="stable")`` of non-negative integer keys below ``n_keys``, and the
+    sorted keys.
+
+    When ``key · N + i`` fits an int64 it is one plain sort of those numbers (ties keep their
+    order by construction): 4-5 times faster than numpy's stable argsort at a million keys.
+
+    Parameters
+    ----------
+    keys : (N,) int
+    n_keys : int
+        One past the largest key.
+
+    Returns
+    -------
+    order : (N,) int64
+    sorted_keys : (N,) int64
+    """
+    keys = np.asarray(keys, dtype=np.int64)
+    n = len(keys)
+    if n and n_keys <= (2**63 - 1) // n:
+        combined = keys * n + np.arange(n, dtype=np.int64)
+        combined.sort()
+        order = combined % n
+        combined //= n
+        return order, combined
+    order = np.argsort(keys, kind="stable")
+    return order, keys[order]
+
+
 def candidate_order(codes: np.ndarray, candidates: np.ndarray) -> np.ndarray:
     """The candidates grouped by code, in database order within a code (a stable sort).
 
@@ -92,7 +128,8 @@ def candidate_order(codes: np.ndarray, candidates: np.ndarray) -> np.ndarray:
     (N,) int64
         Indices into ``candidates``.
     """
-    return np.argsort(np.asarray(codes)[np.asarray(candidates)], kind="stable")
+    cand_code = np.asarray(codes)[np.asarray(candidates)]
+    return stable_order(cand_code, int(cand_code.max(initial=0)) + 1)[0]
 
 
 def candidate_windows(
@@ -127,7 +164,9 @@ class SearchTables:
         maps positions to rows.
 
     The audio symbol index (:attr:`symbol_index`) is built on first use, unless one stored with
-    the database is handed over with :meth:`use_index`.
+    the database is handed over with :meth:`use_index`. What only one modality needs (the
+    distinct windows, the text blocks) is prepared on its first use, for the candidates only, so
+    that a search of one speaker's candidates costs in proportion to them.
     """
 
     codes: np.ndarray
@@ -145,10 +184,14 @@ class SearchTables:
     freq_rank: np.ndarray = field(init=False)
     seg_of: np.ndarray = field(init=False)
     _strings: np.ndarray | None = field(init=False, default=None)
+    _made: np.ndarray | None = field(init=False, default=None)
     _rows: np.ndarray | None = field(init=False, default=None)
+    _positions: np.ndarray | None = field(init=False, default=None)
     _index: SymbolIndex | None = field(init=False, default=None)
     _distinct: tuple[np.ndarray, np.ndarray] | None = field(init=False, default=None)
     _packs: bool | None = field(init=False, default=None)
+    _pairs: tuple[np.ndarray, np.ndarray] | None = field(init=False, default=None)
+    _text: TextBlocks | None = field(init=False, default=None)
 
     def __post_init__(self) -> None:
         self.codes = np.asarray(self.codes, dtype=np.int64)
@@ -156,11 +199,12 @@ class SearchTables:
         if self.candidates.size == 0:
             raise ValueError("the database has no position with a 4-code continuation")
         self.cand_code = self.codes[self.candidates]
-        self.order = candidate_order(self.codes, self.candidates)
-        self.present, self.seg_start = np.unique(self.cand_code[self.order], return_index=True)
+        k = self.code_distance.shape[0]
+        self.order, grouped = stable_order(self.cand_code, max(k, int(self.cand_code.max()) + 1))
+        self.seg_start = np.flatnonzero(np.r_[True, grouped[1:] != grouped[:-1]])
+        self.present = grouped[self.seg_start]
         sizes = np.diff(np.append(self.seg_start, len(self.order)))
         self.seg_of = np.repeat(np.arange(len(self.present), dtype=np.int32), sizes)
-        k = self.code_distance.shape[0]
         usage = np.asarray(self.usage, dtype=np.float64)
         g = 1.0 - usage / max(usage.sum(), 1.0)
         self.freq_rank = np.full(k, k, dtype=np.int64)
@@ -198,20 +242,23 @@ class SearchTables:
         ``rows`` (code-ordered candidate indices) picks some; only windows a search compares are
         ever converted, once each (a query compares a few per cent of them).
         """
-        if self._strings is None:
+        if self._strings is None or self._made is None:
             self._strings = np.full(len(self.order), None, dtype=object)
+            self._made = np.zeros(len(self.order), dtype=bool)
         picked = slice(None) if rows is None else rows  # all of them: a view, not a copy
-        missing = np.flatnonzero(np.equal(self._strings[picked], None))
+        # which are missing, from a bool mask: comparing objects with None costs 50 ns each
+        missing = np.flatnonzero(~self._made[picked])
         if len(missing):
             cells = missing if rows is None else rows[missing]
             self._strings[cells] = windows_to_strings(self._sorted_windows(cells))
+            self._made[cells] = True
         return self._strings[picked]
 
     def converted(self) -> np.ndarray:
         """The code-ordered rows whose window strings :meth:`strings` has made so far."""
-        if self._strings is None:
+        if self._made is None:
             return np.empty(0, dtype=np.int64)
-        return np.flatnonzero(np.not_equal(self._strings, None))
+        return np.flatnonzero(self._made)
 
     @property
     def distinct_windows(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -229,21 +276,47 @@ class SearchTables:
             windows = np.asarray(self.audio_windows)
             self._packs = windows_pack(windows)
             if self._packs:
-                sorted_windows = self._sorted_windows()
+                # each window as one number (a matrix product: exact in int64), in code order
                 base = int(windows.max(initial=0)) + 1
-                packed = sorted_windows[:, 0].astype(np.int64)
-                for column in sorted_windows.T[1:]:
-                    packed = packed * base + column
+                powers = base ** np.arange(windows.shape[1] - 1, -1, -1, dtype=np.int64)
+                rows = self.sorted_positions
+                if len(rows) > len(windows) // 2:  # most rows: all in order, then pick
+                    packed = _row_products(windows, powers)[rows]
+                else:  # a few rows (one speaker's): only theirs
+                    packed = _row_products(windows, powers, rows)
                 # equal packed values are equal windows, so any occurrence can represent its
-                # group: one unstable argsort, about twice as fast as np.unique's stable one
-                order = np.argsort(packed)
-                ranked = packed[order]
+                # group; values below base ** W
+                by_value, ranked = stable_order(packed, base ** windows.shape[1])
                 new = np.r_[True, ranked[1:] != ranked[:-1]]
                 inverse = np.empty(len(packed), dtype=np.int32)
-                inverse[order] = np.cumsum(new, dtype=np.int32) - 1
-                strings = np.array(windows_to_strings(sorted_windows[order[new]]), dtype=object)
+                inverse[by_value] = np.cumsum(new, dtype=np.int32) - 1
+                firsts = self.candidates[self.order[by_value[new]]]  # a position of each
+                strings = np.array(windows_to_strings(windows[firsts]), dtype=object)
                 self._distinct = (strings, inverse)
         return self._distinct if self._packs else None
+
+    @property
+    def window_pairs(self) -> tuple[np.ndarray, np.ndarray]:
+        """The distinct windows of each present code (needs :attr:`distinct_windows`).
+
+        Returns ``(windows, starts)``: ``windows`` (M,) int64, ids into the distinct windows,
+        ascending within a code, codes in ``present`` order; ``starts`` (n_present,) int64 where
+        each code's run begins. A code's minimum distance is the minimum over its run, and the
+        runs are shorter than the codes' candidate lists (windows repeat within a code too).
+        """
+        if self._pairs is None:
+            distinct = self.distinct_windows
+            if distinct is None:
+                raise ValueError("the audio windows do not pack: no distinct windows")
+            strings, inverse = distinct
+            key = self.seg_of.astype(np.int64) * len(strings) + inverse
+            key.sort()
+            keep = np.r_[True, key[1:] != key[:-1]]
+            key = key[keep]
+            segs = key // len(strings)
+            starts = np.flatnonzero(np.r_[True, segs[1:] != segs[:-1]])
+            self._pairs = (key % len(strings), starts)  # intp: np.take converts nothing
+        return self._pairs
 
     @property
     def symbol_index(self) -> SymbolIndex:
@@ -264,8 +337,129 @@ class SearchTables:
     def sorted_rows(self) -> np.ndarray:
         """Text-vector row of every candidate, in code order (built on first use)."""
         if self._rows is None:
-            self._rows = self.text_index[self.candidates[self.order]]
+            self._rows = np.asarray(self.text_index)[self.sorted_positions]
         return self._rows
+
+    @property
+    def sorted_positions(self) -> np.ndarray:
+        """Database position of every candidate, in code order (built on first use)."""
+        if self._positions is None:
+            self._positions = self.candidates[self.order]
+        return self._positions
+
+    @property
+    def text_blocks(self) -> TextBlocks:
+        """The contexts of the candidates, laid out for the text products (built on first use)."""
+        if self._text is None:
+            self._text = TextBlocks.build(self)
+        return self._text
+
+
+def _row_products(
+    table: np.ndarray, weights: np.ndarray, rows: np.ndarray | None = None
+) -> np.ndarray:
+    """``table[rows] @ weights`` for an int table (R, W) and int64 weights (W,), 65,536 rows at a
+    time: the int64 copy of the whole table (176 MB at full-BEAT scale) is never made."""
+    n = len(table) if rows is None else len(rows)
+    out = np.empty(n, dtype=np.int64)
+    for lo in range(0, n, 1 << 16):
+        part = table[lo : lo + (1 << 16)] if rows is None else table[rows[lo : lo + (1 << 16)]]
+        np.matmul(part, weights, out=out[lo : lo + len(part)])
+    return out
+
+
+@dataclass(frozen=True)
+class TextBlocks:
+    """The context vectors the candidates use, and the candidates grouped by block and code.
+
+    The text term needs, per query and code, the largest dot product over the code's
+    candidates. Products are computed for ``TEXT_ROWS`` contexts at a time; the candidates whose
+    context lies in that block are listed there grouped by code (one *run* per code and block,
+    by context row within it), so the block's per-run maxima are one gather and one
+    ``reduceat`` while the block is in cache, and the (queries × contexts) products are never
+    stored. A code's maximum is then the maximum over its runs, and its first candidate at the
+    maximum is searched only in the runs that reach it.
+
+    Attributes
+    ----------
+    vectors : (R, E) int16
+        The contexts multiplied: the table itself, or (when the candidates use fewer than
+        ``COMPACT_SHARE`` of its rows, e.g. one speaker's) a copy of the rows they use.
+    local : (N,) int64
+        Row within its block of every candidate, grouped by (block, code), ascending in a run.
+    member : (N,) int64
+        Code-ordered candidate row of each entry of ``local``.
+    run_start : (Q + 1,) int64
+        Where each run begins in ``local`` (and the end).
+    run_block, run_seg : (Q,) int64
+        Block and present-code index of each run.
+    block_runs : (B + 1,) int64
+        The runs of block ``b`` are ``block_runs[b] .. block_runs[b + 1]``.
+    code_runs : (Q,) int64
+        The runs ordered by code (then block); code ``i``'s are
+        ``code_runs[code_run_start[i]:code_run_start[i + 1]]``.
+    code_run_start : (n_present + 1,) int64
+    block : int
+        Contexts per block.
+    """
+
+    vectors: np.ndarray
+    local: np.ndarray
+    member: np.ndarray
+    run_start: np.ndarray
+    run_block: np.ndarray
+    run_seg: np.ndarray
+    block_runs: np.ndarray
+    code_runs: np.ndarray
+    code_run_start: np.ndarray
+    block: int
+
+    @classmethod
+    def build(cls, tables: SearchTables) -> TextBlocks:
+        vectors = tables.text_vectors
+        rows = tables.sorted_rows
+        n_table = len(vectors)
+        used = np.zeros(n_table, dtype=bool)
+        used[rows] = True
+        if np.count_nonzero(used) < COMPACT_SHARE * n_table:
+            rows = (np.cumsum(used) - 1)[rows]
+            vectors = np.take(vectors, np.flatnonzero(used), axis=0)
+        block = TEXT_ROWS
+        n_present = len(tables.present)
+        n_blocks = max(-(-len(vectors) // block), 1)
+        # sorted by block, code, then row: a run's gather reads its block in ascending order
+        # (twice as fast as in database order); a maximum does not depend on the order
+        local = rows % block
+        key = ((rows // block) * n_present + tables.seg_of) * block + local
+        member, key = stable_order(key, n_blocks * n_present * block)
+        local = local[member]
+        key //= block
+        starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+        run_block, run_seg = key[starts] // n_present, key[starts] % n_present
+        code_runs, by_code = stable_order(run_seg, n_present)
+        return cls(
+            vectors=vectors,
+            local=local,
+            member=member,
+            run_start=np.append(starts, len(key)),
+            run_block=run_block,
+            run_seg=run_seg,
+            block_runs=np.searchsorted(run_block, np.arange(n_blocks + 1)),
+            code_runs=code_runs,
+            code_run_start=np.searchsorted(by_code, np.arange(n_present + 1)),
+            block=block,
+        )
+
+    def products(self, runs: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Dot products of one query (E,) int16 with the candidates of ``runs``: their
+        code-ordered candidate rows and products (int32: below 2058² in magnitude, as every
+        partial sum), run after run."""
+        parts = [np.arange(self.run_start[r], self.run_start[r + 1]) for r in runs]
+        entries = np.concatenate(parts) if parts else np.empty(0, np.int64)
+        run_of = np.repeat(runs, [len(x) for x in parts]).astype(np.int64)
+        rows = self.run_block[run_of] * self.block + self.local[entries]
+        contexts = np.take(self.vectors, rows, axis=0).astype(np.int32)
+        return self.member[entries], contexts @ np.asarray(query, dtype=np.int32)
 
 
 @dataclass(frozen=True)
@@ -491,38 +685,115 @@ def text_distance(products: np.ndarray) -> np.ndarray:
     return np.float32(1.0) - np.asarray(products, np.float32) * np.float32(TEXT_GRID**-2)
 
 
-def _segments(tables: SearchTables, block: int) -> list[tuple[int, int]]:
-    """Runs of whole codes ``[first present index, end)`` of about ``block`` candidates each."""
-    bounds = [0]
-    target = block
-    for i, start in enumerate(tables.seg_start[1:], start=1):
-        if start >= target:
-            bounds.append(i)
-            target = start + block
-    bounds.append(len(tables.present))
-    return list(itertools.pairwise(bounds))
+def _code_range(tables: SearchTables, i: int) -> tuple[int, int]:
+    """Code-ordered candidate rows ``lo .. hi`` of present code ``i``."""
+    lo = int(tables.seg_start[i])
+    hi = int(tables.seg_start[i + 1]) if i + 1 < len(tables.seg_start) else len(tables.order)
+    return lo, hi
 
 
-def _per_code(tables: SearchTables, values: Callable[[int, int], np.ndarray], ufunc) -> np.ndarray:
-    """Reduce ``values(lo, hi)`` (S, hi − lo), candidates in code order, to (S, n_present).
+def _available_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on every platform
+        return os.cpu_count() or 1
 
-    Blocks of whole codes bound the working memory; each block is one ``reduceat``.
+
+@dataclass
+class BulkMinima(ABC):
+    """One modality's per-code minima for a block of steps, and where each minimum is reached.
+
+    Attributes
+    ----------
+    minimum : (S, n_present) uint8 (audio) or float32 (text)
+        Per-code minimum distance of every step's query.
     """
-    ends = np.append(tables.seg_start, len(tables.order))
-    parts = []
-    for a, b in _segments(tables, SEGMENT_BLOCK):
-        lo, hi = int(ends[a]), int(ends[b])
-        parts.append(ufunc.reduceat(values(lo, hi), tables.seg_start[a:b] - lo, axis=1))
-    return np.concatenate(parts, axis=1)
+
+    tables: SearchTables
+    minimum: np.ndarray
+
+    @abstractmethod
+    def first(self, row: int, i: int) -> int:
+        """Code-ordered candidate row of present code ``i``'s first candidate at its minimum for
+        the query of step ``row`` (database order within the code)."""
 
 
-def audio_minima_bulk(
-    tables: SearchTables, windows: np.ndarray
-) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
+@dataclass
+class DistinctAudioMinima(BulkMinima):
+    """Audio minima from the distances of the distinct queries to the distinct windows.
+
+    ``distances`` (S', D) uint8 holds them; ``query_of`` (S,) says which distinct query each
+    step has.
+    """
+
+    distances: np.ndarray = field(default_factory=lambda: np.empty((0, 0), np.uint8))
+    query_of: np.ndarray = field(default_factory=lambda: np.empty(0, np.int64))
+
+    def first(self, row: int, i: int) -> int:
+        lo, hi = _code_range(self.tables, i)
+        _, inverse = self.tables.distinct_windows
+        d = self.distances[self.query_of[row]][inverse[lo:hi]]
+        return lo + int(np.flatnonzero(d == self.minimum[row, i])[0])
+
+
+@dataclass
+class ComparedAudioMinima(BulkMinima):
+    """Audio minima from the windows the symbol index left to compare.
+
+    ``matches[s]`` is ``(rows, distance)``: code-ordered candidates (ascending int32) and their
+    distances (uint8) to step ``s``'s query: all those nearer than ``W`` and maybe some at ``W``;
+    every other candidate is at ``W``.
+    """
+
+    matches: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
+
+    def first(self, row: int, i: int) -> int:
+        lo, hi = _code_range(self.tables, i)
+        m = self.minimum[row, i]
+        rows, dist = self.matches[row]
+        a, b = np.searchsorted(rows, [lo, hi])
+        rows, dist = rows[a:b], dist[a:b]
+        width = self.tables.audio_windows.shape[1]
+        if m < width:  # only a compared window can be nearer than W
+            return int(rows[np.flatnonzero(dist == m)[0]])
+        # at W: the code's first window that was not compared (W by definition) or compared at W
+        options = [int(r) for r in rows[dist == width][:1]]
+        gaps = np.flatnonzero(rows != lo + np.arange(len(rows)))
+        first_other = lo + (int(gaps[0]) if len(gaps) else len(rows))
+        if first_other < hi:
+            options.append(first_other)
+        return min(options)
+
+
+@dataclass
+class TextMinima(BulkMinima):
+    """Text minima from the largest dot products of the distinct queries ``queries`` (S', E)
+    int16 (grid units); ``query_of`` (S,) says which one each step has, ``best``
+    (S', n_present) holds the per-code and ``run_max`` (S', Q) the per-run largest products
+    (:class:`TextBlocks`)."""
+
+    queries: np.ndarray = field(default_factory=lambda: np.empty((0, 0), np.int16))
+    query_of: np.ndarray = field(default_factory=lambda: np.empty(0, np.int64))
+    best: np.ndarray = field(default_factory=lambda: np.empty((0, 0), np.float32))
+    run_max: np.ndarray = field(default_factory=lambda: np.empty((0, 0), np.float32))
+
+    def first(self, row: int, i: int) -> int:
+        # only the code's runs that reach its maximum hold the first candidate at it; their
+        # products again, in integers (a few thousand at most; no BLAS, no threads)
+        blocks = self.tables.text_blocks
+        j = self.query_of[row]
+        runs = blocks.code_runs[blocks.code_run_start[i] : blocks.code_run_start[i + 1]]
+        top = self.best[j, i]
+        members, products = blocks.products(runs[self.run_max[j, runs] == top], self.queries[j])
+        return int(members[products == top].min())  # runs are by row: the lowest, not the first
+
+
+def audio_minima_bulk(tables: SearchTables, windows: np.ndarray) -> BulkMinima:
     """Per-code minimum Levenshtein distance of every query window, in bulk.
 
-    With a small alphabet (:attr:`SearchTables.distinct_windows`), each distinct window is
-    compared once and every candidate takes its window's distance. Otherwise only the
+    With a small alphabet (:attr:`SearchTables.distinct_windows`), each distinct query is
+    compared once with each distinct window (one ``cdist`` call), and a code's minimum is the
+    minimum over its distinct windows (:attr:`SearchTables.window_pairs`). Otherwise only the
     candidates with two or more symbols equal to a query's need comparing; the others
     are ``W`` or ``W − 1`` edits away, known from :class:`SymbolIndex` alone. Queries go to
     ``rapidfuzz.process.cdist`` in groups of ``AUDIO_GROUP`` with the union of the candidates
@@ -538,10 +809,8 @@ def audio_minima_bulk(
 
     Returns
     -------
-    minimum : (S, n_present) uint8
-    matches : list of S pairs (rows, distance)
-        Code-ordered candidates (ascending int32) and their distances (uint8) to each query:
-        all those nearer than ``W`` and maybe some at ``W``; every other candidate is at ``W``.
+    BulkMinima
+        ``minimum`` (S, n_present) uint8.
     """
     windows = np.asarray(windows)
     width = tables.audio_windows.shape[1]
@@ -549,46 +818,54 @@ def audio_minima_bulk(
         raise ValueError(f"query windows must have shape (S, {width}), got {windows.shape}")
     n = len(tables.order)
     queries = windows_to_strings(windows)
+    distinct = tables.distinct_windows
+    if distinct is not None:
+        # a small alphabet: every distinct query against every distinct window in one call (no
+        # union of candidates to share, so no groups), then each code's distinct windows
+        strings, _ = distinct
+        pair_windows, pair_starts = tables.window_pairs
+        unique = dict.fromkeys(queries)
+        position = {q: k for k, q in enumerate(unique)}
+        query_of = np.array([position[q] for q in queries], dtype=np.int64)
+        d = cdist(list(unique), strings, scorer=Levenshtein.distance, dtype=np.uint8, workers=-1)
+        per_query = np.empty((len(unique), len(tables.present)), dtype=np.uint8)
+        run = np.empty(len(pair_windows), dtype=np.uint8)
+        for j, row in enumerate(d):
+            np.take(row, pair_windows, out=run, mode="clip")  # valid ids: no bounds buffer
+            np.minimum.reduceat(run, pair_starts, out=per_query[j])
+        return DistinctAudioMinima(tables, per_query[query_of], distances=d, query_of=query_of)
     every = np.arange(n, dtype=np.int32)
     nothing = (np.empty(0, np.int32), np.empty(0, np.uint8))
     matches: list[tuple[np.ndarray, np.ndarray]] = [nothing] * len(windows)
-    distinct = tables.distinct_windows
-    if distinct is not None:
-        # a small alphabet: every query against every distinct window in one call (no union of
-        # candidates to share, so no groups), then every candidate by lookup
-        strings, inverse = distinct
-        d = cdist(queries, strings, scorer=Levenshtein.distance, dtype=np.uint8, workers=-1)
-        matches = [(every, row) for row in d[:, inverse]]
-    else:
-        for lo in range(0, len(windows), AUDIO_GROUP):
-            group = range(lo, min(lo + AUDIO_GROUP, len(windows)))
-            found = [tables.symbol_index.matches(windows[j]) for j in group]
-            rows = np.concatenate([compare for compare, _ in found])
-            rows.sort()
-            rows = rows[np.r_[True, rows[1:] != rows[:-1]]] if len(rows) else rows
-            if len(rows) > DENSE_SHARE * n:
-                rows = every
-            d = np.empty((len(group), 0), np.uint8)
-            if len(rows):
-                d = cdist(
-                    [queries[j] for j in group],
-                    tables.strings(None if rows is every else rows),
-                    scorer=Levenshtein.distance,
-                    dtype=np.uint8,
-                    workers=-1,
-                )
-            for k, (j, (_, near)) in enumerate(zip(group, found, strict=True)):
-                if rows is every:  # every distance computed, the near windows' included
-                    matches[j] = (every, d[k])
-                    continue
-                near = near[~np.isin(near, rows, assume_unique=True)]  # W − 1, not compared
-                if len(near):
-                    all_rows = np.concatenate([rows, near])
-                    order = np.argsort(all_rows, kind="stable")
-                    dist = np.concatenate([d[k], np.full(len(near), width - 1, np.uint8)])
-                    matches[j] = (all_rows[order], dist[order])
-                elif len(rows):
-                    matches[j] = (rows, d[k])
+    for lo in range(0, len(windows), AUDIO_GROUP):
+        group = range(lo, min(lo + AUDIO_GROUP, len(windows)))
+        found = [tables.symbol_index.matches(windows[j]) for j in group]
+        rows = np.concatenate([compare for compare, _ in found])
+        rows.sort()
+        rows = rows[np.r_[True, rows[1:] != rows[:-1]]] if len(rows) else rows
+        if len(rows) > DENSE_SHARE * n:
+            rows = every
+        d = np.empty((len(group), 0), np.uint8)
+        if len(rows):
+            d = cdist(
+                [queries[j] for j in group],
+                tables.strings(None if rows is every else rows),
+                scorer=Levenshtein.distance,
+                dtype=np.uint8,
+                workers=-1,
+            )
+        for k, (j, (_, near)) in enumerate(zip(group, found, strict=True)):
+            if rows is every:  # every distance computed, the near windows' included
+                matches[j] = (every, d[k])
+                continue
+            near = near[~np.isin(near, rows, assume_unique=True)]  # W − 1, not compared
+            if len(near):
+                all_rows = np.concatenate([rows, near])
+                order = np.argsort(all_rows, kind="stable")
+                dist = np.concatenate([d[k], np.full(len(near), width - 1, np.uint8)])
+                matches[j] = (all_rows[order], dist[order])
+            elif len(rows):
+                matches[j] = (rows, d[k])
     minimum = np.full((len(windows), len(tables.present)), width, dtype=np.uint8)
     for j, (rows, d) in enumerate(matches):
         if rows is every:
@@ -597,14 +874,42 @@ def audio_minima_bulk(
             segs = tables.seg_of[rows]
             starts = np.flatnonzero(np.r_[True, segs[1:] != segs[:-1]])
             minimum[j, segs[starts]] = np.minimum.reduceat(d, starts)
-    return minimum, matches
+    return ComparedAudioMinima(tables, minimum, matches=matches)
 
 
-def text_products_bulk(tables: SearchTables, vectors: np.ndarray) -> np.ndarray:
-    """Dot products of every query vector with every distinct context, in grid units.
+def _block_maxima(
+    blocks: TextBlocks, queries: np.ndarray, which: range, run_max: np.ndarray
+) -> None:
+    """Largest products of ``queries`` (S, E) float32 in each run of the blocks ``which``,
+    into those runs' columns of ``run_max`` (S, Q) float32."""
+    n_rows = len(blocks.vectors)
+    wide = np.empty((min(TEXT_BLOCK, blocks.block, n_rows), queries.shape[1]), dtype=np.float32)
+    products = np.empty((len(queries), min(blocks.block, n_rows)), dtype=np.float32)
+    for b in which:
+        ra, rb = int(blocks.block_runs[b]), int(blocks.block_runs[b + 1])
+        if ra == rb:  # no candidate has a context in this block
+            continue
+        lo = b * blocks.block
+        n = min(blocks.block, n_rows - lo)
+        for c in range(0, n, TEXT_BLOCK):
+            w = wide[: min(TEXT_BLOCK, n - c)]
+            np.copyto(w, blocks.vectors[lo + c : lo + c + len(w)], casting="unsafe")
+            np.matmul(queries, w.T, out=products[:, c : c + len(w)])
+        pa, pz = int(blocks.run_start[ra]), int(blocks.run_start[rb])
+        gathered = np.take(products, blocks.local[pa:pz], axis=1)
+        run_max[:, ra:rb] = np.maximum.reduceat(gathered, blocks.run_start[ra:rb] - pa, axis=1)
 
-    The int16 contexts are widened block by block into one reused float32 buffer (small enough
-    to stay in cache) and multiplied by all queries at once.
+
+def text_minima_bulk(tables: SearchTables, vectors: np.ndarray) -> TextMinima:
+    """Per-code minimum cosine distance of every query context vector, in bulk.
+
+    The distinct queries are multiplied with the candidates' contexts (:class:`TextBlocks`)
+    block by block; each block's int16 contexts are widened to float32 a few thousand at a
+    time into a buffer that stays in cache, and the block's products are reduced to per-run
+    maxima before the next block. The blocks are shared among up to ``TEXT_WORKERS`` threads,
+    each with one BLAS thread (numpy releases the GIL in both), each writing its own runs:
+    every product is an exact integer (:func:`to_text_grid`), so neither the threads, nor the
+    BLAS, nor the order of the blocks can change a bit of the result.
 
     Parameters
     ----------
@@ -613,26 +918,39 @@ def text_products_bulk(tables: SearchTables, vectors: np.ndarray) -> np.ndarray:
 
     Returns
     -------
-    products : (S, U) float32
-        Integer-valued, exact.
+    TextMinima
+        ``minimum`` (S, n_present) float32.
     """
-    queries = np.asarray(vectors, dtype=np.float32)
-    contexts = tables.text_vectors
-    n_rows = len(contexts)
-    out = np.empty((len(queries), n_rows), dtype=np.float32)
-    buffer = np.empty((min(TEXT_BLOCK, n_rows), contexts.shape[1]), dtype=np.float32)
-    for lo in range(0, n_rows, TEXT_BLOCK):
-        block = buffer[: min(TEXT_BLOCK, n_rows - lo)]
-        np.copyto(block, contexts[lo : lo + len(block)], casting="unsafe")
-        np.matmul(queries, block.T, out=out[:, lo : lo + len(block)])
-    return out
+    vectors = np.asarray(vectors, dtype=np.int16)
+    first_of: dict[bytes, int] = {}  # distinct rows by their bytes (np.unique(axis=0): 10 ms)
+    query_of = np.array([first_of.setdefault(v.tobytes(), len(first_of)) for v in vectors])
+    distinct = vectors[np.unique(query_of, return_index=True)[1]]
+    queries = distinct.astype(np.float32)
+    blocks = tables.text_blocks
+    run_max = np.empty((len(queries), len(blocks.run_seg)), dtype=np.float32)
+    n_blocks = len(blocks.block_runs) - 1
+    workers = min(TEXT_WORKERS, _available_cores(), n_blocks)
 
+    def part(w: int) -> None:
+        _block_maxima(blocks, queries, range(w, n_blocks, workers), run_max)
 
-def text_minima_bulk(tables: SearchTables, products: np.ndarray) -> np.ndarray:
-    """Per-code minimum cosine distance from :func:`text_products_bulk`: (S, n_present) float32."""
-    rows = tables.sorted_rows
-    best = _per_code(tables, lambda lo, hi: np.take(products, rows[lo:hi], axis=1), np.maximum)
-    return text_distance(best)
+    # one BLAS thread per worker: OpenBLAS's own threads spin while they wait for a core, and on
+    # a busy machine a product of 2048 contexts took 65 ms with two of them, 2 ms with one
+    with one_blas_thread():
+        if workers <= 1:
+            part(0)
+        else:
+            with ThreadPoolExecutor(workers) as pool:
+                list(pool.map(part, range(workers)))
+    best = np.maximum.reduceat(run_max[:, blocks.code_runs], blocks.code_run_start[:-1], axis=1)
+    return TextMinima(
+        tables,
+        text_distance(best)[query_of],
+        queries=distinct,
+        query_of=query_of,
+        best=best,
+        run_max=run_max,
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -693,50 +1011,39 @@ class BulkModality:
     def __init__(self, tables: SearchTables, name: str, features: np.ndarray) -> None:
         self.tables, self.name, self.features = tables, name, features
         self._start = -1
-        self._minimum = np.empty((0, 0))
-        self._products: np.ndarray | None = None
-        self._matches: list[tuple[np.ndarray, np.ndarray]] = []
+        self._found: BulkMinima | None = None
 
-    def _chunk(self, step: int) -> int:
+    def _chunk(self, step: int) -> tuple[BulkMinima, int]:
         start = step - step % QUERY_CHUNK
-        if start != self._start:
+        if start != self._start or self._found is None:
             q = self.features[start : start + QUERY_CHUNK]
-            if self.name == "audio":
-                self._minimum, self._matches = audio_minima_bulk(self.tables, q)
-            else:
-                self._products = text_products_bulk(self.tables, q)
-                self._minimum = text_minima_bulk(self.tables, self._products)
+            bulk = audio_minima_bulk if self.name == "audio" else text_minima_bulk
+            self._found = bulk(self.tables, q)
             self._start = start
-        return step - start
+        return self._found, step - start
 
     def minimum(self, step: int) -> np.ndarray:
         """Per-code minimum distance at ``step``, (n_present,)."""
-        row = self._chunk(step)  # first: it may compute a new chunk
-        return self._minimum[row]
+        found, row = self._chunk(step)
+        return found.minimum[row]
 
     def first(self, step: int, i: int) -> int:
         """Index into ``tables.candidates`` of present code ``i``'s first window at its minimum."""
-        t = self.tables
-        row = self._chunk(step)
-        lo = int(t.seg_start[i])
-        hi = int(t.seg_start[i + 1]) if i + 1 < len(t.seg_start) else len(t.order)
-        m = self._minimum[row, i]
-        if self.name == "text":
-            d = text_distance(self._products[row, t.sorted_rows[lo:hi]])
-            return int(t.order[lo + int(np.flatnonzero(d == m)[0])])
-        rows, dist = self._matches[row]
-        a, b = np.searchsorted(rows, [lo, hi])
-        rows, dist = rows[a:b], dist[a:b]
-        width = t.audio_windows.shape[1]
-        if m < width:  # only a compared window can be nearer than W
-            return int(t.order[rows[np.flatnonzero(dist == m)[0]]])
-        # at W: the code's first window that was not compared (W by definition) or compared at W
-        options = [int(r) for r in rows[dist == width][:1]]
-        gaps = np.flatnonzero(rows != lo + np.arange(len(rows)))
-        first_other = lo + (int(gaps[0]) if len(gaps) else len(rows))
-        if first_other < hi:
-            options.append(first_other)
-        return int(t.order[min(options)])
+        found, row = self._chunk(step)
+        return int(self.tables.order[found.first(row, i)])
+
+
+def _both_chunks(audio: BulkModality, text: BulkModality, step: int) -> None:
+    """Compute both modalities' chunk of ``step`` at once: the text products in a thread (numpy
+    and the BLAS release the GIL) while the audio distances (rapidfuzz, numpy) run here, so that
+    the cores the text workers leave idle in between are used. Each result is what computing it
+    alone gives."""
+    if step % QUERY_CHUNK:
+        return
+    with ThreadPoolExecutor(1) as pool:
+        text_done = pool.submit(text.minimum, step)
+        audio.minimum(step)
+        text_done.result()
 
 
 class ReferenceModality:
@@ -822,6 +1129,8 @@ def search_codes(
     emitted: list[int] = []
     steps: list[Step] = []
     for s, q_code in enumerate(step_codes):
+        if isinstance(aud, BulkModality) and isinstance(txt, BulkModality):
+            _both_chunks(aud, txt, s)
         pose = _pose_rank(tables, last_code)
         pose_score = FREQ_WEIGHT_DEN * pose + tables.freq_rank[tables.present]
         mask = _continuable(tables, last_code)
