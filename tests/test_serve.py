@@ -118,6 +118,27 @@ def test_transcript_as_text_equals_a_text_file(server, take, demo_db, tmp_path):
     assert r.content == (tmp_path / "cli.bvh").read_bytes()
 
 
+def test_decode_field_gives_the_bytes_of_qpg_match_decode(server, take, demo_db, tmp_path):
+    from click.testing import CliRunner
+
+    from qpg_cli.cli import main
+
+    speech = {"speech": (take.name + ".wav", take.with_suffix(".wav").read_bytes())}
+    for mode in ("vqvae", "hybrid"):  # frames, the default, is the test above
+        r = httpx.post(
+            f"{server.url}/v1/match", files=speech, data={"decode": mode}, timeout=TIMEOUT
+        )
+        assert r.status_code == 200, r.text
+        out = tmp_path / f"{mode}.bvh"
+        args = [take.with_suffix(".wav"), "--db", demo_db, "-o", out, "--decode", mode]
+        cli = CliRunner().invoke(main, ["match", *map(str, args)])  # in this process: quick
+        assert cli.exit_code == 0, cli.output
+        assert r.content == out.read_bytes()
+    r = httpx.post(f"{server.url}/v1/match", files=speech, data={"decode": "vae"}, timeout=TIMEOUT)
+    assert r.status_code == 400
+    assert "decode must be one of vqvae, frames, hybrid, not 'vae'" in r.json()["error"]
+
+
 def test_bad_input_gets_the_line_qpg_match_prints(server, take, demo_db, tmp_path, monkeypatch):
     from click.testing import CliRunner
 

@@ -139,11 +139,14 @@ def test_the_bvh_has_the_chosen_speakers_offsets(two_db, speech, corpus, tmp_pat
 
 def test_without_speaker_the_output_is_the_template_one(two_db, speech, tmp_path):
     """No --speaker: every take searched, the template skeleton, the bytes of before (the
-    search on the whole tables and the decode on /skeleton, written as such)."""
+    search on the whole tables and the VQ-VAE's decode on /skeleton, written as such)."""
     out = tmp_path / "cli.bvh"
-    result = invoke("match", speech, "--db", two_db, "-o", out, "--trace", tmp_path / "t.json")
+    trace = tmp_path / "t.json"
+    result = invoke(
+        "match", speech, "--db", two_db, "-o", out, "--trace", trace, "--decode", "vqvae"
+    )
     assert result.exit_code == 0, result.output
-    assert json.loads((tmp_path / "t.json").read_text())["speaker"] is None
+    assert json.loads(trace.read_text())["speaker"] is None
     from qpg_cli.audio import load_audio
 
     with open_database(two_db) as db:

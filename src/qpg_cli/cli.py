@@ -16,7 +16,9 @@ from . import __version__
 from .constants import (
     AUDIO_TOKENS,
     BONES,
+    DECODE_MODES,
     DEFAULT_AUDIO_TOKENS,
+    DEFAULT_DECODE,
     DEFAULT_DEVICE,
     DEFAULT_ENGINE,
     DEFAULT_EVAL_SPLIT,
@@ -137,22 +139,34 @@ def demo_corpus(root: Path, speakers: int, takes: int, seconds: float, seed: int
 @click.option(
     "--preset",
     type=click.Choice(PRESET_NAMES),
-    default=DEFAULT_PRESET,
-    show_default=True,
-    help="Model sizes and training length.",
+    help=f"Model sizes and training length [{DEFAULT_PRESET}].",
 )
 @click.option("--epochs", type=int, help="Override the preset's VQ-VAE epochs.")
 @click.option(
     "--audio-tokens",
     type=click.Choice(AUDIO_TOKENS),
-    default=DEFAULT_AUDIO_TOKENS,
-    show_default=True,
     help="Audio tokenizer: a prosody classifier taught by the corpus's hand strokes, or "
-    "k-means codes shaped like vq-wav2vec's (2 x 320).",
+    f"k-means codes shaped like vq-wav2vec's (2 x 320) [{DEFAULT_AUDIO_TOKENS}].",
 )
-@click.option("--device", type=click.Choice(DEVICES), default=DEFAULT_DEVICE, show_default=True)
+@click.option(
+    "--models-from",
+    type=click.Path(path_type=Path),
+    help="Reuse this database's models (VQ-VAE, phase, normalisation, audio tokenizer) and "
+    "only encode and index this corpus's takes (e.g. one speaker's).",
+)
+@click.option(
+    "--device",
+    type=click.Choice(DEVICES),
+    default=DEFAULT_DEVICE,
+    show_default=True,
+    help="Where the models train; auto: CUDA if there is one.",
+)
 @click.option("--seed", default=0, show_default=True)
-@click.option("--resume", is_flag=True, help="Reuse the finished stages of an interrupted build.")
+@click.option(
+    "--resume",
+    is_flag=True,
+    help="Continue an interrupted build (its finished stages, takes and epochs).",
+)
 @click.option(
     "--qpgesture-compat-euler",
     "compat_euler",
@@ -167,7 +181,8 @@ def build_db(
     split: str,
     preset: str,
     epochs: int | None,
-    audio_tokens: str,
+    audio_tokens: str | None,
+    models_from: Path | None,
     device: str,
     seed: int,
     resume: bool,
@@ -192,6 +207,7 @@ def build_db(
         resume=resume,
         compat_euler=compat_euler,
         progress=sys.stderr.isatty(),
+        models_from=models_from,
     )
     total = sum(report.stage_seconds.values())
     takes = ", ".join(f"{k} {v}" for k, v in report.takes.items())
@@ -220,7 +236,8 @@ def _match_seed(ctx: click.Context, param: click.Parameter, value: int) -> int:
 
 
 def _matching_options(command):
-    """The options ``match`` and ``match-many`` share: database, seed, ablations, frame rate."""
+    """The options ``match`` and ``match-many`` share: database, seed, ablations, decode mode,
+    frame rate."""
     options = (
         click.option(
             "--db", type=click.Path(path_type=Path), help="Database [$QPG_DB or db/*.h5]."
@@ -239,6 +256,15 @@ def _matching_options(command):
             "--speaker",
             type=int,
             help="Search only this speaker's takes; write on their skeleton (qpg info lists them).",
+        ),
+        click.option(
+            "--decode",
+            type=click.Choice(DECODE_MODES),
+            default=DEFAULT_DECODE,
+            show_default=True,
+            help="frames: play back the corpus's frames of every moving joint (inertialized "
+            "transitions); vqvae: the VQ-VAE's decode (15 upper-body joints); hybrid: the "
+            "VQ-VAE's joints, the others (fingers) played back.",
         ),
         click.option(
             "--fps",
@@ -271,6 +297,7 @@ def match(
     no_text: bool,
     no_phase: bool,
     speaker: int | None,
+    decode: str,
     engine: str,
     fps: float,
     trace: Path | None,
@@ -311,6 +338,7 @@ def match(
         fps=fps,
         trace=trace,
         speaker=speaker,
+        decode=decode,
     )
     if to_stdout:
         _copy_to_stdout(bvh, what="the BVH")
@@ -373,6 +401,7 @@ def match_many(
     no_text: bool,
     no_phase: bool,
     speaker: int | None,
+    decode: str,
     fps: float,
     traces: bool,
 ) -> None:
@@ -410,6 +439,7 @@ def match_many(
         debug=bool(click.get_current_context().obj.get("debug")),  # --debug: tracebacks
         on_done=say,
         speaker=speaker,
+        decode=decode,
     )
     if report.failures:
         failed = ", ".join(str(f.speech) for f in report.failures)

@@ -37,8 +37,8 @@ DEFAULT_PRESET = "cpu"
 #: Audio tokenizer kinds (``qpg build-db --audio-tokens``).
 AUDIO_TOKENS: tuple[str, ...] = ("stroke", "kmeans")
 DEFAULT_AUDIO_TOKENS = "stroke"
-#: Torch devices a build can train on (``qpg build-db --device``).
-DEVICES: tuple[str, ...] = ("cpu", "cuda")
+#: Torch devices a build can train on (``qpg build-db --device``; ``auto``: CUDA if present).
+DEVICES: tuple[str, ...] = ("cpu", "cuda", "auto")
 DEFAULT_DEVICE = "cpu"
 #: The named rules that split a corpus's takes (``qpg build-db --split``; a split file also works).
 SPLIT_RULES: tuple[str, ...] = ("beat", "qpgesture")
@@ -50,6 +50,11 @@ DEFAULT_EVAL_SPLIT = "test"
 #: Search engines (``qpg match --engine``): the fast one, and the plain loop that checks it.
 ENGINES: tuple[str, ...] = ("fast", "reference")
 DEFAULT_ENGINE = "fast"
+#: How a search result becomes motion (``qpg match --decode``): the VQ-VAE's decode of the codes
+#: (the paper's; 15 upper-body joints), playback of the corpus's stored frames of every moving
+#: joint, or the VQ-VAE's joints with the other moving joints played back (docs/method.md §7).
+DECODE_MODES: tuple[str, ...] = ("vqvae", "frames", "hybrid")
+DEFAULT_DECODE = "frames"
 #: Every system ``qpg eval-take`` can run, in table order (``gt`` is the reference).
 SYSTEMS: tuple[str, ...] = (
     "gt",

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import errno
 import json
+import mmap
 import os
 import re
 from dataclasses import dataclass
@@ -23,15 +24,16 @@ import h5py
 import numpy as np
 
 from . import __version__
-from .bvh import BvhMotion, parse_hierarchy
+from .bvh import BvhMotion, Skeleton, parse_hierarchy
 from .constants import FRAMES_PER_CODE, SPLITS
 from .errors import BvhError, DatabaseError, InputError
 from .features import FEATURE_DIM
+from .rotations import EULER_ORDERS
 from .text import EMBEDDING_DIM
 from .tokens.windows import window_offsets, windows_pack
 
-SCHEMA_VERSION = 3
-GROUPS = ("takes", "gesture", "phase", "audio", "text", "models", "skeleton")
+SCHEMA_VERSION = 4
+GROUPS = ("takes", "gesture", "phase", "audio", "text", "models", "skeleton", "motion")
 
 
 def locate_database(db: str | os.PathLike[str] | None = None) -> Path:
@@ -208,8 +210,34 @@ class GestureDatabase:
 
     @cached_property
     def text_vectors(self) -> np.ndarray:
-        """Distinct context embeddings, shape (U, E), int16 grid units (``search.to_text_grid``)."""
-        return self._array("text/vectors")
+        """Distinct context embeddings, shape (U, E), int16 grid units (``search.to_text_grid``).
+
+        Mapped read-only from the open file when stored contiguous (as ``build-db`` writes it):
+        at full-BEAT scale the table is 0.8 GB, which a read copies (0.4-1 s), while a search
+        of one speaker touches only the rows its candidates use.
+        """
+        item = self._h5.get("text/vectors")
+        if not isinstance(item, h5py.Dataset) or item.chunks is not None or not item.size:
+            return self._array("text/vectors")
+        offset = item.id.get_offset()
+        if offset is None:  # not allocated: nothing to map
+            return self._array("text/vectors")
+        start = offset - offset % mmap.ALLOCATIONGRANULARITY
+        try:  # the file handle h5py reads, not the path: a rename since open cannot interfere
+            mapped = mmap.mmap(
+                self._h5.id.get_vfd_handle(),
+                offset - start + item.size * item.dtype.itemsize,
+                access=mmap.ACCESS_READ,
+                offset=start,
+            )
+        except (OSError, ValueError) as exc:
+            raise DatabaseError(
+                f"dataset /text/vectors cannot be read (truncated or damaged?): {exc}",
+                path=self.path,
+                hint=_REBUILD,
+            ) from None
+        vectors = np.frombuffer(mapped, item.dtype, count=item.size, offset=offset - start)
+        return vectors.reshape(item.shape)
 
     @cached_property
     def text_index(self) -> np.ndarray:
@@ -273,6 +301,38 @@ class GestureDatabase:
         skeleton = template.skeleton.with_bone_offsets(offsets)
         return BvhMotion(skeleton, template.frame_time, template.values)
 
+    # /motion ------------------------------------------------------------------------------
+    @cached_property
+    def motion_joints(self) -> list[str]:
+        """The joints whose motion is stored for playback (``qpg match --decode frames``): every
+        non-root joint that moves in the searchable takes, in skeleton order."""
+        return [
+            s.decode() if isinstance(s, bytes) else str(s) for s in self._array("motion/joints")
+        ]
+
+    @cached_property
+    def motion_channels(self) -> np.ndarray:
+        """The skeleton channel (column of :attr:`template`'s values) of every stored motion
+        value, shape (M,): the three rotation channels of each of :attr:`motion_joints`."""
+        return self._array("motion/channels").astype(np.int64)
+
+    @cached_property
+    def _motion_frames(self) -> h5py.Dataset:
+        return self._h5["motion/frames"]  # looked up once: h5py's lookup costs a millisecond
+
+    def motion_frames(self, start: int, stop: int) -> np.ndarray:
+        """Stored motion of database frames ``start .. stop-1`` (frame ``8p + k`` is frame ``k``
+        of searchable code ``p``), shape (stop - start, M), float32: the channel values of
+        :attr:`motion_channels` as read from the corpus (degrees), at 60 fps."""
+        try:
+            return self._motion_frames[start:stop]
+        except (OSError, RuntimeError) as exc:
+            raise DatabaseError(
+                f"dataset /motion/frames cannot be read (truncated or damaged?): {exc}",
+                path=self.path,
+                hint="rebuild it with qpg build-db",
+            ) from None
+
     def speaker_candidates(self, speaker: int | None = None) -> np.ndarray:
         """The continuation starts (:attr:`candidates`) in ``speaker``'s takes; None: all."""
         if speaker is None:
@@ -304,6 +364,8 @@ DIMENSIONS = {
     "CH": "skeleton channels",
     "S": "speakers with searchable takes",
     "B": "skeleton offsets (joints and end sites)",
+    "J": "stored moving joints",
+    "M": "stored motion channels",
 }
 """What the symbols of the shape and value rules stand for (error messages name them). ``F``,
 ``T`` and ``W`` are fixed by this version and ``E`` is read from the stored tokenizer; every other
@@ -394,6 +456,12 @@ TABLES: tuple[Table, ...] = (
     # take: the output skeleton of qpg match --speaker
     Table("skeleton/speakers", "int64", ("S",), low=-1, nonempty=True),
     Table("skeleton/offsets", "float64", ("S", "B", 3), finite=True),
+    # the searchable takes' motion for playback (qpg match --decode frames|hybrid): each moving
+    # joint's rotation channels as read, 60 fps, rows aligned with the phase table; read in
+    # 32-row slices, so sampled at open, never loaded whole
+    Table("motion/joints", "str", ("J",), hand_over=False),
+    Table("motion/channels", "int64", ("M",), low=0, high="CH", hand_over=False),
+    Table("motion/frames", "float32", ("8*P", "M"), finite=True, sampled=True),
 )
 """Every dataset the reader uses, in checking order (a symbol is defined before it is used)."""
 
@@ -420,6 +488,7 @@ ATTRIBUTES: tuple[Attribute, ...] = (
     Attribute("models/vqvae", "error_split", "str", optional=True),
     Attribute("models/pae", "final_loss", "number", optional=True),
     Attribute("models/pae", "window", "int", optional=True),
+    Attribute("motion", "moving_std_deg", "number"),
 )
 """Every attribute the reader uses besides ``schema_version`` and ``config`` (checked first)."""
 
@@ -431,6 +500,7 @@ CONFIG_KEYS = {
     "split": "str",
     "speakers": "int list or null",
     "types": "int list",
+    "models_from": "models source",
 }
 """The keys of the ``config`` JSON the reader uses (all optional) and the kind of their values."""
 
@@ -496,6 +566,7 @@ _KIND_TEXT = {
     "bool": "true or false",
     "int list": "a list of integers",
     "int list or null": "a list of integers or null",
+    "models source": "an object of strings path, fingerprint and models",
 }
 """How messages name each kind of :data:`ATTRIBUTES` and :data:`CONFIG_KEYS`."""
 
@@ -848,6 +919,8 @@ class _Validator:
                     f"dataset /skeleton/offsets holds {self.dims['B']} offsets per speaker, the "
                     f"skeleton's hierarchy has {bones} (joints and end sites)"
                 )
+            if "motion/joints" in r and "motion/channels" in r:
+                self._motion_channels(skeleton, r["motion/joints"], r["motion/channels"])
         if "skeleton/speakers" in r and "takes/speaker" in r and "takes/db_start" in r:
             stored = r["skeleton/speakers"]
             searchable = np.unique(r["takes/speaker"][r["takes/db_start"] >= 0])
@@ -856,6 +929,25 @@ class _Validator:
                     f"dataset /skeleton/speakers holds {stored.tolist()}, the speakers with "
                     f"searchable takes are {searchable.tolist()}"
                 )
+
+    def _motion_channels(
+        self, skeleton: Skeleton, joints: np.ndarray, channels: np.ndarray
+    ) -> None:
+        """``/motion/channels`` are the three rotation channels of each ``/motion/joints`` joint
+        (a non-root joint of the skeleton with a Tait-Bryan order), in joint order."""
+        names = [s.decode() if isinstance(s, bytes) else str(s) for s in joints]
+        expected: list[int] = []
+        for name in names:
+            if name not in skeleton.names or skeleton.joints[skeleton.index(name)].parent < 0:
+                self.fail(f"dataset /motion/joints names {name!r}, not a joint of the skeleton")
+            if skeleton.joints[skeleton.index(name)].rotation_order not in EULER_ORDERS:
+                self.fail(f"dataset /motion/joints names {name!r}, which has no 3 rotations")
+            expected += [int(c) for c in skeleton.rotation_columns(name)]
+        if not np.array_equal(np.asarray(channels), np.asarray(expected, dtype=np.int64)):
+            self.fail(
+                "dataset /motion/channels does not list the rotation channels of the joints of "
+                "/motion/joints"
+            )
 
 
 def _index_text(i: int, shape: tuple[int, ...]) -> str:
@@ -872,6 +964,9 @@ def _config_value_ok(value: object, kind: str) -> bool:
         return isinstance(value, bool)
     if kind == "str":
         return isinstance(value, str)
+    if kind == "models source":  # build-db --models-from: where the models came from
+        keys = ("path", "fingerprint", "models")
+        return isinstance(value, dict) and all(isinstance(value.get(k), str) for k in keys)
     ints = isinstance(value, list) and all(_is_int(v) for v in value)
     return ints or (kind == "int list or null" and value is None)
 
@@ -953,13 +1048,16 @@ def database_summary(db: GestureDatabase) -> dict:
     Returns
     -------
     dict
-        ``database``, ``schema_version``, ``qpg_version``, ``fingerprint``, ``preset``; ``splits``
-        (per split: takes, hours, takes per speaker); ``speakers`` (per speaker with searchable
-        takes, for ``--speaker``: its searchable takes and hours of searchable motion); ``codes``
+        ``database``, ``schema_version``, ``qpg_version``, ``fingerprint``, ``preset``;
+        ``models_from`` (``build-db --models-from``: the source database's ``path``, corpus
+        ``fingerprint`` and ``models`` digest, or None for models trained on this corpus);
+        ``splits`` (per split: takes, hours, takes per speaker); ``speakers`` (per speaker with
+        searchable takes, for ``--speaker``: its searchable takes and hours of searchable
+        motion); ``codes``
         (searchable codes, continuation starts, codebook size and use, perplexity); ``vqvae``
         and ``phase`` (model quality, or None when not recorded); ``audio`` (tokenizer, distinct
         window symbols, how windows are compared); ``text`` (distinct contexts, share of codes
-        from takes with text).
+        from takes with text); ``motion`` (the playback motion, :func:`motion_storage`).
     """
     fps = float(db.config.get("feature_fps", 60))
     by: dict[tuple[str, int], list[int]] = {}
@@ -1009,6 +1107,7 @@ def database_summary(db: GestureDatabase) -> dict:
         "qpg_version": db.qpg_version,
         "fingerprint": db.fingerprint,
         "preset": str(db.config.get("preset", "?")),
+        "models_from": db.config.get("models_from"),
         "splits": splits,
         "speakers": speakers,
         "codes": {
@@ -1029,6 +1128,23 @@ def database_summary(db: GestureDatabase) -> dict:
             "contexts": len(db.text_vectors),
             "share_with_text": float(db.code_has_text.mean()) if len(db.code_has_text) else 0.0,
         },
+        "motion": motion_storage(db),
+    }
+
+
+def motion_storage(db: GestureDatabase) -> dict:
+    """What the stored playback motion costs: ``joints`` (names), ``channels``, ``hours`` of
+    searchable motion, ``bytes`` on disk (compressed) and ``bytes_per_hour`` of motion."""
+    frames = db.h5["motion/frames"]
+    hours = frames.shape[0] / float(db.config.get("feature_fps", 60)) / 3600
+    stored = int(frames.id.get_storage_size())
+    return {
+        "joints": db.motion_joints,
+        "channels": int(frames.shape[1]),
+        "moving_std_deg": float(db.h5["motion"].attrs["moving_std_deg"]),
+        "hours": hours,
+        "bytes": stored,
+        "bytes_per_hour": stored / hours if hours > 0 else 0.0,
     }
 
 
@@ -1048,6 +1164,13 @@ def describe_database(db: GestureDatabase) -> list[str]:
         f"schema    {s['schema_version']} (written by qpg {s['qpg_version']})",
         f"corpus    fingerprint {s['fingerprint']}, preset {s['preset']}",
     ]
+    if (source := s["models_from"]) is not None:
+        lines.append(
+            f"models    from {source['path']} (corpus fingerprint {source['fingerprint']}, "
+            f"models {source['models']})"
+        )
+    else:
+        lines.append("models    trained on this corpus")
     for split, row in s["splits"].items():
         if not row["speakers"]:
             lines.append(f"{split:<9} 0 takes")
@@ -1083,5 +1206,11 @@ def describe_database(db: GestureDatabase) -> list[str]:
     lines.append(
         f"text      {t['contexts']} distinct contexts, "
         f"{t['share_with_text']:.0%} of codes from takes with text"
+    )
+    m = s["motion"]
+    lines.append(
+        f"motion    {len(m['joints'])} moving joints ({m['channels']} channels, std over "
+        f"{m['moving_std_deg']:g}°) stored for --decode frames|hybrid: {m['bytes'] / 1e6:.2f} MB, "
+        f"{m['bytes_per_hour'] / 1e6:.1f} MB per hour of motion"
     )
     return lines

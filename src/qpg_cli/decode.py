@@ -1,31 +1,96 @@
-"""Codes → motion: decode a code sequence in one pass and write it into the output skeleton.
+"""Search result → motion: the decode modes of ``qpg match --decode``, written into the output
+skeleton.
 
-The VQ-VAE decoder's receptive field spans several seconds of codes, so the whole utterance is
-decoded in a single call (never code by code or clip by clip, docs/method.md §7). The decoded
-features are de-normalised, projected to rotations and written in each joint's declared channel
-order into the database's skeleton template (Hips fixed, other joints at their rest values).
+``vqvae`` (the paper's decode): the VQ-VAE decoder's receptive field spans several seconds of
+codes, so the whole utterance is decoded in a single call (never code by code or clip by clip,
+docs/method.md §7), with a few codes of mirrored context at either end so that the clip starts
+and ends as smoothly as its middle (the decoder's zero padding would make its edges twitch).
+The decoded features are de-normalised, projected to rotations and written in each joint's
+declared channel order into the database's skeleton template (Hips fixed, other joints at their
+rest values). ``frames`` plays back the stored motion of every moving joint at the positions the
+search chose (:mod:`qpg_cli.playback`); ``hybrid`` is the VQ-VAE's 15 joints with every other
+stored joint (fingers, say) played back.
 """
 
 from __future__ import annotations
 
+import json
+from typing import NoReturn
+
+import h5py
 import numpy as np
 
+from .blas import one_blas_thread
 from .bvh import BvhMotion
+from .constants import DECODE_MODES, FRAMES_PER_CODE
 from .database import GestureDatabase
-from .features import FEATURE_FPS, features_to_motion, resample_rotations
-from .models.training import torch_threads
-from .models.vqvae import GestureVQVAE, decode_codes
-from .models.weights import load_module
+from .errors import DatabaseError
+from .features import FEATURE_FPS, UPPER_BODY_JOINTS, features_to_motion, resample_rotations
+from .inertialize import (
+    continuous_euler,
+    ease_times,
+    quat_from_matrix,
+    quat_to_matrix,
+    sample_rotations,
+)
+from .models.vqvae_numpy import NumpyDecoder, decoder_shapes
+from .playback import play_motion
 from .rotations import rotation_project
 
+#: Codes of mirrored context decoded before and after the codes of a clip, then cut away: the
+#: decoder's zero padding then lies outside the clip (docs/method.md §7).
+EDGE_CONTEXT_CODES = 8
+#: Seconds over which every decode mode eases its clip in from rest and out to rest, so that
+#: it starts and ends as smoothly as its middle (docs/method.md §7).
+EDGE_SECONDS = 0.4
 
-def load_vqvae(db: GestureDatabase) -> GestureVQVAE:
-    """The database's gesture VQ-VAE, in eval mode, from its plain-array weights."""
-    return load_module(db.h5["models/vqvae"], GestureVQVAE).eval()
+
+def load_vqvae(db: GestureDatabase) -> NumpyDecoder:
+    """The decoder and codebook of the database's gesture VQ-VAE, from its plain-array weights,
+    evaluated with numpy (:mod:`qpg_cli.models.vqvae_numpy`): matching never imports torch.
+
+    Raises
+    ------
+    DatabaseError
+        When ``/models/vqvae`` holds no valid configuration, another class, or decoder weights
+        that are missing, of another shape, or not finite.
+    """
+    group = db.h5["models/vqvae"]
+
+    def fail(what: str) -> NoReturn:
+        raise DatabaseError(
+            f"/models/vqvae {what}", path=db.path, hint="rebuild it with qpg build-db"
+        )
+
+    saved_class = group.attrs.get("class")
+    if saved_class is not None and str(saved_class) != "GestureVQVAE":
+        fail(f"holds a {saved_class}, expected a GestureVQVAE")
+    try:
+        config = json.loads(group.attrs["config"])
+        if not isinstance(config, dict):
+            raise TypeError("not a JSON object")
+        shapes = decoder_shapes(config)
+    except (KeyError, TypeError, ValueError) as exc:
+        fail(f"holds an invalid model configuration ({type(exc).__name__}: {exc})")
+    arrays = {}
+    for name in shapes:
+        dataset = group.get(name)  # the reader checked at open that weights are float32/int64
+        if not isinstance(dataset, h5py.Dataset):
+            fail(f"lacks the weights '{name}' (the file is truncated)")
+        try:
+            arrays[name] = np.asarray(dataset[()])
+        except (OSError, ValueError) as exc:
+            fail(f"weights '{name}' cannot be read: {exc}")
+        if arrays[name].dtype != np.float32 or not np.isfinite(arrays[name]).all():
+            fail(f"weights '{name}' are not finite float32 values")
+    try:
+        return NumpyDecoder(config, arrays)
+    except ValueError as exc:
+        fail(str(exc))
 
 
 def decode_features(
-    db: GestureDatabase, codes: np.ndarray, *, n_frames: int, model: GestureVQVAE | None = None
+    db: GestureDatabase, codes: np.ndarray, *, n_frames: int, model: NumpyDecoder | None = None
 ) -> np.ndarray:
     """De-normalised 60 fps features of a code sequence, trimmed to ``n_frames``.
 
@@ -40,9 +105,9 @@ def decode_features(
     np.ndarray, shape (n_frames, 135), float32
     """
     model = model if model is not None else load_vqvae(db)
-    # one thread: the same codes give the same bytes on any machine (tested)
-    with torch_threads(1):
-        x = decode_codes(model, np.asarray(codes, dtype=np.int64))[:n_frames]
+    # one BLAS thread: the same codes give the same bytes on any machine (tested)
+    with one_blas_thread():
+        x = model.decode(np.asarray(codes, dtype=np.int64))[:n_frames]
     return (x * db.norm_std + db.norm_mean).astype(np.float32)
 
 
@@ -52,15 +117,94 @@ def decode_motion(
     *,
     duration: float,
     fps: float = FEATURE_FPS,
-    model: GestureVQVAE | None = None,
+    model: NumpyDecoder | None = None,
     template: BvhMotion | None = None,
+    mode: str = "vqvae",
+    positions: np.ndarray | None = None,
+    ease_edges: bool = True,
 ) -> BvhMotion:
-    """Decode codes to BVH motion of ``round(duration · fps)`` frames on the database skeleton
-    (``template``, e.g. a speaker's :meth:`GestureDatabase.speaker_template`; None: the database's
-    :attr:`~GestureDatabase.template`)."""
+    """Decode a search result to BVH motion of ``round(duration · fps)`` frames.
+
+    Parameters
+    ----------
+    db : GestureDatabase
+    codes : np.ndarray, shape (L,), int
+        The gesture codes (``vqvae`` and ``hybrid``).
+    duration : float
+        Seconds of output.
+    fps : float
+        Output frame rate (resampled in rotation space from 60 fps).
+    model : NumpyDecoder, optional
+        The database's VQ-VAE decoder (:func:`load_vqvae`), if already loaded (``vqvae`` and
+        ``hybrid``).
+    template : BvhMotion, optional
+        The output skeleton, e.g. a speaker's :meth:`GestureDatabase.speaker_template`;
+        None: the database's :attr:`~GestureDatabase.template`.
+    mode : {"vqvae", "frames", "hybrid"}
+        See the module docstring (:data:`qpg_cli.constants.DECODE_MODES`).
+    positions : np.ndarray, shape (S,), int, optional
+        Database position of every search step: needed by ``frames`` and ``hybrid``.
+    ease_edges : bool
+        Ease the clip in from rest and out to rest over :data:`EDGE_SECONDS` at either end;
+        False: ``frames`` gives a contiguous run's stored frames up to its edges.
+
+    Returns
+    -------
+    BvhMotion
+    """
+    if mode not in DECODE_MODES:
+        raise ValueError(f"mode must be one of {', '.join(DECODE_MODES)}, got {mode!r}")
+    template = template if template is not None else db.template
+    if mode != "vqvae" and positions is None:
+        raise ValueError(f"--decode {mode} plays database frames: give the steps' positions")
+    edges = EDGE_SECONDS if ease_edges else 0.0
+    if mode == "frames":
+        return play_motion(
+            db, positions, duration=duration, fps=fps, template=template, edge_seconds=edges
+        )
+    motion = _decode_vqvae(
+        db, codes, duration=duration, fps=fps, model=model, template=template, edges=edges
+    )
+    if mode == "hybrid":
+        others = [name for name in db.motion_joints if name not in UPPER_BODY_JOINTS]
+        motion = play_motion(
+            db,
+            positions,
+            duration=duration,
+            fps=fps,
+            template=template,
+            base=motion,
+            joints=others,
+            edge_seconds=edges,
+        )
+    return motion
+
+
+def _decode_vqvae(
+    db: GestureDatabase,
+    codes: np.ndarray,
+    *,
+    duration: float,
+    fps: float,
+    model: NumpyDecoder | None,
+    template: BvhMotion,
+    edges: float,
+) -> BvhMotion:
+    """The VQ-VAE's decode of ``codes`` (the 15 upper-body joints; the rest at rest), eased in
+    and out over ``edges`` seconds."""
     n_out = max(1, int(round(duration * fps)))
     n60 = max(1, int(round(duration * FEATURE_FPS)))
-    feats = decode_features(db, codes, n_frames=n60, model=model)
+    codes = np.asarray(codes, dtype=np.int64)
+    context = EDGE_CONTEXT_CODES
+    padded = np.pad(codes, context, mode="reflect" if len(codes) > 1 else "edge")
+    feats = decode_features(db, padded, n_frames=FRAMES_PER_CODE * len(padded), model=model)
+    feats = feats[FRAMES_PER_CODE * context : FRAMES_PER_CODE * context + n60]
+    times = ease_times(len(feats), window=edges * FEATURE_FPS)
+    moved = np.flatnonzero(times != np.arange(len(feats)))
+    if len(moved):
+        rot = rotation_project(feats.reshape(-1, 15, 3, 3).astype(np.float64))
+        eased = quat_to_matrix(sample_rotations(quat_from_matrix(rot), times[moved]))
+        feats[moved] = eased.reshape(len(moved), -1).astype(np.float32)
     if fps != FEATURE_FPS:
         rot = rotation_project(feats.reshape(-1, 15, 3, 3).astype(np.float64))
         rot = resample_rotations(rot, src_fps=FEATURE_FPS, dst_fps=fps)
@@ -68,5 +212,11 @@ def decode_motion(
     if len(feats) < n_out:  # resampling rounding: hold the last pose
         feats = np.concatenate([feats, np.repeat(feats[-1:], n_out - len(feats), axis=0)])
     compat = bool(db.config.get("compat_euler", False))
-    template = template if template is not None else db.template
-    return features_to_motion(feats[:n_out], template=template, fps=fps, compat_euler=compat)
+    motion = features_to_motion(feats[:n_out], template=template, fps=fps, compat_euler=compat)
+    # Euler angles continuous in time (no ±180° jumps where the rotation moves smoothly)
+    skeleton = motion.skeleton
+    columns = np.concatenate([skeleton.rotation_columns(name) for name in UPPER_BODY_JOINTS])
+    values = np.array(motion.values, dtype=np.float32)
+    angles = values[:, columns].reshape(len(values), len(UPPER_BODY_JOINTS), 3)
+    values[:, columns] = continuous_euler(angles).reshape(len(values), -1).astype(np.float32)
+    return motion.with_values(values)

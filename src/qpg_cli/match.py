@@ -28,12 +28,23 @@ from .align import align_transcript
 from .atomic import atomic_text, check_writable
 from .audio import load_audio
 from .bvh import write_bvh
-from .constants import CODE_SECONDS, FEATURE_FPS, FPS_RANGE, FRAMES_PER_CODE, SAMPLE_RATE
+from .constants import (
+    CODE_SECONDS,
+    DECODE_MODES,
+    DEFAULT_DECODE,
+    FEATURE_FPS,
+    FPS_RANGE,
+    FRAMES_PER_CODE,
+    SAMPLE_RATE,
+)
 from .database import GestureDatabase, locate_database, open_database
 from .decode import decode_motion, load_vqvae
 from .errors import DatabaseError, InputError, QpgError, check_range, check_seed
+from .features import UPPER_BODY_JOINTS
 from .outputs import check_outputs
+from .playback import playback_switches
 from .search import (
+    CODES_PER_STEP,
     ENGINES,
     Query,
     SearchResult,
@@ -145,10 +156,15 @@ def _trace(
     flags: dict[str, bool],
     engine: str,
     speaker: int | None = None,
+    decode: str = DEFAULT_DECODE,
+    switches: dict[int, float] | None = None,
 ) -> dict:
     takes = db.takes
     steps = []
     for st in report.result.steps:
+        # frames and hybrid: when the output switched to this step's take (an inertialized
+        # transition, moved up to 0.2 s from the step's start); None: it continues the last
+        switch = None if switches is None else switches.get(st.index)
         take = takes[int(db.code_take[st.position])]
         q = int(db.code_position[st.position])
         steps.append(
@@ -160,6 +176,7 @@ def _trace(
                 "take": take.stem,
                 "speaker": take.speaker,
                 "take_time": round(q * CODE_SECONDS, 4),
+                **({} if switches is None else {"switch": switch}),
                 "codes": st.codes,
                 "audio_distance": st.audio_distance,
                 "text_distance": None if st.text_distance is None else round(st.text_distance, 6),
@@ -178,11 +195,26 @@ def _trace(
         "codes": report.n_codes,
         "seed": seed,
         "engine": engine,
+        "decode": decode,
         "speaker": speaker,  # None: every speaker's takes searched, the template skeleton
         "aligner": report.aligner,
         **{f"use_{k}": v for k, v in flags.items()},
         "steps": steps,
     }
+
+
+def _switch_times(
+    db: GestureDatabase, result: SearchResult, *, duration: float, decode: str
+) -> dict[int, float]:
+    """Step index → output time (s) of the playback's transition into that step."""
+    played = db.motion_joints
+    if decode == "hybrid":
+        played = [name for name in played if name not in UPPER_BODY_JOINTS]
+    positions = [step.position for step in result.steps]
+    n_frames = max(1, int(round(duration * FEATURE_FPS)))
+    frames = playback_switches(db, positions, n_frames=n_frames, joints=played)
+    step_frames = CODES_PER_STEP * FRAMES_PER_CODE  # a switch lies within 0.2 s of its step
+    return {int(round(f / step_frames)): round(f / FEATURE_FPS, 4) for f in frames}
 
 
 def match_speech(
@@ -200,6 +232,7 @@ def match_speech(
     trace: str | os.PathLike[str] | None = None,
     warn: Callable[[str], None] | None = None,
     speaker: int | None = None,
+    decode: str = DEFAULT_DECODE,
 ) -> MatchReport:
     """Generate gestures for a speech recording and write them as BVH.
 
@@ -227,6 +260,12 @@ def match_speech(
     speaker : int, optional
         Search only this speaker's takes and write the output on their skeleton (their bone
         offsets); None: every speaker's takes, on the database's template skeleton.
+    decode : {"frames", "vqvae", "hybrid"}
+        How the search result becomes motion (:data:`~qpg_cli.constants.DECODE_MODES`):
+        ``frames`` plays back the corpus's own frames of every moving joint at the chosen
+        positions, joined by inertialized transitions; ``vqvae`` decodes the codes with the
+        VQ-VAE (the paper's decode: 15 upper-body joints, the others at rest); ``hybrid`` is
+        the VQ-VAE's 15 joints with the other moving joints (fingers) played back.
 
     Returns
     -------
@@ -237,7 +276,7 @@ def match_speech(
     Matcher : the same for many recordings, with the database and models loaded once.
     """
     # checked before the database is opened (Matcher.match checks again, for its own callers)
-    _check_options(engine, fps, seed)
+    _check_options(engine, fps, seed, decode)
     db = locate_database(db)
     _check_match_outputs(out, trace, speech=speech, transcript=transcript, db=db)
     out = check_writable(out)
@@ -257,6 +296,7 @@ def match_speech(
             trace=trace,
             warn=warn,
             speaker=speaker,
+            decode=decode,
         )
 
 
@@ -275,9 +315,11 @@ def _check_match_outputs(
     )
 
 
-def _check_options(engine: str, fps: float, seed: int) -> None:
+def _check_options(engine: str, fps: float, seed: int, decode: str = DEFAULT_DECODE) -> None:
     if engine not in ENGINES:
         raise InputError(f"unknown engine {engine!r}", hint=f"use {' or '.join(ENGINES)}")
+    if decode not in DECODE_MODES:
+        raise InputError(f"unknown decode mode {decode!r}", hint=f"use {', '.join(DECODE_MODES)}")
     check_range(fps, "fps", *FPS_RANGE, unit=" frames per second")
     check_seed(seed)
 
@@ -307,7 +349,7 @@ class Matcher:
         self._tables: dict[int | None, SearchTables] = {}  # by speaker (None: all of them)
         self._tokenizer: AudioTokenizer | None = None
         self._embedder: SentenceEmbedder | None = None
-        self._model = None  # the VQ-VAE, loaded (with torch) at the first decode
+        self._model = None  # the VQ-VAE decoder (numpy), loaded at the first decode
 
     def close(self) -> None:
         """Close the database file."""
@@ -334,10 +376,11 @@ class Matcher:
         trace: str | os.PathLike[str] | None = None,
         warn: Callable[[str], None] | None = None,
         speaker: int | None = None,
+        decode: str = DEFAULT_DECODE,
     ) -> MatchReport:
         """Generate gestures for one recording; the arguments are those of :func:`match_speech`."""
         warn = warn or (lambda msg: log.warning(msg))
-        _check_options(engine, fps, seed)
+        _check_options(engine, fps, seed, decode)
         if speaker is not None:  # before any work: an unknown speaker lists the known ones
             speaker = self.database.check_speaker(speaker)
         _check_match_outputs(
@@ -393,7 +436,7 @@ class Matcher:
         )
         seconds["search"] = time.perf_counter() - t1
         t1 = time.perf_counter()
-        if self._model is None:
+        if self._model is None and decode != "frames":  # playback needs no decoder
             self._model = load_vqvae(database)
         motion = decode_motion(
             database,
@@ -402,6 +445,8 @@ class Matcher:
             fps=fps,
             model=self._model,
             template=database.speaker_template(speaker),
+            mode=decode,
+            positions=np.array([step.position for step in result.steps], dtype=np.int64),
         )
         write_bvh(out, motion)
         seconds["decode"] = time.perf_counter() - t1
@@ -418,10 +463,17 @@ class Matcher:
         )
         if trace is not None:
             flags = {"audio": use_audio, "text": words is not None, "phase": use_phase}
+            switches = None
+            if decode != "vqvae":
+                switches = _switch_times(database, result, duration=duration, decode=decode)
             with atomic_text(trace) as fh:
-                json.dump(_trace(report, database, seed, flags, engine, speaker), fh, indent=1)
+                trace_json = _trace(
+                    report, database, seed, flags, engine, speaker, decode, switches
+                )
+                json.dump(trace_json, fh, indent=1)
                 fh.write("\n")
         seconds["total"] = time.perf_counter() - t0
+        log.info("seconds: %s", ", ".join(f"{k} {v:.3f}" for k, v in seconds.items()))
         return report
 
 
@@ -492,6 +544,7 @@ def match_many(
     on_done: Callable[[RecordingResult | RecordingFailure], None] | None = None,
     warn: Callable[[str], None] | None = None,
     speaker: int | None = None,
+    decode: str = DEFAULT_DECODE,
 ) -> MatchManyReport:
     """Generate gestures for many recordings, with the database and models loaded once.
 
@@ -505,7 +558,7 @@ def match_many(
         The recordings; no two may have the same stem (they would write the same output).
     out_dir : path
         Where ``<stem>.bvh`` (and ``<stem>.trace.json`` with ``traces``) go; made if missing.
-    db, seed, use_audio, use_text, use_phase, engine, fps, warn, speaker
+    db, seed, use_audio, use_text, use_phase, engine, fps, warn, speaker, decode
         As for :func:`match_speech`.
     traces : bool
         Also write each recording's trace, ``out_dir/<stem>.trace.json``.
@@ -527,7 +580,7 @@ def match_many(
         stem, an output that is an input (a recording, a transcript, the database) or cannot
         be written, a database that cannot be opened, and a speaker it does not hold.
     """
-    _check_options(engine, fps, seed)
+    _check_options(engine, fps, seed, decode)
     recordings = [Path(p) for p in speech]
     out_dir = Path(out_dir)
     stems: dict[str, Path] = {}
@@ -568,6 +621,7 @@ def match_many(
                     trace=out_dir / f"{path.stem}{TRACE_SUFFIX}" if traces else None,
                     warn=warn,
                     speaker=speaker,
+                    decode=decode,
                 )
             except QpgError as exc:
                 outcome = RecordingFailure(path, words, exc, str(exc))

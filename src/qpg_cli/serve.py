@@ -47,7 +47,14 @@ from typing import Any
 
 import numpy as np
 
-from .constants import DEFAULT_ENGINE, ENGINES, FEATURE_FPS, FPS_RANGE
+from .constants import (
+    DECODE_MODES,
+    DEFAULT_DECODE,
+    DEFAULT_ENGINE,
+    ENGINES,
+    FEATURE_FPS,
+    FPS_RANGE,
+)
 from .errors import MAX_SEED, InputError, QpgError, check_range, check_seed
 
 try:  # the ``serve`` extra; FastAPI reads the handlers' annotations, so these are module names
@@ -170,6 +177,13 @@ def _engine(name: str, text: str) -> str:
     return value
 
 
+def _decode(name: str, text: str) -> str:
+    value = text.strip()
+    if value not in DECODE_MODES:
+        raise _bad(f"{name} must be one of {', '.join(DECODE_MODES)}, not {text!r}")
+    return value
+
+
 def _speaker(name: str, text: str) -> int:
     # whether the database has that speaker is the matcher's check, with the CLI's line
     try:
@@ -187,6 +201,7 @@ MATCH_OPTIONS: dict[str, tuple[Callable[[str, str], Any], str, Any]] = {
     "no_text": (lambda n, t: not _flag(n, t), "use_text", True),
     "no_phase": (lambda n, t: not _flag(n, t), "use_phase", True),
     "engine": (_engine, "engine", DEFAULT_ENGINE),
+    "decode": (_decode, "decode", DEFAULT_DECODE),
     "speaker": (_speaker, "speaker", None),
 }
 
@@ -533,8 +548,13 @@ class MatchWorker:
             voice *= 0.5 + 0.5 * np.sin(2 * np.pi * 3.0 * t) ** 2
             sf.write(folder / "warm.wav", voice.astype(np.float32), SAMPLE_RATE, subtype="PCM_16")
             (folder / "warm.tsv").write_text("0.2\t0.8\thello\n1.0\t1.6\tworld\n")
+            # hybrid: loads the VQ-VAE decoder too (frames, the default, would not need it)
             self._matcher.match(
-                folder / "warm.wav", folder / "warm.tsv", out=folder / "warm.bvh", warn=_quiet
+                folder / "warm.wav",
+                folder / "warm.tsv",
+                out=folder / "warm.bvh",
+                warn=_quiet,
+                decode="hybrid",
             )
 
     @contextlib.contextmanager
@@ -683,6 +703,11 @@ def _match_body(fps_range: tuple[float, float]) -> dict:
                         "no_text": {"type": "boolean", "default": False},
                         "no_phase": {"type": "boolean", "default": False},
                         "engine": {"type": "string", "enum": ["fast", "reference"]},
+                        "decode": {
+                            "type": "string",
+                            "enum": list(DECODE_MODES),
+                            "default": DEFAULT_DECODE,
+                        },
                     },
                 }
             }

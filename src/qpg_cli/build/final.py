@@ -9,6 +9,7 @@ one (docs/method.md §8.1, docs/db-format.md).
 from __future__ import annotations
 
 import json
+import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,10 +20,21 @@ import numpy as np
 from .. import __version__
 from ..atomic import atomic_path
 from ..bvh import BvhMotion, Skeleton, format_hierarchy, read_bvh
+from ..constants import FRAMES_PER_CODE
 from ..corpus import Take
 from ..database import SCHEMA_VERSION, open_database
-from ..features import FEATURE_FPS
+from ..features import (
+    FEATURE_FPS,
+    UPPER_BODY_JOINTS,
+    _resample_plan,
+    local_rotations,
+    motion_fps,
+    normalization_stats,
+    resample_rotations,
+)
+from ..inertialize import continuous_euler
 from ..inspect import bvh_summary
+from ..rotations import EULER_ORDERS, euler_to_matrix, matrix_to_euler
 from ..search import CODES_PER_STEP, SymbolIndex, candidate_windows
 from ..tokens.windows import windows_pack
 from .scratch import Layers, Scratch
@@ -118,6 +130,7 @@ def write_final(
             _write_skeleton(out, template, source=first_train.stem)
             out["skeleton"].create_dataset("speakers", data=speakers)
             out["skeleton"].create_dataset("offsets", data=offsets)
+            _write_motion(out, h5, ordered, tables, template, config, warn=warn)
         # Validate before the rename: a database that does not open is never left behind.
         with open_database(tmp):
             pass
@@ -249,3 +262,199 @@ def _write_skeleton(out: h5py.File, template: BvhMotion, *, source: str) -> None
     group.create_dataset("rest", data=template.values[0].astype(np.float32))
     group.attrs["frame_time"] = 1.0 / FEATURE_FPS
     group.attrs["source"] = source
+
+
+# /motion: the searchable takes' motion for playback ---------------------------------------------
+
+#: A joint is stored for playback when one of its rotation channels has a standard deviation
+#: over this (degrees) across the searchable takes' frames: the count of "moving channels" of
+#: docs/metrics.md uses the same 0.01°.
+MOVING_STD_DEG = 0.01
+#: Rows per chunk of ``/motion/frames``: a step's 32 frames touch one or two chunks, and the
+#: sample that :func:`~qpg_cli.database.open_database` checks reads 64 of them.
+MOTION_CHUNK_ROWS = 64
+
+
+def _write_motion(
+    out: h5py.File,
+    h5: Layers,
+    ordered: list[tuple[str, Take]],
+    tables: _CodeTables,
+    template: BvhMotion,
+    config: dict,
+    *,
+    warn: Callable[[str], None],
+) -> None:
+    """``/motion``: every moving joint's rotation channels over the searchable takes, at 60 fps,
+    row ``8p + k`` being frame ``k`` of searchable code ``p`` (docs/db-format.md).
+
+    The values are the corpus's channel values as read (float32 degrees, exactly what the BVH
+    holds), so that playback of one contiguous run gives back the take's frames; rounding them
+    to 0.01° would triple the motion's jerk (docs/db-format.md). Each training take is read once:
+    its candidate channels (every non-root joint with three rotations) go to a temporary
+    memory-mapped file, whose standard deviations then choose the joints that are stored.
+    """
+    skeleton = template.skeleton
+    joints = [j.name for j in skeleton.joints if j.parent >= 0 and j.rotation_order in EULER_ORDERS]
+    n_rows = FRAMES_PER_CODE * len(tables.train_codes)
+    train = [index for index, (split, _) in enumerate(ordered) if split == "train"]
+    compat = bool(config.get("compat_euler", False))
+    with tempfile.TemporaryDirectory(prefix="qpg-motion-") as folder:
+        work = np.lib.format.open_memmap(
+            Path(folder) / "motion.npy",
+            mode="w+",
+            dtype=np.float32,
+            shape=(n_rows, 3 * len(joints)),
+        )
+        for index in train:
+            take = ordered[index][1]
+            rows = FRAMES_PER_CODE * int(tables.n_codes[index])
+            first = FRAMES_PER_CODE * int(tables.db_start[index])
+            values = take_motion(
+                read_bvh(take.bvh),
+                template,
+                joints,
+                start=_crop_start(take),
+                n_frames=rows,
+                source=str(take.bvh),
+                warn=warn,
+            )
+            if not compat:
+                features = h5[f"work/features/{index}"]
+                _check_alignment(values, features, template.skeleton, joints, take)
+            work[first : first + rows] = values
+        _, std = normalization_stats(
+            (work[start : start + 65536] for start in range(0, n_rows, 65536)), min_std=0.0
+        )
+        moving = [k for k in range(len(joints)) if std[3 * k : 3 * k + 3].max() > MOVING_STD_DEG]
+        columns = np.array([3 * k + c for k in moving for c in range(3)], dtype=np.int64)
+        group = out.create_group("motion")
+        group.attrs["moving_std_deg"] = MOVING_STD_DEG
+        names = [joints[k] for k in moving]
+        group.create_dataset("joints", data=np.array(names, dtype=h5py.string_dtype()))
+        channels = [int(c) for name in names for c in skeleton.rotation_columns(name)]
+        group.create_dataset("channels", data=np.array(channels, dtype=np.int64))
+        frames = group.create_dataset(
+            "frames",
+            shape=(n_rows, len(columns)),
+            dtype=np.float32,
+            chunks=(MOTION_CHUNK_ROWS, len(columns)) if n_rows and len(columns) else None,
+            compression="gzip" if n_rows and len(columns) else None,
+            shuffle=bool(n_rows and len(columns)),
+        )
+        if len(columns):
+            step = MOTION_CHUNK_ROWS * 256
+            for start in range(0, n_rows, step):
+                frames[start : start + step] = work[start : start + step][:, columns]
+        del work
+
+
+def _crop_start(take: Take) -> int:
+    """The first 60-fps frame of a take that the database uses (its span's start), as the
+    features stage crops it."""
+    return int(round(take.span[0] * FEATURE_FPS)) if take.span is not None else 0
+
+
+def take_motion(
+    motion: BvhMotion,
+    template: BvhMotion,
+    joints: list[str],
+    *,
+    start: int,
+    n_frames: int,
+    source: str,
+    warn: Callable[[str], None],
+) -> np.ndarray:
+    """The rotation channels of ``joints`` in a take, at 60 fps, as the template declares them.
+
+    Frames are taken at 60 fps as the features are (every second frame of a 120 fps take:
+    :func:`~qpg_cli.features.resample_rotations`' plan), from frame ``start`` on. Where the
+    plan keeps source frames the values are the file's own; where it interpolates (rates that
+    are not a multiple of 60), the rotations are interpolated and written as continuous Euler
+    angles. A joint the take lacks stays at the template's rest values, and one whose channels
+    are declared in another order is converted to the template's order (both with a warning).
+
+    Parameters
+    ----------
+    motion : BvhMotion
+        The take.
+    template : BvhMotion
+        The database's skeleton, with its rest values as first frame.
+    joints : list of str
+        Joints of ``template``, each with three rotation channels.
+    start, n_frames : int
+        The 60-fps frames wanted: ``start .. start + n_frames - 1``.
+    source : str
+        The take's file, to name it in warnings and errors.
+
+    Returns
+    -------
+    np.ndarray, shape (n_frames, 3 · len(joints)), float32
+    """
+    skeleton = motion.skeleton
+    fps = motion_fps(motion)
+    i0, _, w = _resample_plan(motion.num_frames, src_fps=fps, dst_fps=FEATURE_FPS)
+    keep = slice(start, start + n_frames)
+    if len(i0[keep]) < n_frames:
+        raise ValueError(f"{source}: {len(i0)} frames at 60 fps, {start + n_frames} used")
+    kept = i0[keep]
+    interpolate = bool(np.any(w[keep] > 0))
+    values = np.asarray(motion.values, dtype=np.float32)
+    rest = np.asarray(template.values[0], dtype=np.float32)
+    out = np.empty((n_frames, 3 * len(joints)), dtype=np.float32)
+    rotations: np.ndarray | None = None
+    missing, converted = [], []
+    for k, name in enumerate(joints):
+        order = template.skeleton.joints[template.skeleton.index(name)].rotation_order
+        if name not in skeleton.names:
+            out[:, 3 * k : 3 * k + 3] = rest[template.skeleton.rotation_columns(name)]
+            missing.append(name)
+            continue
+        own = skeleton.joints[skeleton.index(name)].rotation_order
+        cols = skeleton.rotation_columns(name)
+        if own == order and not interpolate:
+            out[:, 3 * k : 3 * k + 3] = values[kept][:, cols]
+            continue
+        if rotations is None:
+            rotations = local_rotations(motion)
+        mats = rotations[:, skeleton.index(name)]
+        if interpolate:
+            mats = resample_rotations(mats[:, None], src_fps=fps, dst_fps=FEATURE_FPS)[keep, 0]
+        else:
+            mats = mats[kept]
+        anchor = values[kept[0], cols] if own == order else None
+        out[:, 3 * k : 3 * k + 3] = continuous_euler(matrix_to_euler(mats, order), start=anchor)
+        if own != order:
+            converted.append(name)
+    if missing:
+        warn(f"{source}: lacks joint(s) {', '.join(missing)}; their stored motion is the rest pose")
+    if converted:
+        warn(
+            f"{source}: joint(s) {', '.join(converted)} declare their rotations in another order "
+            "than the database's skeleton; converted"
+        )
+    return out
+
+
+def _check_alignment(
+    values: np.ndarray, features: h5py.Dataset, template: Skeleton, joints: list[str], take: Take
+) -> None:
+    """The stored motion of a take must be the frames its features (and codes) were made of: the
+    first and last frame's rotations of the 15 feature joints are compared with the features
+    stage's. A mismatch is a bug of the build, not of the corpus."""
+    n = len(values)
+    if not n:
+        return
+    for row in (0, n - 1):
+        stored = features[row].reshape(len(UPPER_BODY_JOINTS), 3, 3).astype(np.float64)
+        for slot, name in enumerate(UPPER_BODY_JOINTS):
+            if name not in joints:
+                continue
+            k = joints.index(name)
+            order = template.joints[template.index(name)].rotation_order
+            mat = euler_to_matrix(values[row, 3 * k : 3 * k + 3].astype(np.float64), order)
+            if np.abs(mat - stored[slot]).max() > 1e-4:
+                raise RuntimeError(
+                    f"{take.stem}: the stored motion of {name} at frame {row} is not the frame "
+                    "the features were made of"
+                )
