@@ -1,7 +1,11 @@
-"""Time ``qpg build-db``'s feature extraction and a training epoch of each preset.
+"""Time ``qpg build-db``'s feature extraction and a training epoch of each preset; with
+``--hours``, the peak memory and wall time of whole builds against the corpus size.
 
 Usage: .venv/bin/python bench/bench_build.py [--quick] [--takes 3] [--seconds 60]
-       [--presets tiny,cpu,paper] [--hours 1]
+       [--presets tiny,cpu,paper] [--epoch-hours 1]
+       .venv/bin/python bench/bench_build.py --hours 0.25,0.5,1,2 [--presets cpu]
+       [--work DIR] [--src DIR] [--repeat 1] [--epochs N]
+       .venv/bin/python bench/bench_build.py --per-speaker DB CORPUS
 
 Writes a demo corpus (2 speakers × ``--takes`` takes of ``--seconds``) to a temporary folder, then:
 
@@ -24,13 +28,35 @@ Writes a demo corpus (2 speakers × ``--takes`` takes of ``--seconds``) to a tem
 
 ``--quick`` uses 2 takes per speaker of 30 s, one run, fewer steps, presets tiny and cpu (about a
 minute).
+
+3. **Whole builds** (``--hours H1,H2,...``, instead of 1, 2 and 4): for each preset (default cpu)
+   and corpus size, ``build_database`` in a fresh process on H hours of 60-s demo takes (three
+   speakers, the demo corpus's own split; the largest corpus is written once, under ``--work``
+   or a temporary folder, and the smaller ones are links to its first takes per speaker, the
+   takes ``qpg demo-corpus`` would write for that size). Per stage and for the final write: wall
+   seconds and peak resident memory (``VmHWM`` of the build process, reset before each step
+   through ``/proc/self/clear_refs``; the feature worker processes' own peak apart). Then per
+   preset the growth of the peak per hour of corpus (least squares over the sizes) and the
+   extrapolation to 76 h (all of BEAT) and to a 4-h speaker. ``--src DIR`` puts another source
+   tree first on the child's path (e.g. a checkout of an earlier commit), so that two versions
+   can be measured side by side in one run; ``--repeat N`` builds each row N times (best wall
+   time, highest peak); ``--epochs N`` overrides the preset's epochs (the memory does not depend
+   on them, so large sizes can be measured quickly; the wall times are then not a build's).
+4. **One speaker, two ways** (``--per-speaker DB CORPUS``, instead of 1 to 3): for each speaker
+   of DB (built from CORPUS), a database of that speaker alone on DB's models
+   (``build_database(models_from=DB, speakers=[s])``): its size and build time, and the search
+   of a held-out take of that speaker in DB with ``speaker=s`` and in the small database
+   (loading the tables, the first search, the best of 3 warm ones), and whether both chose the
+   same codes.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -45,6 +71,7 @@ from qpg_cli.build import PRESETS, Preset
 from qpg_cli.bvh import read_bvh
 from qpg_cli.constants import FRAMES_PER_CODE
 from qpg_cli.demo_corpus import write_demo_corpus
+from qpg_cli.demo_corpus.plan import demo_takes
 from qpg_cli.features import (
     FEATURE_FPS,
     hand_speed,
@@ -296,19 +323,336 @@ def bench_training(
     print("  width: VQ-VAE channels, PAE window (frames); training = epoch x the preset's epochs")
 
 
+# ----------------------------------------------------------------------------------------------
+# 3. Whole builds against the corpus size
+
+#: Speakers of the whole-build corpora (takes of 60 s spread over them).
+BUILD_SPEAKERS = 3
+#: The stages timed, in the order they run, then the final write.
+STEPS = ("features", "vqvae", "phase", "audio", "text", "final")
+
+#: Runs in a fresh interpreter: one build, each stage and the final write timed, with its peak
+#: resident memory (VmHWM reset before each through /proc/self/clear_refs). Prints one JSON line.
+#: The feature workers' peak is that of the largest child (RUSAGE_CHILDREN, after they exit).
+CHILD = r"""
+import json, os, resource, sys, time
+from qpg_cli.build import api, stages
+
+def status(key):
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith(key + ":"):
+                return int(line.split()[1]) * 1024
+    return 0
+
+def reset():
+    with open("/proc/self/clear_refs", "w") as fh:
+        fh.write("5")
+
+steps = {}
+
+def timed(name, fn):
+    def run(*args, **kwargs):
+        reset()
+        t0 = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            steps[name] = {"seconds": time.perf_counter() - t0, "peak": status("VmHWM"),
+                           "after": status("VmRSS")}
+    return run
+
+for name, fn in list(stages._STAGE_FUNCTIONS.items()):
+    stages._STAGE_FUNCTIONS[name] = timed(name, fn)
+api.write_final = timed("final", api.write_final)
+corpus, out, preset, epochs = sys.argv[1:5]
+started = status("VmRSS")
+t0 = time.perf_counter()
+api.build_database(corpus, out=out, preset=preset, epochs=int(epochs) if epochs else None,
+                   progress=False, warn=lambda m: None)
+total = time.perf_counter() - t0
+# (ru_maxrss follows the resets: the build's peak is its steps' highest)
+print(json.dumps({
+    "steps": steps, "seconds": total, "base": started,
+    "peak": max([status("VmHWM")] + [step["peak"] for step in steps.values()]),
+    "workers": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024,
+    "db_bytes": os.path.getsize(out),
+}))
+"""
+
+
+def takes_per_speaker(hours: float) -> int:
+    """Takes of 60 s per speaker for ``hours`` of corpus over :data:`BUILD_SPEAKERS`."""
+    return max(3, math.ceil(hours * 3600 / TAKE_SECONDS / BUILD_SPEAKERS))
+
+
+def build_corpus(work: Path, hours: list[float]) -> Path:
+    """The largest corpus, written once into ``work/full`` (kept between runs)."""
+    full = work / "full"
+    takes = takes_per_speaker(max(hours))
+    written = [int(p.name.rsplit("-", 1)[1]) for p in full.glob(".complete-*")]
+    if not any(n >= takes for n in written):  # a larger corpus written earlier also serves
+        done = full / f".complete-{takes}"
+        t0 = time.perf_counter()
+        write_demo_corpus(full, speakers=BUILD_SPEAKERS, takes=takes, seconds=TAKE_SECONDS)
+        for old in full.glob(".complete-*"):
+            old.unlink()
+        done.touch()
+        print(f"wrote {BUILD_SPEAKERS} x {takes} demo takes in {time.perf_counter() - t0:.0f} s")
+    return full
+
+
+def subset(full: Path, work: Path, hours: float) -> tuple[Path, int]:
+    """Links to the takes ``write_demo_corpus(takes=k)`` writes for ``hours``: (folder, takes)."""
+    k = takes_per_speaker(hours)
+    folder = work / f"h{hours:g}"
+    numbers = {number for number, _ in demo_takes(k)}
+    count = 0
+    for speaker_dir in sorted(p for p in full.iterdir() if p.is_dir()):
+        (folder / speaker_dir.name).mkdir(parents=True, exist_ok=True)
+        for path in sorted(speaker_dir.iterdir()):
+            number = int(path.stem.split("_")[3])
+            if number not in numbers:
+                continue
+            link = folder / speaker_dir.name / path.name
+            if not link.exists():
+                link.symlink_to(path)
+            count += path.suffix == ".bvh"
+    return folder, count
+
+
+def run_build(corpus: Path, out: Path, preset: str, src: str | None, epochs: int | None) -> dict:
+    env = dict(os.environ)
+    if src:
+        env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
+    for leftover in (out, out.with_name(out.name + ".lock")):
+        leftover.unlink(missing_ok=True)
+    result = subprocess.run(
+        [sys.executable, "-c", CHILD, str(corpus), str(out), preset, str(epochs or "")],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
+    if result.returncode != 0:
+        raise SystemExit(f"build of {corpus} failed:\n{result.stderr[-3000:]}")
+    row = json.loads(result.stdout.strip().splitlines()[-1])
+    out.unlink()
+    return row
+
+
+def fit_line(xs: list[float], ys: list[float]) -> tuple[float, float]:
+    """Least-squares (intercept, slope); a single point gives slope 0."""
+    if len(xs) < 2:
+        return ys[0], 0.0
+    slope, intercept = np.polyfit(xs, ys, 1)
+    return float(intercept), float(slope)
+
+
+def bench_whole_builds(
+    hours: list[float],
+    presets: list[str],
+    *,
+    work: Path,
+    src: str | None,
+    repeat: int,
+    epochs: int | None,
+) -> None:
+    full = build_corpus(work, hours)
+    gb = 1e9
+    label = f" (source {src})" if src else ""
+    if epochs is not None:  # memory does not depend on the epochs: a quicker look at big sizes
+        label += (
+            f", --epochs {epochs} (the PAE {max(1, epochs // 2)}): wall times are not a build's"
+        )
+    print(f"whole builds, {BUILD_SPEAKERS} speakers of 60-s demo takes{label}:")
+    head = " ".join(f"{step:>14}" for step in STEPS)
+    print(
+        f"{'preset':>6} {'hours':>5} {'takes':>5} {head} {'total':>7} {'peak GB':>7} "
+        f"{'workers':>7} {'db MB':>6} {'load':>9}"
+    )
+    print(f"{'':>6} {'':>5} {'':>5} " + " ".join(f"{'s':>6} {'GB':>7}" for _ in STEPS))
+    for preset in presets:
+        sizes, peaks, walls = [], [], []
+        for h in sorted(hours):
+            corpus, n_takes = subset(full, work, h)
+            load_before = os.getloadavg()[0]
+            rows = [
+                run_build(corpus, work / f"{preset}-{h:g}.h5", preset, src, epochs)
+                for _ in range(repeat)
+            ]
+            load_after = os.getloadavg()[0]
+            best = min(rows, key=lambda r: r["seconds"])
+            peak = max(r["peak"] for r in rows)
+            cells = " ".join(
+                f"{best['steps'][step]['seconds']:6.0f} {best['steps'][step]['peak'] / gb:7.2f}"
+                if step in best["steps"]
+                else f"{'-':>6} {'-':>7}"
+                for step in STEPS
+            )
+            print(
+                f"{preset:>6} {h:5.2f} {n_takes:5d} {cells} {best['seconds']:7.0f} "
+                f"{peak / gb:7.2f} {max(r['workers'] for r in rows) / gb:7.2f} "
+                f"{best['db_bytes'] / 1e6:6.1f} {load_before:4.1f}-{load_after:<4.1f}",
+                flush=True,
+            )
+            sizes.append(h)
+            peaks.append(peak / gb)
+            walls.append(best["seconds"])
+        base, per_hour = fit_line(sizes, peaks)
+        wall0, wall_per_hour = fit_line(sizes, walls)
+        print(
+            f"{preset:>6} peak memory: {base:.2f} GB + {per_hour:.3f} GB per hour of corpus "
+            f"(least squares) -> 76 h: {base + 76 * per_hour:.1f} GB; wall: "
+            f"{wall_per_hour:.0f} s per hour -> a 4-h speaker "
+            f"{(wall0 + 4 * wall_per_hour) / 60:.0f} min, 76 h "
+            f"{(wall0 + 76 * wall_per_hour) / 3600:.1f} h (linear; training epochs scale so)"
+        )
+        if len(sizes) >= 3:  # the stroke tokenizer's sample and other caps fill up early
+            last = (peaks[-1] - peaks[-2]) / (sizes[-1] - sizes[-2])
+            print(
+                f"{preset:>6} between the two largest sizes: {last:.3f} GB per hour -> 76 h: "
+                f"{peaks[-1] + (76 - sizes[-1]) * last:.1f} GB"
+            )
+
+
+# ----------------------------------------------------------------------------------------------
+# 4. One database of all speakers, or one per speaker on its models
+
+
+def bench_per_speaker(db_path: Path, corpus: Path, *, work: Path, repeat: int) -> None:
+    """Both ways of searching one speaker: the database of all speakers with ``--speaker``, and
+    a database of that speaker built with ``--models-from``: sizes, build time, search time of
+    a held-out take (first search, and best of ``repeat`` warm ones), and whether the codes are
+    the same."""
+    from qpg_cli.build import build_database
+    from qpg_cli.database import open_database
+    from qpg_cli.match import load_search_tables, speech_query
+    from qpg_cli.search import search_codes
+    from qpg_cli.text import SentenceEmbedder
+    from qpg_cli.transcript import read_transcript
+
+    with open_database(db_path) as db:
+        speakers = list(db.speakers)
+        held_out = {}
+        for take in db.takes:
+            if take.split == "test":
+                held_out.setdefault(take.speaker, take.stem)
+    print(f"one database of all speakers ({db_path}, {db_path.stat().st_size / 1e6:.1f} MB) or one")
+    print("per speaker on its models (build-db --models-from); search of a held-out test take:")
+    print(
+        f"{'speaker':>7} {'way':>12} {'db MB':>6} {'build s':>7} {'codes':>6} {'tables s':>8} "
+        f"{'first s':>7} {'warm s':>7} {'same codes':>10}"
+    )
+    embedder = SentenceEmbedder()
+    for speaker in speakers:
+        stem = held_out.get(speaker)
+        small = work / f"speaker-{speaker}.h5"
+        t0 = time.perf_counter()
+        build_database(
+            corpus,
+            out=small,
+            speakers=[speaker],
+            models_from=db_path,
+            progress=False,
+            warn=lambda m: None,
+        )
+        built = time.perf_counter() - t0
+        wav_path = next(corpus.glob(f"*/{stem}.wav"))
+        wav = load_audio(wav_path, sr=SAMPLE_RATE)
+        words = read_transcript(wav_path.with_suffix(".TextGrid"))
+        codes = {}
+        for way, path, build_s in (
+            ("all, --speaker", db_path, None),
+            ("own database", small, built),
+        ):
+            with open_database(path) as db:
+                query = speech_query(db, wav, words, embedder=embedder)
+                t0 = time.perf_counter()
+                tables = load_search_tables(db, speaker)
+                prepare = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                result = search_codes(tables, query, seed=0)
+                first = time.perf_counter() - t0
+                warm = math.inf
+                for _ in range(repeat):
+                    t0 = time.perf_counter()
+                    search_codes(tables, query, seed=0)
+                    warm = min(warm, time.perf_counter() - t0)
+                codes[way] = np.asarray(result.codes)
+                n_codes = len(db.codes)
+            same = "" if way.startswith("all") else str(np.array_equal(*codes.values()))
+            print(
+                f"{speaker:7d} {way:>12} {path.stat().st_size / 1e6:6.1f} "
+                f"{'-' if build_s is None else f'{build_s:.0f}':>7} {n_codes:6d} {prepare:8.3f} "
+                f"{first:7.3f} {warm:7.3f} {same:>10}",
+                flush=True,
+            )
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="a smaller corpus, fewer steps")
     parser.add_argument("--takes", type=int, help="takes per speaker [3; 2 if --quick]")
     parser.add_argument("--seconds", type=float, help="seconds per take [60; 30 if --quick]")
     parser.add_argument("--presets", help="presets to train [tiny,cpu,paper; tiny,cpu if --quick]")
-    parser.add_argument("--hours", type=float, default=1.0, help="corpus size of an epoch [1]")
+    parser.add_argument(
+        "--epoch-hours", type=float, default=1.0, help="corpus size of an epoch in part 2 [1]"
+    )
+    parser.add_argument(
+        "--hours", help="whole builds at these corpus sizes, e.g. 0.25,0.5,1,2 (part 3 only)"
+    )
+    parser.add_argument("--work", type=Path, help="keep the whole-build corpora here")
+    parser.add_argument("--src", help="a source tree to put first on the builds' path")
+    parser.add_argument("--repeat", type=int, default=1, help="builds per whole-build row [1]")
+    parser.add_argument("--epochs", type=int, help="whole builds: override the preset's epochs")
+    parser.add_argument(
+        "--per-speaker",
+        nargs=2,
+        type=Path,
+        metavar=("DB", "CORPUS"),
+        help="part 4 only: DB's speakers searched in DB and in their own --models-from databases",
+    )
     args = parser.parse_args()
-    names = args.presets or ("tiny,cpu" if args.quick else "tiny,cpu,paper")
-    presets = [p.strip() for p in names.split(",") if p.strip()]
+    if args.per_speaker:
+        print(f"{os.cpu_count()} CPU(s), load average {os.getloadavg()[0]:.2f}")
+        with tempfile.TemporaryDirectory(prefix="qpg-bench-speakers-") as work:
+            db_path, corpus = args.per_speaker
+            bench_per_speaker(db_path, corpus, work=Path(work), repeat=max(args.repeat, 3))
+        print(f"load average at the end {os.getloadavg()[0]:.2f}")
+        return 0
+    default = "cpu" if args.hours else ("tiny,cpu" if args.quick else "tiny,cpu,paper")
+    presets = [p.strip() for p in (args.presets or default).split(",") if p.strip()]
     unknown = [p for p in presets if p not in PRESETS]
     if unknown:
         parser.error(f"unknown preset(s) {', '.join(unknown)}; choose from {', '.join(PRESETS)}")
+    if args.hours:
+        print(
+            f"{os.cpu_count()} CPU(s), load average {os.getloadavg()[0]:.2f}; "
+            f"torch {torch.__version__}"
+        )
+        hours = [float(h) for h in args.hours.split(",")]
+        if args.work is not None:
+            args.work.mkdir(parents=True, exist_ok=True)
+            bench_whole_builds(
+                hours,
+                presets,
+                work=args.work,
+                src=args.src,
+                repeat=args.repeat,
+                epochs=args.epochs,
+            )
+        else:
+            with tempfile.TemporaryDirectory(prefix="qpg-bench-build-") as work:
+                bench_whole_builds(
+                    hours,
+                    presets,
+                    work=Path(work),
+                    src=args.src,
+                    repeat=args.repeat,
+                    epochs=args.epochs,
+                )
+        print(f"load average at the end {os.getloadavg()[0]:.2f}")
+        return 0
     takes = args.takes or (2 if args.quick else 3)
     seconds = args.seconds or (30.0 if args.quick else 60.0)
     print(
@@ -324,7 +668,7 @@ def main() -> int:
         print()
         feats = bench_features(stems, corpus_s, repeat=1 if args.quick else 2)
     print()
-    bench_training(feats, presets, hours=args.hours, quick=args.quick)
+    bench_training(feats, presets, hours=args.epoch_hours, quick=args.quick)
     print(f"load average at the end {os.getloadavg()[0]:.2f}")
     return 0
 

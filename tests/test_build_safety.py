@@ -2,7 +2,7 @@
 
 A build that fails before any stage finished leaves nothing; a second build of the same database
 is refused while the first runs; a build killed (SIGKILL) or interrupted (SIGINT) after a stage
-finished resumes to the very bytes of an uninterrupted build.
+finished, or inside a training, resumes to the very bytes of an uninterrupted build.
 """
 
 from __future__ import annotations
@@ -45,6 +45,19 @@ def reference(small_corpus: Path, tmp_path_factory: pytest.TempPathFactory) -> b
     """The bytes of an uninterrupted build with :data:`SETTINGS`."""
     out = tmp_path_factory.mktemp("reference") / "db.h5"
     build_database(small_corpus, out=out, preset="tiny", epochs=1, progress=False)
+    return out.read_bytes()
+
+
+#: Settings of the builds interrupted inside the VQ-VAE training: enough epochs to land in it.
+EPOCHS = 20
+LONG = ["--preset", "tiny", "--epochs", str(EPOCHS)]
+
+
+@pytest.fixture(scope="module")
+def reference_long(small_corpus: Path, tmp_path_factory: pytest.TempPathFactory) -> bytes:
+    """The bytes of an uninterrupted build with :data:`LONG`."""
+    out = tmp_path_factory.mktemp("reference-long") / "db.h5"
+    build_database(small_corpus, out=out, preset="tiny", epochs=EPOCHS, progress=False)
     return out.read_bytes()
 
 
@@ -288,3 +301,70 @@ def test_a_build_killed_in_the_features_stage_does_not_lock_out_the_next(tmp_pat
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # raises if anyone still holds it
     finally:
         os.close(fd)
+
+
+def test_ctrl_c_in_the_vqvae_training_resumes_from_its_last_epoch(
+    tmp_path, small_corpus, reference_long, monkeypatch
+):
+    """A real SIGINT in the second epoch: the build stops after that step, keeps epoch 1's
+    checkpoint (model, optimiser, generators), and --resume trains from epoch 2 on, to the
+    bytes of an uninterrupted build."""
+    out = tmp_path / "db.h5"
+    epochs_run: list[int] = []
+    interrupted: list[int] = []
+    step = build_stages._TrainingBar.__call__
+
+    def sigint_in_epoch_2(bar, epoch, step_, n_steps):
+        if bar.label == "vq-vae":
+            if step_ == 1:
+                epochs_run.append(epoch)
+            if epoch == 2 and step_ == 1 and not interrupted:
+                interrupted.append(epoch)
+                signal.raise_signal(signal.SIGINT)  # Ctrl-C: handled at the next safe point
+        step(bar, epoch, step_, n_steps)
+
+    monkeypatch.setattr(build_stages._TrainingBar, "__call__", sigint_in_epoch_2)
+    notes: list[str] = []
+    with pytest.raises(KeyboardInterrupt):
+        build_database(
+            small_corpus, out=out, preset="tiny", epochs=EPOCHS, progress=False, warn=notes.append
+        )
+    scratch = tmp_path / "db.h5.partial"
+    assert notes == [
+        f"{scratch} keeps the finished stage features and the VQ-VAE training up to epoch 1 of "
+        f"{EPOCHS}: the same command with --resume continues"
+    ]
+    assert sorted(p.name for p in scratch.iterdir()) == [
+        "config.json",
+        "features.h5",
+        "vqvae.checkpoint.h5",
+    ]
+    assert epochs_run == [1, 2]
+    epochs_run.clear()
+    build_database(small_corpus, out=out, preset="tiny", epochs=EPOCHS, progress=False, resume=True)
+    assert epochs_run == list(range(2, EPOCHS + 1))
+    assert out.read_bytes() == reference_long
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["db.h5"]
+
+
+def test_a_build_killed_inside_the_vqvae_training_resumes_to_the_same_bytes(
+    tmp_path, small_corpus, reference_long, spawn
+):
+    out = tmp_path / "db.h5"
+    scratch = tmp_path / "db.h5.partial"
+    build = spawn(_command(small_corpus, out, *LONG), tmp_path / "log")
+    checkpoint = scratch / "vqvae.checkpoint.h5"  # written after each epoch, replaced atomically
+    _wait_for(checkpoint.exists, build, "VQ-VAE checkpoint")
+    os.kill(build.pid, signal.SIGKILL)
+    assert build.wait(timeout=WAIT) == -signal.SIGKILL
+    assert not (scratch / "vqvae.h5").exists()  # killed inside the stage
+    resumed = subprocess.run(
+        _command(small_corpus, out, *LONG, "--resume"),
+        capture_output=True,
+        text=True,
+        timeout=WAIT,
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    assert "vq-vae   continues its training after epoch" in resumed.stderr
+    assert out.read_bytes() == reference_long
+    assert _leftovers(tmp_path, out) == ["log"]

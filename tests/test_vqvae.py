@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from qpg_cli.build.presets import PRESETS
 from qpg_cli.errors import CorpusError
 from qpg_cli.models.vqvae import (
     EMACodebook,
@@ -18,19 +19,22 @@ from qpg_cli.models.vqvae import (
     evaluate_vqvae,
     make_windows,
     rotation_error,
+    tie_upsampling,
     train_vqvae,
 )
 
 FREQS = np.array([0.5, 0.9, 1.3, 2.1])  # Hz: a few oscillators shared by every synthetic take
 
 
-def synthetic_take(rng: np.random.Generator, mix: np.ndarray, frames: int) -> np.ndarray:
+def synthetic_take(
+    rng: np.random.Generator, mix: np.ndarray, frames: int, *, noise: float = 0.02
+) -> np.ndarray:
     """Smooth low-dimensional 'motion': random-phase oscillators mixed into 135 channels."""
     t = np.arange(frames)[:, None] / 60.0
     amp = rng.uniform(0.5, 1.5, len(FREQS))
     phase = rng.uniform(0, 2 * np.pi, len(FREQS))
     z = amp * np.sin(2 * np.pi * FREQS * t + phase)
-    noise = 0.02 * rng.standard_normal((frames, mix.shape[1]))
+    noise = noise * rng.standard_normal((frames, mix.shape[1]))
     return (z @ mix + noise).astype(np.float32)
 
 
@@ -53,7 +57,7 @@ def test_shapes_frames_codes_frames(rng, width, depth, downsample):
     recon, indices, losses = model(x)
     assert recon.shape == x.shape
     assert indices.shape == (2, 8) and indices.dtype == torch.int64
-    assert set(losses) == {"recon", "commit", "velocity", "acceleration", "total"}
+    assert set(losses) == {"recon", "commit", "velocity", "acceleration", "jerk", "total"}
     assert all(torch.isfinite(v) for v in losses.values())
     model.eval()
     codes = model.encode(x)
@@ -314,3 +318,123 @@ def test_lazy_windows_equal_the_array_and_train_identically(rng):
     b, _ = train_vqvae(lazy, None, **kw)
     for (ka, va), (_, vb) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
         assert torch.equal(va, vb), ka
+
+
+# -- smooth decoding -----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("mode", ["nearest", "linear"])
+def test_tied_upsampling_decodes_a_repeated_code_to_a_still_pose(rng, mode):
+    model = initialised_model(rng, width=16, depth=2, codebook_size=8)
+    codes = torch.full((1, 40), 3)
+    with torch.no_grad():
+        free = model.decode(codes)[0, 80:240]  # away from the zero-padded ends
+        # a free transposed convolution turns a constant into a ripple of the code's period
+        assert float(free.std(0).max()) > 1e-3
+        tie_upsampling(model, mode=mode)
+        assert float(model.decode(codes)[0, 80:240].std(0).max()) < 1e-5
+        layer = model.decoder.blocks[0][1]
+        ramp = torch.linspace(0.0, 1.0, 32).expand(1, layer.in_channels, 32)
+        bend = float(torch.diff(layer(ramp)[..., 4:-4], n=2).abs().max())
+    # only linear upsampling keeps a ramp straight
+    assert (bend < 1e-5) == (mode == "linear")
+
+
+def test_the_cpu_presets_decoder_adds_no_jerk_to_smooth_motion(rng):
+    """Trained alike with the same seed, the paper's free upsampling decodes smooth motion with
+    several times its jerk (a ripple of the code period); the cpu preset's tied upsampling and
+    jerk term (docs/method.md §2.1, §2.3) do not, and reconstruct it no worse."""
+    cpu = PRESETS["cpu"]
+    assert cpu.vq_upsampling != "free" and cpu.vq_alpha_jerk > 0
+    mix = rng.standard_normal((len(FREQS), 135)) / 2
+    takes = [synthetic_take(rng, mix, 480, noise=0.0) for _ in range(10)]
+    train = make_windows(takes[:8], length=64, stride=16)
+    kwargs = {"width": 32, "depth": 2, "codebook_size": 64, "lr": 3e-3, "betas": (0.9, 0.99)}
+    kwargs.update(batch_size=16, epochs=8, seed=0)
+    free, _ = train_vqvae(train, None, **kwargs)
+    smooth, _ = train_vqvae(
+        train, None, upsampling=cpu.vq_upsampling, alpha_jerk=cpu.vq_alpha_jerk, **kwargs
+    )
+    # the training left the upsampling weights in the tied subspace
+    before = [b[1].weight.detach().clone() for b in smooth.decoder.blocks]
+    tie_upsampling(smooth, mode=cpu.vq_upsampling)
+    for b, w in zip(smooth.decoder.blocks, before, strict=True):
+        torch.testing.assert_close(b[1].weight, w, rtol=0, atol=1e-6)
+
+    def jerk_and_error(model: GestureVQVAE) -> tuple[float, float]:
+        jerks, errors = [], []
+        for take in takes[8:]:
+            decoded = decode_codes(model, encode_sequence(model, take))
+            jerks.append(np.abs(np.diff(decoded[40:-40], n=3, axis=0)).mean())
+            errors.append(np.abs(decoded - take).mean())
+        return float(np.mean(jerks)), float(np.mean(errors))
+
+    truth = float(np.mean([np.abs(np.diff(t[40:-40], n=3, axis=0)).mean() for t in takes[8:]]))
+    free_jerk, free_error = jerk_and_error(free)
+    smooth_jerk, smooth_error = jerk_and_error(smooth)
+    assert free_jerk > 4 * truth  # measured: 6.9x
+    assert smooth_jerk < 3 * truth and smooth_jerk < 0.5 * free_jerk  # measured: 2.2x, 0.32x
+    assert smooth_error <= free_error
+
+
+# -- the numpy decoder of qpg match -------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        {"width": 16, "depth": 1, "codebook_size": 8},
+        {"width": 24, "depth": 3, "dilation_growth": 2, "downsample": 2, "codebook_size": 16},
+        {"width": 32, "depth": 2, "codebook_size": 32, "code_dim": 8, "downsample": 4},
+    ],
+)
+def test_numpy_decoder_equals_the_torch_decoder(rng, config):
+    """The graph of models.vqvae's Decoder (and codebook lookup), read from the stored arrays
+    with sizes from the stored configuration: the same motion up to float32 rounding (measured:
+    at most 2.1e-7 on outputs of magnitude 0.2 to 0.5)."""
+    from qpg_cli.models.vqvae_numpy import NumpyDecoder
+
+    torch.manual_seed(0)
+    model = GestureVQVAE(**config).eval()
+    with torch.no_grad():
+        model.quantizer.codebook.normal_()
+    arrays = {k: v.numpy() for k, v in model.state_dict().items()}
+    decoder = NumpyDecoder(model.config, arrays)
+    assert decoder.frames_per_code == model.frames_per_code
+    for length in (1, 7, 180):
+        codes = rng.integers(0, config["codebook_size"], length)
+        got = decoder.decode(codes)
+        expected = decode_codes(model, codes)
+        assert got.shape == expected.shape == (length * model.frames_per_code, 135)
+        assert got.dtype == np.float32
+        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-5)
+
+
+def test_numpy_decoder_of_a_built_database_equals_the_torch_module(demo_db, rng):
+    from qpg_cli.database import open_database
+    from qpg_cli.decode import load_vqvae
+    from qpg_cli.models.weights import load_module
+
+    with open_database(demo_db) as db:
+        decoder = load_vqvae(db)
+        model = load_module(db.h5["models/vqvae"], GestureVQVAE)
+    codes = rng.integers(0, model.codebook_size, 240)
+    np.testing.assert_allclose(decoder.decode(codes), decode_codes(model, codes), rtol=0, atol=1e-5)
+
+
+def test_numpy_decoder_refuses_arrays_it_cannot_evaluate(rng):
+    from qpg_cli.models.vqvae_numpy import NumpyDecoder
+
+    model = GestureVQVAE(width=8, depth=1, codebook_size=4)
+    arrays = {k: v.numpy() for k, v in model.state_dict().items()}
+    with pytest.raises(ValueError, match="unknown to this decoder"):
+        NumpyDecoder({**model.config, "kernel": 5}, arrays)
+    bad = dict(arrays, **{"decoder.out.weight": np.zeros((135, 8, 5), dtype=np.float32)})
+    with pytest.raises(ValueError, match=r"decoder\.out\.weight.*\(135, 8, 5\)"):
+        NumpyDecoder(model.config, bad)
+    del arrays["decoder.inp.bias"]
+    with pytest.raises(ValueError, match=r"lacks the weights 'decoder\.inp\.bias'"):
+        NumpyDecoder(model.config, arrays)
+    decoder = NumpyDecoder(model.config, {k: v.numpy() for k, v in model.state_dict().items()})
+    with pytest.raises(ValueError, match=r"\[0, 4\)"):
+        decoder.decode(np.array([0, 4]))

@@ -3,11 +3,13 @@
 The build works in the scratch folder ``<db>.partial`` (:mod:`.scratch`), runs the stages
 (:mod:`.stages`) and writes the final file fresh (:mod:`.final`). A build that fails before any
 stage finished removes its scratch folder; otherwise the error says what it kept for
-``--resume``.
+``--resume``. A Ctrl-C stops it at the next safe point (:mod:`.interrupt`). With
+``models_from`` the models of another database are reused (:mod:`.source`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 from collections.abc import Callable
@@ -30,12 +32,15 @@ from ..constants import (
 )
 from ..corpus import Take, corpus_fingerprint, discover_takes, split_takes
 from ..errors import CorpusError, InputError, QpgError, check_seed
-from ..models.training import torch_threads
+from ..inspect import bvh_summary
+from ..models.training import deterministic_cuda, torch_threads
 from ..outputs import check_outputs
 from ..text import MODEL_NAME
 from .final import write_final
-from .presets import PRESETS
+from .interrupt import deferred_interrupt
+from .presets import PRESETS, Preset
 from .scratch import Scratch
+from .source import ModelSource
 from .stages import BuildReport, StageContext, run_stages
 
 log = logging.getLogger("qpg")
@@ -53,7 +58,7 @@ def build_database(
     speakers: list[int] | None = None,
     types: tuple[int, ...] = (0,),
     split: str = DEFAULT_SPLIT_RULE,
-    preset: str = DEFAULT_PRESET,
+    preset: str | None = None,
     epochs: int | None = None,
     audio_tokens: str | None = None,
     device: str = DEFAULT_DEVICE,
@@ -63,6 +68,7 @@ def build_database(
     workers: int | None = None,
     progress: bool = True,
     warn: Callable[[str], None] | None = None,
+    models_from: str | os.PathLike[str] | None = None,
 ) -> BuildReport:
     """Build a gesture database from a corpus folder.
 
@@ -74,28 +80,126 @@ def build_database(
         Database file; default ``db/<corpus folder name>.h5``. Checked for writability first.
     speakers, types : filters on the BEAT names (default: every speaker, type 0 = speech).
     split : {"beat", "qpgesture"} or a split-file path
-    preset : {"tiny", "cpu", "paper"}
+    preset : {"tiny", "cpu", "paper"}, optional
+        Default ``"cpu"``; with ``models_from``, the source's (and none may be given).
     epochs : int, optional
         Overrides the preset's VQ-VAE epochs (the PAE gets half as many, at least 1).
     audio_tokens : {"stroke", "kmeans"}, optional
         Overrides the preset's audio tokenizer (default ``"stroke"``): see
         :mod:`qpg_cli.tokens.stroke` and :mod:`qpg_cli.tokens.kmeans`.
-    device : {"cpu", "cuda"}
+    device : {"cpu", "cuda", "auto"}
+        Where the models train (``"auto"``: CUDA when torch sees a device, else the CPU). CPU
+        builds are byte-identical on any machine (one torch thread); CUDA builds repeat on one
+        GPU and software stack (:func:`~qpg_cli.models.training.deterministic_cuda`) but differ
+        from CPU builds in the last bits of the weights, and so in some codes.
     seed : int
         Seeds every random choice of the build.
     resume : bool
         Reuse the finished stages of an interrupted build with the same settings.
     compat_euler : bool
         Read rotation channels the way the reference did (file columns as ZXY).
+    workers : int, optional
+        Feature worker processes (default: up to 2).
+    progress : bool
+        Show progress bars.
+    warn : callable(str), optional
+        Receives each warning (default: the ``qpg`` logger).
+    models_from : path, optional
+        A database whose VQ-VAE, phase autoencoder, normalisation and audio tokenizer this build
+        reuses instead of training its own (checked: same schema, feature layout and skeleton);
+        only this corpus's takes are encoded and indexed. Recorded in the config as
+        ``models_from`` (path, corpus fingerprint, digest of the models).
 
     Returns
     -------
     BuildReport
     """
     warn = warn or (lambda msg: log.warning(msg))
+    check_seed(seed)
+    if models_from is not None:
+        given = [
+            name
+            for name, value in (
+                ("--preset", preset),
+                ("--epochs", epochs),
+                ("--audio-tokens", audio_tokens),
+            )
+            if value is not None
+        ]
+        if given:
+            raise InputError(
+                f"{given[0]} cannot be given with --models-from: the models, and the settings "
+                "they were trained with, come from that database",
+                hint=f"leave out {' and '.join(given)}",
+            )
+    hyper_parameters = _hyper_parameters(preset, epochs=epochs, audio_tokens=audio_tokens)
+    device = _resolve_device(device)
+    if not Path(corpus).is_dir():  # before check_writable, which creates the output's folder
+        raise CorpusError("is not a folder", path=corpus, hint="give the corpus root folder")
+    out_path = check_writable(out if out is not None else default_output(corpus))
+    corpus = Path(corpus)
+
+    takes = discover_takes(corpus, speakers=speakers, types=types, warn=warn)
+    splits = split_takes(takes, rule=split, warn=warn)
+    # before any training: the database may not be one of the corpus files or the split file
+    check_outputs(
+        {"database": out_path},
+        [("corpus", path) for take in takes for path in (take.bvh, take.wav, take.transcript)]
+        + [("split", split if split not in SPLIT_RULES else None)]
+        + [("--models-from", models_from)],
+    )
+    if not splits.get("train"):
+        raise CorpusError(
+            f"no training takes after the {split!r} split "
+            f"(speakers {speakers or 'all'}, types {list(types)})",
+            path=corpus,
+            hint="check the names and the --split rule, or give a split file",
+        )
+    ordered: list[tuple[str, Take]] = [
+        (part, take) for part in SPLITS for take in splits.get(part, [])
+    ]
+    source = None
+    if models_from is not None:
+        source = ModelSource.open(models_from, compat_euler=compat_euler)
+        try:
+            first_train = next(take for part, take in ordered if part == "train")
+            source.check_skeleton(bvh_summary(first_train.bvh).skeleton, where=first_train.bvh)
+        except BaseException:
+            source.close()
+            raise
+        hyper_parameters = source.preset
+        preset = str(source.db.config.get("preset", "?"))
+    try:
+        return _build(
+            corpus,
+            out_path,
+            ordered,
+            source=source,
+            preset=preset or DEFAULT_PRESET,
+            hyper_parameters=hyper_parameters,
+            split=split,
+            speakers=speakers,
+            types=types,
+            compat_euler=compat_euler,
+            device=device,
+            seed=seed,
+            resume=resume,
+            workers=workers,
+            progress=progress,
+            warn=warn,
+        )
+    finally:
+        if source is not None:
+            source.close()
+
+
+def _hyper_parameters(
+    preset: str | None, *, epochs: int | None, audio_tokens: str | None
+) -> Preset:
+    """The preset's hyper-parameters with the ``--epochs`` and ``--audio-tokens`` overrides."""
+    preset = preset or DEFAULT_PRESET
     if preset not in PRESETS:
         raise InputError(f"unknown preset {preset!r}", hint=f"choose one of {', '.join(PRESETS)}")
-    check_seed(seed)
     hyper_parameters = PRESETS[preset]
     if epochs is not None:
         if epochs < 1:
@@ -109,33 +213,41 @@ def build_database(
                 f"unknown audio tokenizer {audio_tokens!r}", hint=f"use {' or '.join(AUDIO_TOKENS)}"
             )
         hyper_parameters = replace(hyper_parameters, audio_tokens=audio_tokens)
-    if device == "cuda" and not torch.cuda.is_available():
-        raise InputError("--device cuda was asked for but no CUDA device is available")
+    return hyper_parameters
+
+
+def _resolve_device(device: str) -> str:
+    """``cpu`` or ``cuda``: ``auto`` is CUDA when torch sees a device."""
     if device not in DEVICES:
         raise InputError(f"unknown device {device!r}", hint=f"use {' or '.join(DEVICES)}")
-    if not Path(corpus).is_dir():  # before check_writable, which creates the output's folder
-        raise CorpusError("is not a folder", path=corpus, hint="give the corpus root folder")
-    out_path = check_writable(out if out is not None else default_output(corpus))
-    corpus = Path(corpus)
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+        log.info("device   auto: %s", "cuda" if device == "cuda" else "cpu (no CUDA device)")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise InputError("--device cuda was asked for but no CUDA device is available")
+    return device
 
-    takes = discover_takes(corpus, speakers=speakers, types=types, warn=warn)
-    splits = split_takes(takes, rule=split, warn=warn)
-    # before any training: the database may not be one of the corpus files or the split file
-    check_outputs(
-        {"database": out_path},
-        [("corpus", path) for take in takes for path in (take.bvh, take.wav, take.transcript)]
-        + [("split", split if split not in SPLIT_RULES else None)],
-    )
-    if not splits.get("train"):
-        raise CorpusError(
-            f"no training takes after the {split!r} split "
-            f"(speakers {speakers or 'all'}, types {list(types)})",
-            path=corpus,
-            hint="check the names and the --split rule, or give a split file",
-        )
-    ordered: list[tuple[str, Take]] = [
-        (part, take) for part in SPLITS for take in splits.get(part, [])
-    ]
+
+def _build(
+    corpus: Path,
+    out_path: Path,
+    ordered: list[tuple[str, Take]],
+    *,
+    source: ModelSource | None,
+    preset: str,
+    hyper_parameters: Preset,
+    split: str,
+    speakers: list[int] | None,
+    types: tuple[int, ...],
+    compat_euler: bool,
+    device: str,
+    seed: int,
+    resume: bool,
+    workers: int | None,
+    progress: bool,
+    warn: Callable[[str], None],
+) -> BuildReport:
+    """Run the stages in the scratch folder and write the database (after the checks)."""
     config = {
         "preset": preset,
         "hyper_parameters": asdict(hyper_parameters),
@@ -148,13 +260,21 @@ def build_database(
         "frames_per_code": FRAMES_PER_CODE,
         "text_model": MODEL_NAME,
         "fingerprint": corpus_fingerprint([take for _, take in ordered]),
-        "takes": {part: len(splits.get(part, [])) for part in SPLITS},
+        "takes": {part: sum(1 for p, _ in ordered if p == part) for part in SPLITS},
     }
+    if source is not None:
+        config["models_from"] = source.provenance
     report = BuildReport(path=out_path)
     report.takes = dict(config["takes"])
     torch.manual_seed(seed)
-    with torch_threads(1 if device == "cpu" else None, flush_denormal=True):
-        scratch = Scratch(out_path, config, resume=resume)  # takes <db>.lock, or refuses
+    determinism = deterministic_cuda() if device == "cuda" else contextlib.nullcontext()
+    with (
+        torch_threads(1 if device == "cpu" else None, flush_denormal=True),
+        determinism,
+        deferred_interrupt() as stop,
+    ):
+        # the device too: a resumed training must continue on the kind it started on
+        scratch = Scratch(out_path, {**config, "device": device}, resume=resume)  # or refuses
         try:
             run_stages(
                 StageContext(
@@ -168,8 +288,11 @@ def build_database(
                     workers=workers,
                     progress=progress,
                     warn=warn,
+                    stop=stop,
+                    source=source,
                 )
             )
+            stop.check()
             write_final(scratch, out_path, ordered, config, warn=warn)
         except BaseException as exc:
             kept = scratch.abort(interrupted=isinstance(exc, KeyboardInterrupt))

@@ -36,6 +36,9 @@ class Preset:
     stroke_epochs: int = 40
     stroke_max_frames: int = 400_000
     mirror: bool = True
+    # the paper's decoder and loss unless a preset says otherwise (docs/method.md §2.1, §2.3)
+    vq_upsampling: str = "free"  # models.vqvae.UPSAMPLING_BASES, or "free"
+    vq_alpha_jerk: float = 0.0
 
     def vqvae_kwargs(self) -> dict:
         """Keyword arguments of :func:`qpg_cli.models.vqvae.train_vqvae` for this preset."""
@@ -48,6 +51,8 @@ class Preset:
             "betas": self.vq_betas,
             "batch_size": self.vq_batch,
             "epochs": self.vq_epochs,
+            "upsampling": self.vq_upsampling,
+            "alpha_jerk": self.vq_alpha_jerk,
         }
 
     def pae_kwargs(self) -> dict:
@@ -102,6 +107,8 @@ PRESETS: dict[str, Preset] = {
         pae_epochs=4,
         pae_stride=8,
         pae_lr=1e-3,
+        vq_upsampling="linear",  # smooth decoded motion (docs/method.md §2.1, docs/history.md)
+        vq_alpha_jerk=1.0,
     ),
     # The paper's hyper-parameters (docs/method.md §9): a GPU job.
     "paper": Preset(

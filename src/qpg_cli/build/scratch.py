@@ -2,7 +2,9 @@
 
 One HDF5 file per finished stage, written under a temporary name and renamed when complete, so
 that a build killed at any moment can be resumed from its finished stages (:class:`Scratch`);
-:class:`Layers` reads them as one tree. docs/method.md §8.1.
+:class:`Layers` reads them as one tree. A training saves a checkpoint after every epoch
+(``<stage>.checkpoint.h5``), so a resumed build continues from the last finished epoch.
+docs/method.md §8.1.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from pathlib import Path
 import h5py
 
 from ..errors import OutputError, QpgError
+from ..models.checkpoint import TrainingCheckpoint
 
 #: The build's stages in the order they run; each one's scratch file is ``<stage>.h5``.
 STAGES = ("features", "vqvae", "phase", "audio", "text")
@@ -153,11 +156,19 @@ class Layers:
         self.finished, self.current = [], None
 
 
-#: Per-take work of a stage that an interruption (Ctrl-C) keeps for ``--resume`` to continue.
-_CONTINUED = {"features": "work/features"}
+#: Work of a stage that an interruption (Ctrl-C) keeps for ``--resume`` to continue: the group
+#: of its per-take (or per-block) datasets, and how the kept work is told.
+_CONTINUED = {
+    "features": ("work/features", "the features of {n} take{s}"),
+    "audio": ("work/audio_features", "the audio features of {n} take{s}"),
+    "text": ("work/text_vectors", "the text embeddings of {n} block{s} of contexts"),
+}
+#: The stages that train a model, and the training's name in messages.
+_TRAINED = {"vqvae": "VQ-VAE training", "phase": "phase autoencoder training"}
 _CONFIG = "config.json"
 _SCRATCH_NAMES = re.compile(
     rf"{re.escape(_CONFIG)}(\.tmp)?|({'|'.join(STAGES)})(\.writing|\.unfinished)?\.h5"
+    rf"|({'|'.join(_TRAINED)})\.checkpoint\.h5(\.tmp)?"
 )
 
 
@@ -170,9 +181,12 @@ class Scratch:
     when complete; finished files are only read. A build killed at any moment therefore leaves
     its finished stages intact, and the next run drops the half-written file (the metadata of an
     HDF5 file open for writing when its process is killed can point past its end: measured
-    after a SIGKILL in the phase stage, the old single scratch file no longer opened). A features
-    stage stopped by Ctrl-C is closed cleanly as ``features.unfinished.h5``, and ``--resume``
-    continues it from its last take.
+    after a SIGKILL in the phase stage, the old single scratch file no longer opened). A features,
+    audio or text stage stopped by Ctrl-C is closed cleanly as ``<stage>.unfinished.h5``, and
+    ``--resume`` continues it from its last take (or block). The trainings of the vqvae and
+    phase stages keep ``<stage>.checkpoint.h5`` (:meth:`checkpoint`), replaced after every
+    epoch, so that ``--resume`` continues them from their last finished epoch after a Ctrl-C or
+    a kill.
     """
 
     def __init__(self, out_path: Path, config: dict, *, resume: bool) -> None:
@@ -213,7 +227,8 @@ class Scratch:
             tmp.write_text(config, encoding="utf-8")
             os.replace(tmp, folder / _CONFIG)
         for name in os.listdir(folder):
-            if name.endswith(".writing.h5"):  # its writer was killed: it cannot be trusted
+            # a killed writer's file cannot be trusted (the checkpoints' temporaries likewise)
+            if name.endswith((".writing.h5", ".h5.tmp")):
                 (folder / name).unlink()
         for stage in STAGES:  # stages run in order: each one's file needs the ones before
             path = folder / f"{stage}.h5"
@@ -250,6 +265,12 @@ class Scratch:
             (path / name).unlink()
         path.rmdir()
 
+    def checkpoint(self, stage: str) -> TrainingCheckpoint:
+        """The training checkpoint of ``stage`` (one of the stages that train a model)."""
+        if stage not in _TRAINED:
+            raise ValueError(f"stage {stage!r} trains no model")
+        return TrainingCheckpoint(self.path / f"{stage}.checkpoint.h5")
+
     def done(self, stage: str) -> bool:
         """Whether ``stage`` finished in this or an earlier (resumed) run."""
         return stage in self.finished
@@ -280,20 +301,25 @@ class Scratch:
         os.replace(writing, done)
         self.h5.finished.append(h5py.File(done, "r"))
         self.finished.append(stage)
+        if stage in _TRAINED:  # its model is in the stage's file now
+            self.checkpoint(stage).remove()
 
     def abort(self, *, interrupted: bool) -> str | None:
         """After a failed or interrupted run: keep what ``--resume`` can use, remove the rest.
 
         Returns what was kept (for the error message), or None when nothing was and the folder
-        is gone. Only an interruption keeps a stage's per-take work: after an error (a broken
-        take), the corpus must change, and with it the fingerprint that ``--resume`` checks.
+        is gone. Only an interruption keeps a stage's per-take work and training checkpoints:
+        after an error (a broken take, a diverged training), the corpus or the settings must
+        change, and with them the configuration that ``--resume`` checks.
         """
         stage, current = self.stage, self.h5.current
         partial = 0
+        kept_work = ""
         if current is not None:
-            group = _CONTINUED.get(stage or "")
-            if interrupted and group is not None and group in current:
+            group, told = _CONTINUED.get(stage or "", ("", ""))
+            if interrupted and group and group in current:
                 partial = len(current[group])
+                kept_work = told.format(n=partial, s="s" * (partial > 1))
             self.h5.current, self.stage = None, None
             current.close()
             writing = self.path / f"{stage}.writing.h5"
@@ -302,13 +328,24 @@ class Scratch:
             else:
                 writing.unlink(missing_ok=True)
         self.h5.close()
+        trainings = []
+        for trained, name in _TRAINED.items():
+            checkpoint = self.checkpoint(trained) if self.path.is_dir() else None
+            if checkpoint is None:
+                continue
+            progress = checkpoint.progress() if interrupted else None
+            if progress is None:
+                checkpoint.remove()
+            else:
+                trainings.append(f"the {name} up to epoch {progress[0]} of {progress[1]}")
         kept = []
         if self.finished:
             kept.append(
                 f"the finished stage{'s' * (len(self.finished) > 1)} " + ", ".join(self.finished)
             )
-        if partial:
-            kept.append(f"the {stage} of {partial} take{'s' * (partial > 1)}")
+        if kept_work:
+            kept.append(kept_work)
+        kept += trainings
         try:
             if not kept:
                 self._remove()

@@ -13,7 +13,12 @@
    string.
 
 Each stage reads what the earlier ones left in the scratch files and writes its own results
-there (:mod:`.scratch`), through a :class:`StageContext`; it returns its one-line summary.
+there (:mod:`.scratch`), through a :class:`StageContext`; it returns its one-line summary. No
+stage holds the corpus in memory: takes are read one at a time, training windows are cut per
+batch from the scratch features (:mod:`.windows`), and tables are written take by take into
+datasets of their final size, so memory is set by the models, the batches and the stored tables.
+With ``--models-from`` (:mod:`.source`) the models come from another database and the stages
+only encode, tokenize and embed this build's takes.
 """
 
 from __future__ import annotations
@@ -22,8 +27,10 @@ import json
 import logging
 import math
 import os
+import signal
 import time
-from collections.abc import Callable, Iterator
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,19 +45,23 @@ from ..bvh import read_bvh
 from ..constants import FEATURE_FPS, FRAMES_PER_CODE, SAMPLE_RATE, SPLITS
 from ..corpus import Take, length_mismatch
 from ..errors import CorpusError
-from ..features import hand_speed, mirror_features, motion_features, normalization_stats
+from ..features import hand_speed, motion_features, normalization_stats
 from ..models import pae, vqvae
-from ..models.weights import save_module
+from ..models.weights import load_module, save_module
 from ..rotations import rotation_angle, rotation_project
 from ..search import to_text_grid
-from ..text import MODEL_NAME, SentenceEmbedder, code_contexts, embed_unique
+from ..text import EMBEDDING_DIM, MODEL_NAME, SentenceEmbedder, code_contexts
+from ..tokens import AudioTokenizer, tokenizer_from_arrays
 from ..tokens.frames import frame_features
 from ..tokens.kmeans import KMeansAudioTokenizer
 from ..tokens.stroke import StrokeAudioTokenizer, stroke_targets
 from ..tokens.windows import audio_windows
 from ..transcript import read_transcript, words_within
+from .interrupt import StopRequest
 from .presets import Preset
 from .scratch import STAGES, Layers, Scratch, forget_lock
+from .source import ModelSource
+from .windows import FeatureReader, PhaseWindows, VQWindows
 
 log = logging.getLogger("qpg")
 
@@ -58,6 +69,8 @@ log = logging.getLogger("qpg")
 _VQ_WINDOW = 240
 #: The shortest take the build accepts, in frames after cropping (5 codes, about 0.7 s).
 _MIN_FRAMES = 5 * FRAMES_PER_CODE
+#: Distinct text contexts embedded per block (the unit the text stage resumes from).
+_TEXT_BLOCK = 8192
 
 
 @dataclass
@@ -93,6 +106,10 @@ class StageContext:
     workers: int | None
     progress: bool
     warn: Callable[[str], None]
+    #: Set by a Ctrl-C; checked between takes, steps and blocks (:mod:`.interrupt`).
+    stop: StopRequest = field(default_factory=StopRequest)
+    #: The database whose models this build reuses (``--models-from``), or None.
+    source: ModelSource | None = None
 
     @property
     def h5(self) -> Layers:
@@ -121,6 +138,17 @@ class StageContext:
     def n_codes(self, index: int) -> int:
         """The number of codes of take ``index`` (VQ-VAE stage)."""
         return len(self.h5[f"work/codes/{index}"])
+
+    def feature_reader(self) -> FeatureReader:
+        """Reads of every take's features from the finished features stage (close it after)."""
+        return FeatureReader(
+            [self.h5[f"work/features/{index}"] for index in range(len(self.takes))]
+        )
+
+    @property
+    def ahead(self) -> bool:
+        """Whether training batches are prepared ahead, pinned (on a GPU)."""
+        return self.device != "cpu"
 
 
 def run_stages(ctx: StageContext) -> None:
@@ -227,18 +255,25 @@ def _train_and_store(
 ) -> tuple[torch.nn.Module, list, h5py.Group]:
     """Train one model (``vqvae.train_vqvae``, ``pae.train_pae``) with the build's seed, device,
     progress bar and log, and store it under ``/models/<name>``: (model on the CPU in eval mode,
-    training history, its group)."""
-    bar = _TrainingBar(label, epochs, ctx.progress)
-    model, history = train(
-        train_data,
-        val_data,
-        **options,
-        seed=ctx.seed,
-        device=ctx.device,
-        progress=bar,
-        log=log.debug,
-    )
-    bar.close()
+    training history, its group). The training saves its checkpoint in the scratch folder after
+    every epoch and continues from it when an interrupted build is resumed."""
+    checkpoint = ctx.scratch.checkpoint(ctx.scratch.stage or "")
+    if (saved := checkpoint.progress()) is not None:
+        log.info("%-8s continues its training after epoch %d of %d", label, *saved)
+    bar = _TrainingBar(label, epochs, ctx.progress, stop=ctx.stop)
+    try:
+        model, history = train(
+            train_data,
+            val_data,
+            **options,
+            seed=ctx.seed,
+            device=ctx.device,
+            progress=bar,
+            log=log.debug,
+            checkpoint=checkpoint,
+        )
+    finally:
+        bar.close()
     model = model.to("cpu").eval()
     return model, history, _store_model(ctx.h5, name, model, history)
 
@@ -250,17 +285,22 @@ def _progress(total: int, desc: str, enabled: bool) -> tqdm:
 
 
 class _TrainingBar:
-    """One tqdm bar over all steps of all epochs, fed by ``progress(epoch, step, n)``."""
+    """One tqdm bar over all steps of all epochs, fed by ``progress(epoch, step, n)``; after each
+    step it stops the build if a Ctrl-C asked for it (the epoch's checkpoint stays)."""
 
-    def __init__(self, desc: str, epochs: int, enabled: bool) -> None:
+    def __init__(self, desc: str, epochs: int, enabled: bool, *, stop: StopRequest) -> None:
+        self.label = desc
         self.epochs = epochs
+        self.stop = stop
         self.bar = tqdm(desc=desc, unit="step", disable=not enabled, leave=False)
 
     def __call__(self, epoch: int, step: int, n_steps: int) -> None:
         if self.bar.total is None:
             self.bar.total = self.epochs * n_steps
+            self.bar.update((epoch - 1) * n_steps)  # a resumed training starts later
         self.bar.update()
         self.bar.set_postfix_str(f"epoch {epoch}", refresh=False)
+        self.stop.check()
 
     def close(self) -> None:
         self.bar.close()
@@ -270,9 +310,12 @@ class _TrainingBar:
 
 
 def features_stage(ctx: StageContext) -> str:
-    """Every take's motion features and hand speed, then the training normalisation statistics.
+    """Every take's motion features and hand speed, then the training normalisation statistics
+    (with ``--models-from``, the source's).
 
     Takes whose features an interrupted run kept (``features.unfinished.h5``) are not read again.
+    Worker processes read at most two takes each ahead of the writes, and ignore Ctrl-C (the
+    build stops after the take it is writing).
     """
     h5 = ctx.h5
     features_group = h5.require_group("work/features")
@@ -288,12 +331,21 @@ def features_stage(ctx: StageContext) -> str:
     if n_workers > 1 and len(todo) > 1:
         lock = ctx.scratch.lock
         with ProcessPoolExecutor(
-            max_workers=n_workers, initializer=forget_lock, initargs=(lock.fd, lock.ident)
+            max_workers=n_workers, initializer=_worker_start, initargs=(lock.fd, lock.ident)
         ) as pool:
-            results: Iterator = pool.map(_take_features, jobs)
-            for index, result in zip(todo, results, strict=True):
-                _keep_take_features(ctx, index, *result)
-                bar.update()
+            pending: deque = deque()
+            try:
+                for index, job in zip(todo, jobs, strict=True):
+                    if len(pending) >= 2 * n_workers:
+                        _keep_take_features(ctx, *_next_result(pending))
+                        bar.update()
+                    pending.append((index, pool.submit(_take_features, job)))
+                while pending:
+                    _keep_take_features(ctx, *_next_result(pending))
+                    bar.update()
+            finally:
+                for _, future in pending:
+                    future.cancel()
     else:
         for index, job in zip(todo, jobs, strict=True):
             _keep_take_features(ctx, index, *_take_features(job))
@@ -309,12 +361,16 @@ def features_stage(ctx: StageContext) -> str:
             f"takes shorter than 0.7 s after cropping to their audio: {', '.join(short)}",
             hint="remove them or check that BVH and wav belong together",
         )
-    mean, std = normalization_stats(
-        (features_group[str(index)][()] for index in ctx.train_ids), min_std=0.01
-    )
     gesture_group = h5.require_group("gesture")
-    for name, values in (("norm_mean", mean), ("norm_std", std)):
-        _replace_dataset(gesture_group, name, values.astype(np.float32))
+    if ctx.source is not None:
+        for name in ("gesture/norm_mean", "gesture/norm_std"):
+            ctx.source.copy(name, gesture_group)
+    else:
+        mean, std = normalization_stats(
+            (features_group[str(index)][()] for index in ctx.train_ids), min_std=0.01
+        )
+        for name, values in (("norm_mean", mean), ("norm_std", std)):
+            _replace_dataset(gesture_group, name, values.astype(np.float32))
     frames = {split: 0 for split in SPLITS}
     for index, (split, _) in enumerate(ctx.takes):
         frames[split] += len(features_group[str(index)])
@@ -322,94 +378,143 @@ def features_stage(ctx: StageContext) -> str:
     return ", ".join(f"{split} {ctx.report.hours[split] * 60:.1f} min" for split in SPLITS)
 
 
+def _worker_start(fd: int, ident: tuple[int, int]) -> None:
+    """A feature worker's start: let go of the build's lock; leave Ctrl-C to the build."""
+    forget_lock(fd, ident)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _next_result(pending: deque) -> tuple:
+    """(index, features, speed, mismatch) of the oldest submitted take."""
+    index, future = pending.popleft()
+    return (index, *future.result())
+
+
 def _keep_take_features(
     ctx: StageContext, index: int, features: np.ndarray, speed: np.ndarray, mismatch: str | None
 ) -> None:
-    """Write one take's features and hand speed to the scratch file; warn of a length mismatch."""
+    """Write one take's features and hand speed to the scratch file; warn of a length mismatch;
+    stop here if a Ctrl-C asked for it."""
     if mismatch:
         ctx.warn(f"{mismatch}; the database uses {len(features) / FEATURE_FPS:.3f} s of it")
-    _replace_dataset(ctx.h5.require_group("work/features"), str(index), features)
+    # the speed first: a take counts as done when both are there (see features_stage)
     _replace_dataset(ctx.h5.require_group("work/hand_speed"), str(index), speed)
+    _replace_dataset(ctx.h5.require_group("work/features"), str(index), features)
+    ctx.stop.check()
 
 
 # 2. VQ-VAE --------------------------------------------------------------------------------------
 
 
 def vqvae_stage(ctx: StageContext) -> str:
-    """Train the gesture VQ-VAE, encode every take, and the per-code tables of the search."""
+    """Train the gesture VQ-VAE (or take the source's), encode every take, and the per-code
+    tables of the search."""
     h5, preset = ctx.h5, ctx.preset
-    train_sequences = [ctx.normalized(index) for index in ctx.train_ids]
-    if preset.mirror:
-        mean, std = h5["gesture/norm_mean"][()], h5["gesture/norm_std"][()]
-        compat_euler = bool(ctx.config["compat_euler"])
-        for index in ctx.train_ids:
-            mirrored = mirror_features(ctx.features(index), compat_euler=compat_euler)
-            train_sequences.append(((mirrored - mean) / std).astype(np.float32))
-    val_sequences = [ctx.normalized(index) for index in ctx.val_ids]
-    train_windows = vqvae.make_windows(
-        train_sequences, length=_VQ_WINDOW, stride=preset.vq_stride, lazy=True
-    )
-    val_windows = (
-        vqvae.make_windows(val_sequences, length=_VQ_WINDOW, stride=_VQ_WINDOW)
-        if val_sequences
-        else None
-    )
-    if len(train_windows) == 0:
-        raise CorpusError("no training take is 4 s long or more; the VQ-VAE needs 240 frames")
-    del train_sequences
-    model, _, vqvae_group = _train_and_store(
-        ctx,
-        vqvae.train_vqvae,
-        train_windows,
-        val_windows,
-        name="vqvae",
-        label="vq-vae",
-        epochs=preset.vq_epochs,
-        options=preset.vqvae_kwargs(),
-    )
-    # Encode every take (all splits) in one pass each; searchable tables from training takes.
-    all_codes = []
+    mean, std = h5["gesture/norm_mean"][()], h5["gesture/norm_std"][()]
+    if ctx.source is None:
+        reader = ctx.feature_reader()
+        try:
+            model, vqvae_group, n_windows = _train_vqvae(ctx, reader, mean, std)
+        finally:
+            reader.close()
+        signatures = vqvae.code_signatures(model, codebook_size=preset.codebook_size)
+        code_distance = np.linalg.norm(
+            signatures[:, None, :] - signatures[None, :, :], axis=-1
+        ).astype(np.float32)
+        gesture_group = h5.require_group("gesture")
+        for name, values in (
+            ("signatures", signatures.astype(np.float32)),
+            ("code_distance", code_distance),
+        ):
+            _replace_dataset(gesture_group, name, values)
+    else:
+        vqvae_group = ctx.source.copy("models/vqvae", h5.require_group("models"))
+        model = load_module(vqvae_group, vqvae.GestureVQVAE)
+        for name in ("gesture/signatures", "gesture/code_distance"):
+            ctx.source.copy(name, h5.require_group("gesture"))
+    # Encode every take (all splits), one at a time; searchable tables from training takes.
+    codebook_size = preset.codebook_size
+    usage = np.zeros(codebook_size, dtype=np.int64)
+    codes_group = h5.require_group("work/codes")
+    bar = _progress(len(ctx.takes), "encode", ctx.progress)
     for index, (split, _) in enumerate(ctx.takes):
         codes = vqvae.encode_sequence(model, ctx.normalized(index))
         if split == "train":  # whole codes only: code p covers frames 8p..8p+7
             codes = codes[: len(h5[f"work/features/{index}"]) // FRAMES_PER_CODE]
-        all_codes.append(codes)
-    codes_group = h5.require_group("work/codes")
-    for index, codes in enumerate(all_codes):
+            usage += np.bincount(codes, minlength=codebook_size)[:codebook_size]
         _replace_dataset(codes_group, str(index), codes.astype(np.int16))
-    train_codes = np.concatenate([all_codes[index] for index in ctx.train_ids])
-    codebook_size = preset.codebook_size
-    usage = np.bincount(train_codes, minlength=codebook_size)
-    signatures = vqvae.code_signatures(model, codebook_size=codebook_size)
-    code_distance = np.linalg.norm(signatures[:, None, :] - signatures[None, :, :], axis=-1).astype(
-        np.float32
-    )
+        bar.update()
+        ctx.stop.check()
+    bar.close()
     gesture_group = h5.require_group("gesture")
-    for name, values in (
-        ("signatures", signatures.astype(np.float32)),
-        ("code_distance", code_distance),
-    ):
-        _replace_dataset(gesture_group, name, values)
     _replace_dataset(gesture_group, "usage", usage.astype(np.int64))
     quality = _reconstruction_quality(
-        model,
-        [ctx.features(index) for index in (ctx.val_ids or ctx.train_ids)],
-        h5["gesture/norm_mean"][()],
-        h5["gesture/norm_std"][()],
+        model, (ctx.features(index) for index in (ctx.val_ids or ctx.train_ids)), mean, std
     )
     vqvae_group.attrs.update(quality)
     vqvae_group.attrs["error_split"] = "val" if ctx.val_ids else "train"
     used = int((usage > 0).sum())
-    return (
-        f"{len(train_windows)} windows, {used}/{codebook_size} codes used, reconstruction error "
-        f"{quality['val_error_deg']:.2f}° (mean pose {quality['baseline_error_deg']:.2f}°)"
+    error = (
+        f"reconstruction error {quality['val_error_deg']:.2f}° "
+        f"(mean pose {quality['baseline_error_deg']:.2f}°)"
     )
+    if ctx.source is not None:
+        return f"models of {ctx.source.path.name}: {used}/{codebook_size} codes used, {error}"
+    return f"{n_windows} windows, {used}/{codebook_size} codes used, {error}"
+
+
+def _train_vqvae(
+    ctx: StageContext, reader: FeatureReader, mean: np.ndarray, std: np.ndarray
+) -> tuple[vqvae.GestureVQVAE, h5py.Group, int]:
+    """Train and store the VQ-VAE on windows cut per batch: (model, its group, windows)."""
+    preset = ctx.preset
+    compat_euler = bool(ctx.config["compat_euler"])
+    short = [index for index in ctx.train_ids if reader.lengths[index] < _VQ_WINDOW]
+    if short and len(short) < len(ctx.train_ids):
+        ctx.warn(
+            f"{len(short)} of {len(ctx.train_ids)} training takes are shorter than 4 s "
+            f"({_VQ_WINDOW} frames) and give no VQ-VAE training window"
+        )
+    train_windows = VQWindows(
+        reader,
+        ctx.train_ids,
+        mean=mean,
+        std=std,
+        length=_VQ_WINDOW,
+        stride=preset.vq_stride,
+        mirror=preset.mirror,
+        compat_euler=compat_euler,
+        ahead=ctx.ahead,
+        pin=ctx.ahead,
+    )
+    val_windows = (
+        VQWindows(reader, ctx.val_ids, mean=mean, std=std, length=_VQ_WINDOW, stride=_VQ_WINDOW)
+        if ctx.val_ids
+        else None
+    )
+    if len(train_windows) == 0:
+        raise CorpusError("no training take is 4 s long or more; the VQ-VAE needs 240 frames")
+    try:
+        model, _, group = _train_and_store(
+            ctx,
+            vqvae.train_vqvae,
+            train_windows,
+            val_windows,
+            name="vqvae",
+            label="vq-vae",
+            epochs=preset.vq_epochs,
+            options=preset.vqvae_kwargs(),
+        )
+    finally:
+        train_windows.close()
+    return model, group, len(train_windows)
 
 
 def _reconstruction_quality(
-    model: vqvae.GestureVQVAE, takes: list[np.ndarray], mean: np.ndarray, std: np.ndarray
+    model: vqvae.GestureVQVAE, takes: Iterable[np.ndarray], mean: np.ndarray, std: np.ndarray
 ) -> dict[str, float]:
-    """Reconstruction error of whole takes through the VQ-VAE, against the mean-pose baseline.
+    """Reconstruction error of whole takes (read one at a time) through the VQ-VAE, against the
+    mean-pose baseline.
 
     Errors are the mean geodesic angle per joint and frame (degrees, after projecting decoded
     matrices to rotations), and the mean 9-D matrix error in normalised units.
@@ -439,111 +544,167 @@ def _reconstruction_quality(
 
 
 def phase_stage(ctx: StageContext) -> str:
-    """Train the periodic autoencoder; the phase and amplitude of every training frame."""
-    h5, preset = ctx.h5, ctx.preset
-    train_sequences = [ctx.normalized(index) for index in ctx.train_ids]
-    val_sequences = [ctx.normalized(index) for index in ctx.val_ids]
-    model, history, pae_group = _train_and_store(
-        ctx,
-        pae.train_pae,
-        train_sequences,
-        val_sequences or None,
-        name="pae",
-        label="phase",
-        epochs=preset.pae_epochs,
-        options=preset.pae_kwargs(),
-    )
-    rows = []
-    bar = _progress(len(ctx.train_ids), "phase", ctx.progress)
-    for index in ctx.train_ids:
-        n_frames = ctx.n_codes(index) * FRAMES_PER_CODE
-        phase = pae.compute_phase(model, ctx.normalized(index)[:n_frames])
-        rows.append(np.concatenate([phase["phase"], phase["amplitude"]], axis=1).astype(np.float32))
-        bar.update()
-    bar.close()
+    """Train the periodic autoencoder (or take the source's); the phase and amplitude of every
+    training frame, written take by take."""
+    h5 = ctx.h5
+    if ctx.source is None:
+        model, pae_group = _train_pae(ctx)
+    else:
+        pae_group = ctx.source.copy("models/pae", h5.require_group("models"))
+        model = load_module(pae_group, pae.PhaseAutoencoder)
     phase_group = h5.require_group("phase")
-    _replace_dataset(phase_group, "features", np.concatenate(rows))
+    if "features" in phase_group:
+        del phase_group["features"]
+    n_frames = [ctx.n_codes(index) * FRAMES_PER_CODE for index in ctx.train_ids]
+    table = phase_group.create_dataset(
+        "features", shape=(sum(n_frames), 2 * model.phases), dtype=np.float32
+    )
+    bar = _progress(len(ctx.train_ids), "phase", ctx.progress)
+    row = 0
+    for index, frames in zip(ctx.train_ids, n_frames, strict=True):
+        phase = pae.compute_phase(model, ctx.normalized(index)[:frames])
+        table[row : row + frames] = np.concatenate([phase["phase"], phase["amplitude"]], axis=1)
+        row += frames
+        bar.update()
+        ctx.stop.check()
+    bar.close()
+    final_loss = float(pae_group.attrs["final_loss"])
+    window = int(pae_group.attrs["window"])
+    if ctx.source is not None:
+        return f"model of {ctx.source.path.name}: window {window}, loss {final_loss:.4f}"
+    return f"window {window}, loss {final_loss:.4f}"
+
+
+def _train_pae(ctx: StageContext) -> tuple[pae.PhaseAutoencoder, h5py.Group]:
+    """Train and store the PAE on velocity windows cut per batch: (model, its group)."""
+    h5, preset = ctx.h5, ctx.preset
+    mean, std = h5["gesture/norm_mean"][()], h5["gesture/norm_std"][()]
+    reader = ctx.feature_reader()
+    options = preset.pae_kwargs()
+    windows = {"window": options["window"], "stride": options["stride"]}
+    train_windows = PhaseWindows(
+        reader, ctx.train_ids, mean=mean, std=std, **windows, ahead=ctx.ahead, pin=ctx.ahead
+    )
+    val_windows = PhaseWindows(reader, ctx.val_ids, mean=mean, std=std, **windows)
+    try:
+        model, history, pae_group = _train_and_store(
+            ctx,
+            pae.train_pae,
+            train_windows,
+            val_windows if len(val_windows) else None,
+            name="pae",
+            label="phase",
+            epochs=preset.pae_epochs,
+            options=options,
+        )
+    finally:
+        train_windows.close()
+        reader.close()
     losses = [
         epoch["val_loss"] if epoch.get("val_loss") is not None else epoch["loss"]
         for epoch in history
     ]
-    final_loss = float(min(losses)) if losses else float("nan")
-    pae_group.attrs["final_loss"] = final_loss
+    pae_group.attrs["final_loss"] = float(min(losses)) if losses else float("nan")
     pae_group.attrs["window"] = preset.pae_window
-    return f"window {preset.pae_window}, loss {final_loss:.4f}"
+    return model, pae_group
 
 
 # 4. audio ---------------------------------------------------------------------------------------
 
 
 def audio_stage(ctx: StageContext) -> str:
-    """Learn the audio tokenizer from the training audio; every training code's token window."""
+    """Learn the audio tokenizer from the training audio (or take the source's); every training
+    code's token window, written take by take."""
     h5, preset = ctx.h5, ctx.preset
-    # each take's frame features once, kept in the scratch file: the tokenizer is fitted on
-    # them and then tokenizes them (computing them is most of this stage's time)
-    if "work/audio_features" in h5:
-        del h5["work/audio_features"]
-    cache = h5.create_group("work/audio_features")
-    tokenizer = _fit_tokenizer(ctx, cache)
+    # each take's frame features once, kept in the scratch file (and by an interruption, for
+    # --resume): the tokenizer is fitted on them and then tokenizes them (computing them is most
+    # of this stage's time)
+    cache = h5.require_group("work/audio_features")
+    bar = _progress(len(ctx.train_ids), "audio features", ctx.progress)
+    for index in ctx.train_ids:
+        if str(index) not in cache:
+            audio = _take_audio(ctx.takes[index][1], ctx.n_codes(index) * FRAMES_PER_CODE)
+            cache.create_dataset(str(index), data=frame_features(audio))
+        bar.update()
+        ctx.stop.check()
+    bar.close()
     audio_group = h5.require_group("audio")
     for name in ("tokenizer", "windows"):
         if name in audio_group:
             del audio_group[name]
-    tokenizer_group = audio_group.create_group("tokenizer")
-    tokenizer_group.attrs["name"] = tokenizer.name
-    for name, values in tokenizer.to_arrays().items():
-        tokenizer_group.create_dataset(name, data=values)
-    windows, counts = [], np.zeros((2, tokenizer.entries), dtype=np.int64)
+    if ctx.source is None:
+        tokenizer: AudioTokenizer = _fit_tokenizer(ctx, cache)
+        tokenizer_group = audio_group.create_group("tokenizer")
+        tokenizer_group.attrs["name"] = tokenizer.name
+        for name, values in tokenizer.to_arrays().items():
+            tokenizer_group.create_dataset(name, data=values)
+    else:
+        tokenizer_group = ctx.source.copy("audio/tokenizer", audio_group)
+        tokenizer = tokenizer_from_arrays(
+            str(tokenizer_group.attrs["name"]), {k: tokenizer_group[k][()] for k in tokenizer_group}
+        )
+    n_codes = [ctx.n_codes(index) for index in ctx.train_ids]
+    windows = None
+    counts = np.zeros((2, tokenizer.entries), dtype=np.int64)
     bar = _progress(len(ctx.train_ids), "audio", ctx.progress)
-    for index in ctx.train_ids:
+    row = 0
+    for index, codes in zip(ctx.train_ids, n_codes, strict=True):
         tokens = tokenizer.tokenize_features(cache[str(index)][()])
         for token_group in range(2):
             counts[token_group] += np.bincount(tokens[:, token_group], minlength=tokenizer.entries)
-        windows.append(audio_windows(tokens, n_codes=ctx.n_codes(index), entries=tokenizer.entries))
+        take_windows = audio_windows(tokens, n_codes=codes, entries=tokenizer.entries)
+        if windows is None:  # the first take gives the window width
+            windows = audio_group.create_dataset(
+                "windows",
+                shape=(sum(n_codes), take_windows.shape[1]),
+                dtype=np.int32,
+                compression="gzip",
+                shuffle=True,
+            )
+        windows[row : row + codes] = take_windows
+        row += codes
         bar.update()
+        ctx.stop.check()
     bar.close()
-    audio_group.create_dataset(
-        "windows",
-        data=np.concatenate(windows).astype(np.int32),
-        compression="gzip",
-        shuffle=True,
-    )
     del h5["work/audio_features"]
+    name = "tokens" if ctx.source is None else f"tokens of {ctx.source.path.name}"
     if preset.audio_tokens == "stroke":
         speech = counts[0, 1] / max(counts[0].sum(), 1)
         # group 1 counts pauses as level 0: take them out to describe the speech frames
         levels = counts[1].copy()
         levels[0] -= counts[0, 0]
         shares = "/".join(f"{100 * count / max(levels.sum(), 1):.0f}" for count in levels)
-        return f"stroke tokens: speech {100 * speech:.0f} % of frames, levels {shares} %"
+        return f"stroke {name}: speech {100 * speech:.0f} % of frames, levels {shares} %"
     used = (counts > 0).sum(axis=1)
-    return f"tokens used per group {used[0]}/{preset.audio_entries}, {used[1]}"
+    return f"{name} used per group {used[0]}/{preset.audio_entries}, {used[1]}"
 
 
 def _fit_tokenizer(
     ctx: StageContext, cache: h5py.Group
 ) -> KMeansAudioTokenizer | StrokeAudioTokenizer:
-    """The preset's audio tokenizer, fitted on the training takes (their frame features are
-    computed on the way and kept in ``cache``)."""
+    """The preset's audio tokenizer, fitted on the training takes' frame features (``cache``,
+    read one take at a time)."""
     preset = ctx.preset
     if preset.audio_tokens != "stroke":
         return KMeansAudioTokenizer.fit_features(
-            _training_audio_features(ctx, cache),
+            (cache[str(index)][()] for index in ctx.train_ids),
             entries=preset.audio_entries,
             seed=ctx.seed,
             max_frames=preset.audio_max_frames,
         )
     untimed: list[str] = []
-    bar = _TrainingBar("stroke tokens", preset.stroke_epochs, ctx.progress)
-    tokenizer = StrokeAudioTokenizer.fit(
-        _stroke_lessons(ctx, cache, untimed),
-        epochs=preset.stroke_epochs,
-        seed=ctx.seed,
-        max_frames=preset.stroke_max_frames,
-        progress=bar,
-        log=log.debug,
-    )
-    bar.close()
+    bar = _TrainingBar("stroke tokens", preset.stroke_epochs, ctx.progress, stop=ctx.stop)
+    try:
+        tokenizer = StrokeAudioTokenizer.fit(
+            _stroke_lessons(ctx, cache, untimed),
+            epochs=preset.stroke_epochs,
+            seed=ctx.seed,
+            max_frames=preset.stroke_max_frames,
+            progress=bar,
+            log=log.debug,
+        )
+    finally:
+        bar.close()
     if untimed:
         ctx.warn(
             f"{len(untimed)} training takes have no word times ({', '.join(untimed[:3])}"
@@ -553,21 +714,13 @@ def _fit_tokenizer(
     return tokenizer
 
 
-def _training_audio_features(ctx: StageContext, cache: h5py.Group) -> Iterator[np.ndarray]:
-    """The frame features of each training take's audio, kept in ``cache`` as they come."""
-    for index in ctx.train_ids:
-        audio = _take_audio(ctx.takes[index][1], ctx.n_codes(index) * FRAMES_PER_CODE)
-        features = frame_features(audio)
-        cache.create_dataset(str(index), data=features)
-        yield features
-
-
 def _stroke_lessons(
     ctx: StageContext, cache: h5py.Group, untimed: list[str]
 ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     """(features, stroke labels) of each training take, for the stroke tokenizer; the stems of
     takes without word times are added to ``untimed``."""
-    for index, features in zip(ctx.train_ids, _training_audio_features(ctx, cache), strict=True):
+    for index in ctx.train_ids:
+        features = cache[str(index)][()]
         take = ctx.takes[index][1]
         # silent here: the text stage reads the same transcripts and passes their warnings on
         words = _take_words(take, ctx.n_codes(index) * FRAMES_PER_CODE, warn=lambda _: None)
@@ -581,10 +734,19 @@ def _stroke_lessons(
 
 
 def text_stage(ctx: StageContext) -> str:
-    """Every training code's word context, embedded once per distinct string."""
+    """Every training code's word context, embedded once per distinct string.
+
+    The distinct strings, sorted, are embedded in blocks of :data:`_TEXT_BLOCK` (kept in the
+    scratch file as they come, so an interrupted stage resumes from its last block) and written
+    block by block into the table.
+    """
     contexts: list[str] = []
-    has_text: list[np.ndarray] = []
+    text_group = ctx.h5.require_group("text")
+    has_text = text_group.require_dataset(
+        "has_text", shape=(sum(ctx.n_codes(index) for index in ctx.train_ids),), dtype=bool
+    )
     missing = 0
+    row = 0
     for index in ctx.train_ids:
         take = ctx.takes[index][1]
         n_codes = ctx.n_codes(index)
@@ -592,21 +754,43 @@ def text_stage(ctx: StageContext) -> str:
         if words is None:
             missing += 1
             contexts += [""] * n_codes
-            has_text.append(np.zeros(n_codes, dtype=bool))
         else:
             contexts += code_contexts(words, n_codes=n_codes)
-            has_text.append(np.ones(n_codes, dtype=bool))
+        has_text[row : row + n_codes] = words is not None
+        row += n_codes
     if missing:
         ctx.warn(f"{missing} training take(s) without a timed transcript: built with empty text")
         ctx.report.warnings.append(f"{missing} takes without text")
-    vectors, context_of_code = embed_unique(contexts, SentenceEmbedder())
-    text_group = ctx.h5.require_group("text")
-    _replace_dataset(text_group, "vectors", to_text_grid(vectors))
-    _replace_dataset(text_group, "index", context_of_code.astype(np.int32))
-    _replace_dataset(text_group, "has_text", np.concatenate(has_text))
-    text_group.attrs["model"] = MODEL_NAME
     share = float(np.mean([context != "" for context in contexts])) if contexts else 0.0
-    return f"{len(vectors)} distinct contexts, {share:.0%} of codes have words"
+    if contexts:
+        distinct, context_of_code = np.unique(np.array(contexts, dtype=object), return_inverse=True)
+    else:
+        distinct, context_of_code = np.zeros(0, dtype=object), np.zeros(0, dtype=np.int64)
+    del contexts
+    _replace_dataset(text_group, "index", context_of_code.astype(np.int32).reshape(-1))
+    del context_of_code
+    blocks = ctx.h5.require_group("work/text_vectors")
+    embedder = SentenceEmbedder()
+    n_blocks = -(-len(distinct) // _TEXT_BLOCK)
+    bar = _progress(n_blocks, "text", ctx.progress)
+    for block in range(n_blocks):
+        if str(block) not in blocks:
+            strings = [str(s) for s in distinct[block * _TEXT_BLOCK : (block + 1) * _TEXT_BLOCK]]
+            vectors = embedder.embed(strings).astype(np.float16)
+            blocks.create_dataset(str(block), data=to_text_grid(vectors))
+        bar.update()
+        ctx.stop.check()
+    bar.close()
+    if "vectors" in text_group:
+        del text_group["vectors"]
+    table = text_group.create_dataset(
+        "vectors", shape=(len(distinct), EMBEDDING_DIM), dtype=np.int16
+    )
+    for block in range(n_blocks):
+        table[block * _TEXT_BLOCK : (block + 1) * _TEXT_BLOCK] = blocks[str(block)][()]
+    del ctx.h5["work/text_vectors"]
+    text_group.attrs["model"] = MODEL_NAME
+    return f"{len(distinct)} distinct contexts, {share:.0%} of codes have words"
 
 
 #: The function of each stage (:data:`~.scratch.STAGES` gives their order).

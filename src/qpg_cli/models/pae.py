@@ -34,6 +34,7 @@ import torch
 from torch import nn
 
 from ..errors import CorpusError
+from .checkpoint import TrainingCheckpoint
 from .training import ProgressFn, fit_epochs
 
 __all__ = [
@@ -288,6 +289,7 @@ class _WindowSet:
 
     def __init__(self, sequences: Sequence[np.ndarray], *, window: int, stride: int) -> None:
         takes = [s for s in sequences if len(s) > 0]
+        self.channels = takes[0].shape[1] if takes else 0
         padded = [_padded_velocities(s, window) for s in takes]
         starts, offset = [], 0
         for seq, pad in zip(takes, padded, strict=True):
@@ -341,6 +343,7 @@ def train_pae(
     fps: float = 60.0,
     restart_period: int = 10,
     restart_mult: int = 2,
+    checkpoint: TrainingCheckpoint | None = None,
 ) -> tuple[PhaseAutoencoder, list[dict]]:
     """Train a :class:`PhaseAutoencoder` on whole takes; keep the best epoch on validation takes.
 
@@ -356,8 +359,11 @@ def train_pae(
     Parameters
     ----------
     sequences : sequence of np.ndarray, each shape (T_i, C)
-        Normalised motion of the training takes.
+        Normalised motion of the training takes; or an object that cuts their windows on
+        demand (``len``, ``channels``, ``batch(rows)`` giving a (B, C, window) float32 tensor,
+        as :func:`velocity_windows` cuts them), ``stride`` then being its own.
     val_sequences : sequence of np.ndarray, each shape (T_i, C), or None
+        Or, with such an object for ``sequences``, another one (or None).
     window, phases, hidden, fps
         Model size, see :class:`PhaseAutoencoder`.
     lr, weight_decay : float
@@ -370,6 +376,9 @@ def train_pae(
         Called after every training step.
     log : callable(str), optional
         Receives a one-line summary after every epoch.
+    checkpoint : TrainingCheckpoint, optional
+        Saved after every epoch; an interrupted training given its file continues from its last
+        epoch to the same result (:func:`~qpg_cli.models.training.fit_epochs`).
 
     Returns
     -------
@@ -379,18 +388,21 @@ def train_pae(
         One per epoch: ``epoch``, ``loss`` (training mean), ``val_loss`` (None without
         validation), ``lr`` (at the epoch's start), ``seconds``, ``best``, ``selection``.
     """
-    sequences = _check_sequences(sequences, "training sequences")
-    val_sequences = _check_sequences(val_sequences or [], "validation sequences")
     if stride < 1 or batch_size < 1 or epochs < 1:
         raise ValueError("stride, batch_size and epochs must be positive")
-    train_set = _WindowSet(sequences, window=window, stride=stride)
+    if hasattr(sequences, "batch"):  # windows the caller cuts on demand, like _WindowSet's
+        train_set, val_set = sequences, val_sequences
+    else:
+        sequences = _check_sequences(sequences, "training sequences")
+        val_sequences = _check_sequences(val_sequences or [], "validation sequences")
+        train_set = _WindowSet(sequences, window=window, stride=stride)
+        val_set = _WindowSet(val_sequences, window=window, stride=stride)
     if len(train_set) == 0:
         raise CorpusError("no PAE training frames", hint="give at least one non-empty take")
-    val_set = _WindowSet(val_sequences, window=window, stride=stride)
-    has_val = len(val_set) > 0
+    has_val = val_set is not None and len(val_set) > 0
     torch.manual_seed(seed)
     model = PhaseAutoencoder(
-        channels=sequences[0].shape[1], phases=phases, window=window, hidden=hidden, fps=fps
+        channels=train_set.channels, phases=phases, window=window, hidden=hidden, fps=fps
     ).to(device)
     optimiser = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
     schedule = torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(
@@ -431,6 +443,9 @@ def train_pae(
         summary=summary,
         progress=progress,
         log=log,
+        schedule=schedule,
+        checkpoint=checkpoint,
+        data=train_set,
     )
     return model, history
 

@@ -33,9 +33,11 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import CorpusError
+from .checkpoint import TrainingCheckpoint
 from .training import ProgressFn, fit_epochs
 
 __all__ = [
+    "UPSAMPLING_BASES",
     "Decoder",
     "EMACodebook",
     "Encoder",
@@ -47,6 +49,7 @@ __all__ = [
     "evaluate_vqvae",
     "make_windows",
     "rotation_error",
+    "tie_upsampling",
     "train_vqvae",
 ]
 
@@ -401,6 +404,7 @@ class GestureVQVAE(nn.Module):
         beta: float = 0.1,
         alpha_vel: float = 1.0,
         alpha_acc: float = 1.0,
+        alpha_jerk: float = 0.0,
     ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         """Encode, quantise, decode and score a batch of windows.
 
@@ -408,8 +412,9 @@ class GestureVQVAE(nn.Module):
         ----------
         x : torch.Tensor, shape (B, T, in_dim)
             Normalised motion; T a multiple of ``frames_per_code``.
-        beta, alpha_vel, alpha_acc : float
-            Weights of the commitment, velocity and acceleration terms (docs/method.md §2.3).
+        beta, alpha_vel, alpha_acc, alpha_jerk : float
+            Weights of the commitment, velocity, acceleration and jerk terms (docs/method.md
+            §2.3).
 
         Returns
         -------
@@ -417,8 +422,8 @@ class GestureVQVAE(nn.Module):
         indices : torch.Tensor, shape (B, T / frames_per_code), int64
         losses : dict of scalar tensors
             ``recon`` (L1), ``commit``, ``velocity`` (L1 of first differences), ``acceleration``
-            (L1 of second differences) and ``total`` =
-            recon + beta·commit + alpha_vel·velocity + alpha_acc·acceleration.
+            (L1 of second differences), ``jerk`` (L1 of third differences) and ``total`` =
+            recon + beta·commit + alpha_vel·velocity + alpha_acc·acceleration + alpha_jerk·jerk.
         """
         self._check(x)
         z = self.encoder(x.transpose(1, 2))
@@ -427,9 +432,12 @@ class GestureVQVAE(nn.Module):
         rec = F.l1_loss(recon, x)
         dx, dr = torch.diff(x, dim=1), torch.diff(recon, dim=1)
         vel = F.l1_loss(dr, dx)
-        acc = F.l1_loss(torch.diff(dr, dim=1), torch.diff(dx, dim=1))
-        total = rec + beta * commit + alpha_vel * vel + alpha_acc * acc
+        ddx, ddr = torch.diff(dx, dim=1), torch.diff(dr, dim=1)
+        acc = F.l1_loss(ddr, ddx)
+        jerk = F.l1_loss(torch.diff(ddr, dim=1), torch.diff(ddx, dim=1))
+        total = rec + beta * commit + alpha_vel * vel + alpha_acc * acc + alpha_jerk * jerk
         losses = {"recon": rec, "commit": commit, "velocity": vel, "acceleration": acc}
+        losses["jerk"] = jerk
         losses["total"] = total
         return recon, indices, losses
 
@@ -449,6 +457,39 @@ class GestureVQVAE(nn.Module):
             raise ValueError(f"expected (B, L) codes, got {tuple(indices.shape)}")
         zq = self.quantizer.codebook[indices].permute(0, 2, 1)
         return self.decoder(zq).transpose(1, 2)
+
+
+#: Weight subspaces of a decoder upsampling ``ConvTranspose1d(k4, s2, p1)`` that
+#: :func:`tie_upsampling` projects onto, as 4-tap bases: "nearest" doubles each step then
+#: convolves with 3 taps (a constant stays a constant); "linear" interpolates linearly then
+#: convolves with 2 taps (a ramp stays a ramp).
+UPSAMPLING_BASES: dict[str, tuple[tuple[float, ...], ...]] = {
+    "nearest": ((0.0, 0.0, 1.0, 1.0), (0.0, 1.0, 1.0, 0.0), (1.0, 1.0, 0.0, 0.0)),
+    "linear": ((0.0, 1.0, 2.0, 1.0), (1.0, 2.0, 1.0, 0.0)),
+}
+
+
+@torch.no_grad()
+def tie_upsampling(model: GestureVQVAE, *, mode: str) -> None:
+    """Project every decoder upsampling's weights onto a smooth kind of upsampling, in place.
+
+    A ``ConvTranspose1d(k4, s2, p1)`` makes even output steps from taps 1 and 3 and odd ones
+    from taps 0 and 2. Unless both pairs sum to the same matrix, a constant input comes out as a
+    period-2 pattern, which three stages turn into a ripple with the period of a code (8 frames):
+    the checkerboard artefact of transposed convolutions. The projection (orthogonal, tap axis)
+    onto :data:`UPSAMPLING_BASES` ``[mode]`` keeps the layer a transposed convolution with the
+    same stored weights' shape; training applies it after every step.
+
+    Parameters
+    ----------
+    model : GestureVQVAE
+    mode : {"nearest", "linear"}
+    """
+    basis = torch.tensor(UPSAMPLING_BASES[mode], dtype=torch.float64).T  # (4, m)
+    projector = basis @ torch.linalg.pinv(basis)  # (4, 4), symmetric
+    for block in model.decoder.blocks:
+        w = block[1].weight  # (in, out, 4)
+        w.copy_(w @ projector.to(device=w.device, dtype=w.dtype))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -630,9 +671,12 @@ def train_vqvae(
     mu: float = 0.99,
     alpha_vel: float = 1.0,
     alpha_acc: float = 1.0,
+    alpha_jerk: float = 0.0,
+    upsampling: str = "free",
     milestones: Sequence[int] = (),
     gamma: float = 0.1,
     init: GestureVQVAE | None = None,
+    checkpoint: TrainingCheckpoint | None = None,
 ) -> tuple[GestureVQVAE, list[dict]]:
     """Train a :class:`GestureVQVAE` with Adam and keep the best epoch on validation windows.
 
@@ -655,8 +699,13 @@ def train_vqvae(
     val_windows : np.ndarray, shape (N_val, T_val, D), or None
     width, depth, codebook_size, dilation_growth, downsample, code_dim, mu
         Model size, see :class:`GestureVQVAE`.
-    beta, alpha_vel, alpha_acc : float
+    beta, alpha_vel, alpha_acc, alpha_jerk : float
         Loss weights (see :meth:`GestureVQVAE.forward`).
+    upsampling : {"free", "nearest", "linear"}
+        ``"free"``: the decoder's transposed convolutions train unconstrained (the paper);
+        otherwise their weights are projected onto that kind of upsampling at the start and
+        after every step (:func:`tie_upsampling`), which removes the code-period ripple of the
+        decoded motion (docs/method.md §2.1).
     lr, betas, weight_decay : Adam settings.
     milestones, gamma : optional step schedule (epochs at which lr is multiplied by gamma).
     batch_size, epochs, seed : int
@@ -670,6 +719,9 @@ def train_vqvae(
         Resume from this model (e.g. one loaded with :func:`~qpg_cli.models.weights.load_module`):
         its architecture replaces the size arguments, its weights, codebook and EMA statistics
         are copied (``init`` itself is not modified). Adam's moments start afresh.
+    checkpoint : TrainingCheckpoint, optional
+        Saved after every epoch; an interrupted training given its file continues from its last
+        epoch to the same result (:func:`~qpg_cli.models.training.fit_epochs`).
 
     Returns
     -------
@@ -677,17 +729,20 @@ def train_vqvae(
         In eval mode, holding the selected epoch's weights and codebook.
     history : list of dict
         One per epoch: ``epoch``, ``loss``, ``recon``, ``commit``, ``velocity``,
-        ``acceleration`` (training means), ``codes_used`` and ``perplexity`` (training
+        ``acceleration``, ``jerk`` (training means), ``codes_used`` and ``perplexity`` (training
         assignments of the epoch), ``alive`` (codes with EMA count ≥ 1 at the end), ``val_error``,
         ``val_codes_used`` (None without validation), ``lr``, ``seconds``, ``best`` (whether this
         epoch is the one returned) and ``selection`` (how the returned epoch was chosen).
     """
-    if not isinstance(train_windows, WindowSet):
+    # a WindowSet, or another source of windows cut on demand (with shape and indexing), is kept
+    if isinstance(train_windows, np.ndarray) or not hasattr(train_windows, "shape"):
         train_windows = np.asarray(train_windows, dtype=np.float32)
     if train_windows.ndim != 3:
         raise ValueError(f"expected (N, T, D) windows, got shape {train_windows.shape}")
     if epochs < 1 or batch_size < 1:
         raise ValueError("epochs and batch_size must be positive")
+    if upsampling != "free" and upsampling not in UPSAMPLING_BASES:
+        raise ValueError(f"upsampling must be 'free' or one of {', '.join(UPSAMPLING_BASES)}")
     if len(train_windows) == 0:
         raise CorpusError(
             "no VQ-VAE training windows",
@@ -709,16 +764,24 @@ def train_vqvae(
             code_dim=code_dim,
             mu=mu,
         ).to(device)
+
+    def tie(*_: int) -> None:  # after every step, as fit_epochs's after_step
+        tie_upsampling(model, mode=upsampling)
+
+    if upsampling != "free":
+        tie()
     optimiser = torch.optim.Adam(model.parameters(), lr=lr, betas=betas, weight_decay=weight_decay)
     schedule = torch.optim.lr_scheduler.MultiStepLR(
         optimiser, milestones=list(milestones), gamma=gamma
     )
-    sums = dict.fromkeys(("recon", "commit", "velocity", "acceleration"), 0.0)
+    sums = dict.fromkeys(("recon", "commit", "velocity", "acceleration", "jerk"), 0.0)
     usage = torch.zeros(codebook_size, dtype=torch.int64)
 
     def batch_loss(idx: np.ndarray) -> torch.Tensor:
         x = torch.from_numpy(np.asarray(train_windows[idx])).to(device)
-        _, indices, losses = model(x, beta=beta, alpha_vel=alpha_vel, alpha_acc=alpha_acc)
+        _, indices, losses = model(
+            x, beta=beta, alpha_vel=alpha_vel, alpha_acc=alpha_acc, alpha_jerk=alpha_jerk
+        )
         for key in sums:
             sums[key] += float(losses[key].detach())
         usage.add_(torch.bincount(indices.flatten().cpu(), minlength=codebook_size))
@@ -765,6 +828,10 @@ def train_vqvae(
         summary=summary,
         progress=progress,
         log=log,
+        schedule=schedule,
+        checkpoint=checkpoint,
+        data=train_windows,
+        after_step=None if upsampling == "free" else tie,
     )
     return model, history
 
