@@ -17,7 +17,10 @@ Differences from the reference, on purpose:
 - a restarted dead code also restarts its EMA statistics (sum = the new vector, count = 1), so it
   is not pulled back towards the stale mean it had before;
 - :func:`encode_sequence` encodes a whole take in one pass (overlapping chunks whose margins cover
-  the encoder's receptive field), not clip by clip with zero padding at every 4-s boundary.
+  the encoder's receptive field), not clip by clip with zero padding at every 4-s boundary;
+- optionally (the ``cpu`` preset) the decoder's transposed convolutions are trained tied to a
+  smooth upsampling (:func:`tie_upsampling`) and the loss has a jerk term, which removes the
+  code-period ripple that made decoded motion jerkier than the corpus (docs/method.md §2.1).
 """
 
 from __future__ import annotations
