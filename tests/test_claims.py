@@ -27,7 +27,7 @@ from scipy.stats import binomtest, ttest_rel
 
 from qpg_cli.audio import load_audio
 from qpg_cli.bvh import BvhMotion, read_bvh, write_bvh
-from qpg_cli.constants import HOP_LENGTH
+from qpg_cli.constants import DEFAULT_DECODE, HOP_LENGTH
 from qpg_cli.database import open_database
 from qpg_cli.decode import decode_motion, load_vqvae
 from qpg_cli.demo_corpus import (
@@ -39,7 +39,8 @@ from qpg_cli.demo_corpus import (
 )
 from qpg_cli.features import hand_speed, joint_positions, motion_features
 from qpg_cli.match import load_search_tables, match_speech, speech_query
-from qpg_cli.models.vqvae import encode_sequence
+from qpg_cli.models.vqvae import GestureVQVAE, encode_sequence
+from qpg_cli.models.weights import load_module
 from qpg_cli.search import search_codes
 from qpg_cli.text import SentenceEmbedder
 from qpg_cli.tokens.windows import audio_windows
@@ -113,20 +114,21 @@ def onset_alignment(speed: np.ndarray, fps: float, onsets: np.ndarray, *, sigma=
 def reconstructed(db_path: Path, bvh: Path) -> BvhMotion:
     """The ceiling: the take's own motion through the database's VQ-VAE, decoded the same way."""
     with open_database(db_path) as db:
-        model = load_vqvae(db)
+        # the encoder is the torch module (the numpy model that match loads only decodes)
+        encoder = load_module(db.h5["models/vqvae"], GestureVQVAE)
         x = (motion_features(read_bvh(bvh)) - db.norm_mean) / db.norm_std
-        codes = encode_sequence(model, x.astype(np.float32))
-        return decode_motion(db, codes, duration=len(x) / 60, model=model)
+        codes = encode_sequence(encoder, x.astype(np.float32))
+        return decode_motion(db, codes, duration=len(x) / 60, model=load_vqvae(db), mode="vqvae")
 
 
 def random_segments(db_path: Path, duration: float, seed: int) -> BvhMotion:
-    """The baseline: random database segments of 4 codes, decoded the same way."""
+    """The baseline: random database segments of 4 codes, decoded as ``qpg match`` decodes."""
     with open_database(db_path) as db:
         rng = np.random.default_rng(seed)
         n_codes = -(-round(duration * 60) // 8)
         starts = rng.choice(db.candidates, size=-(-n_codes // 4))
         codes = np.concatenate([db.codes[p : p + 4] for p in starts])[:n_codes]
-        return decode_motion(db, codes, duration=duration)
+        return decode_motion(db, codes, duration=duration, mode=DEFAULT_DECODE, positions=starts)
 
 
 #: Initial positions per take (seeds i, i + 1000, ...), averaged: the paired tests then compare
@@ -264,7 +266,15 @@ def planted_audio_scores(claims_db, held_out, tmp_path_factory) -> dict[str, np.
                 for seed in take_seeds(i):
                     result = search_codes(tables, query, seed=seed, **kw)
                     out = tmp / f"{system}{i}.bvh"
-                    write_bvh(out, decode_motion(db, result.codes, duration=duration, model=model))
+                    motion = decode_motion(
+                        db,
+                        result.codes,
+                        duration=duration,
+                        model=model,
+                        mode=DEFAULT_DECODE,
+                        positions=np.array([st.position for st in result.steps]),
+                    )
+                    write_bvh(out, motion)
                     per_seed.append(onset_alignment(*wrist_speed(out), beat_onsets(stem)))
                 scores[system].append(float(np.mean(per_seed)))
     return {k: np.asarray(v) for k, v in scores.items()}
