@@ -60,7 +60,7 @@ demo: install out/demo.bvh
 SPLIT ?= test
 PRESET ?= cpu
 SPLIT_RULE ?= beat
-SYSTEMS ?= gt,full,no-phase,no-text,no-audio,random,reconstructed
+SYSTEMS ?= gt,full,full-vqvae,full-hybrid,no-phase,no-text,no-audio,random,reconstructed
 EVAL_SEED ?= 0
 SCORE_OPTS ?=
 comma := ,

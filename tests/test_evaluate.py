@@ -21,7 +21,7 @@ from qpg_cli.features import joint_positions
 
 # A short extractor training: the tests check plumbing and exact zeros, not FGD quality.
 FAST = ev.ScoreParams(fgd_epochs=3)
-SYSTEMS = ("full", "random", "reconstructed")
+SYSTEMS = ("full", "full-vqvae", "random", "reconstructed")
 STEM = "1_alba_0_1_1"  # the one test take of the demo_corpus fixture
 
 
@@ -83,6 +83,30 @@ def test_gt_scores_zero_and_the_generated_systems_do_not(evaluated):
     assert ba["z"] == pytest.approx((ba["value"] - ba["null_mean"]) / ba["null_std"])
 
 
+def test_whole_skeleton_scores_tell_playback_from_the_vqvae_decode(evaluated):
+    """The hands, the moving channels and the switches: what the 15-joint scores cannot see."""
+    _, result = evaluated
+    ref, systems = result.reference, result.systems
+    gt, full, vqvae = systems["gt"], systems["full"], systems["full-vqvae"]
+    assert gt["hand_hellinger"] == 0.0 and gt["moving_channels"] == ref["moving_channels"]
+    assert gt["transitions"] is None  # a corpus take has no trace: nothing switched
+    assert systems["reconstructed"]["transitions"] is None  # one take's codes, no switch
+    # playback moves the fingers the corpus moves; the VQ-VAE decode leaves them at rest
+    assert ref["moving_channels"] > 60
+    assert full["moving_channels"] >= 0.9 * ref["moving_channels"]
+    assert vqvae["moving_channels"] <= 50 < full["moving_channels"]
+    assert 0 < full["hand_hellinger"] < vqvae["hand_hellinger"]
+    # switches read from the traces: playback's inertialized switches, every VQ-VAE step,
+    # every random segment; their jerk is reported against the reference's 99th percentile
+    for name in ("full", "full-vqvae", "random"):
+        t = systems[name]["transitions"]
+        assert t["switches"] > 0 and t["jerk"] > 0
+        assert t["ratio"] == pytest.approx(t["jerk"] / ref["jerk_p99"])
+    seconds = ref["seconds"]
+    assert vqvae["transitions"]["switches"] == pytest.approx(seconds / (4 * 8 / 60), abs=1)
+    assert full["transitions"]["switches"] <= vqvae["transitions"]["switches"]
+
+
 def test_results_json_md_txt_and_plots_are_written(evaluated):
     plan, result = evaluated
     out = Path(plan.out_dir)
@@ -98,6 +122,8 @@ def test_results_json_md_txt_and_plots_are_written(evaluated):
     assert md.count(header) == 1
     assert "| gt | 0.000 | 0.000 | 0.000 |" in md
     assert "| QPGesture | 0.136 | 19.921 | 5742.281 |" in md
+    moving = data["reference"]["moving_channels"]
+    assert f"| gt | 0.000 | {moving} of {moving} | – | – | – |" in md
     txt = (out / "results.txt").read_text().splitlines()
     assert txt[1:] == ev.format_table(result)[1:]
     for system in plan.systems:

@@ -13,15 +13,22 @@ from qpg_cli.metrics import (
     beat_align,
     beat_align_null,
     beat_align_z,
+    boundary_jerk,
+    channel_moments,
     clip_windows,
     frechet_distance,
     hellinger_distance,
     jerk_and_acceleration,
+    jerk_magnitude,
     joint_mean_speed,
     l1_diversity,
+    moving_channels,
     pose_stats,
+    rotation_speed,
+    rotation_speed_histogram,
     speed_histogram,
 )
+from qpg_cli.rotations import euler_to_matrix
 
 
 def _fd_sqrtm(a, b):
@@ -332,3 +339,43 @@ def test_speed_histogram_suits_real_speech_motion(samples):
     hf, _ = speed_histogram(frozen, fps=fps)
     assert hellinger_distance(h1, h2) < 0.25 < hellinger_distance(h1, hf)
     assert 0 < jerk_and_acceleration(first, fps=fps)[1] < 1000  # cm/s²
+
+
+# ------------------------------------------------------------------------------ whole skeleton
+
+
+def test_rotation_speed_of_a_steady_turn_is_its_rate():
+    t = np.arange(30) / 60.0
+    angles = np.zeros((30, 2, 3))
+    angles[:, 0, 0] = 90.0 * t  # 90 deg/s about X
+    angles[:, 1, 2] = 20.0 + 0.0 * t  # still
+    speed = rotation_speed(euler_to_matrix(angles, "XYZ"), fps=60)
+    assert speed.shape == (29, 2)
+    np.testing.assert_allclose(speed[:, 0], 90.0, rtol=1e-9)
+    np.testing.assert_allclose(speed[:, 1], 0.0, atol=1e-6)
+
+
+def test_rotation_speed_histogram_folds_fast_speeds_into_the_last_bin():
+    hist = rotation_speed_histogram([np.array([[1.0], [3.0]]), np.array([[500.0], [3.5]])])
+    assert hist.shape == (150,) and hist.sum() == pytest.approx(1.0)
+    assert hist[0] == hist[-1] == 0.25 and hist[1] == 0.5
+
+
+def test_moving_channels_pool_takes_like_one_concatenation(rng):
+    takes = [rng.normal(size=(n, 4)) * [0.0, 0.005, 0.02, 5.0] + 100.0 for n in (7, 40, 1)]
+    takes[0][:, 0] += 1.0  # a channel still inside every take but set differently per take
+    pooled = [channel_moments(t) for t in takes]
+    whole = np.concatenate(takes)
+    np.testing.assert_array_equal(moving_channels(pooled), whole.std(axis=0) > 0.01)
+    assert moving_channels(pooled).tolist() == [True, False, True, True]
+
+
+def test_boundary_jerk_takes_the_samples_around_each_switch():
+    x = np.zeros((40, 1, 3))
+    x[20:, 0, 0] = 1.0  # a pop at frame 20: jerk only in the samples that span it
+    jerk = jerk_magnitude(x, fps=10)
+    assert set(np.flatnonzero(jerk[:, 0])) == {17, 18, 19}
+    near = boundary_jerk(x, [20.0], fps=10, radius=2)
+    assert len(near) == 4 and near.max() == jerk.max()  # samples 17..20 (centres 18.5..21.5)
+    assert boundary_jerk(x, [5.0, 33.0], fps=10).max() == 0.0
+    assert boundary_jerk(x, [], fps=10).size == 0

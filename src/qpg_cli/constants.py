@@ -59,6 +59,8 @@ DEFAULT_DECODE = "frames"
 SYSTEMS: tuple[str, ...] = (
     "gt",
     "full",
+    "full-vqvae",
+    "full-hybrid",
     "no-phase",
     "no-text",
     "no-audio",

@@ -1,5 +1,6 @@
 """Objective gesture metrics: FGD (feature and raw), speed-histogram Hellinger distance,
-beat alignment with a shuffled-time baseline, L1 diversity, jerk and acceleration.
+beat alignment with a shuffled-time baseline, L1 diversity, jerk and acceleration, and for the
+whole skeleton the hands' rotation speeds, the moving channels and the jerk at transitions.
 
 Pure math on arrays: nothing here reads or writes files. Motion is given as joint positions of
 shape ``(T, J, 3)`` in cm at ``fps`` frames per second (hip-centric, the 15 upper-body joints,
@@ -26,13 +27,19 @@ __all__ = [
     "beat_align",
     "beat_align_null",
     "beat_align_z",
+    "boundary_jerk",
+    "channel_moments",
     "clip_windows",
     "frechet_distance",
     "hellinger_distance",
     "jerk_and_acceleration",
+    "jerk_magnitude",
     "joint_mean_speed",
     "l1_diversity",
+    "moving_channels",
     "pose_stats",
+    "rotation_speed",
+    "rotation_speed_histogram",
     "speed_histogram",
 ]
 
@@ -306,6 +313,19 @@ def speed_histogram(
     speed = np.concatenate(
         [np.linalg.norm(np.diff(p, axis=0), axis=-1) * float(fps) for p in seqs], axis=0
     )  # (sum T_i − 1, J)
+    return _normalised_histogram(
+        speed,
+        bin_width=bin_width,
+        max_speed=max_speed,
+        clip_overflow=clip_overflow,
+        per_joint=per_joint,
+    )
+
+
+def _normalised_histogram(
+    speed: NDArray, *, bin_width: float, max_speed: float, clip_overflow: bool, per_joint: bool
+) -> tuple[NDArray[np.float64], float]:
+    """Histogram of (N, J) speeds on the edges ``0, w, 2w, …`` (see :func:`speed_histogram`)."""
     n_bins = max(1, math.ceil(max_speed / bin_width - 1e-9))
     edges = np.arange(n_bins + 1, dtype=np.float64) * bin_width
     top = edges[-1]
@@ -361,6 +381,117 @@ def hellinger_distance(p: ArrayLike, q: ArrayLike) -> float:
     # 1 − BC can be −1e-16 for identical histograms; clip so sqrt gives 0, not NaN.
     h = np.sqrt(np.clip(1.0 - bc, 0.0, 1.0))
     return float(np.mean(h))
+
+
+# --------------------------------------------------------------------------------------------
+# the hands: rotation speed, moving channels
+
+
+def rotation_speed(rotations: ArrayLike, *, fps: float) -> NDArray[np.float64]:
+    """Angular speed of each joint's local rotation between consecutive frames, in degrees/s.
+
+    The speed of the hands is measured on their local rotations rather than on positions: a
+    finger joint moves a few millimetres, and its position speed would mostly be the arm's.
+
+    Parameters
+    ----------
+    rotations : array_like, shape (T, J, 3, 3)
+        Local rotation matrices, at least 2 frames.
+    fps : float
+        Frame rate.
+
+    Returns
+    -------
+    ndarray, shape (T − 1, J)
+        Row ``i`` is the angle of the rotation from frame ``i`` to ``i + 1``, times ``fps``.
+    """
+    if fps <= 0:
+        raise ValueError("fps must be positive")
+    r = np.asarray(rotations, dtype=np.float64)
+    if r.ndim != 4 or r.shape[-2:] != (3, 3) or r.shape[0] < 2:
+        raise ValueError(f"expected rotations of shape (T >= 2, J, 3, 3), got {r.shape}")
+    cos = (np.einsum("tjab,tjab->tj", r[1:], r[:-1]) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) * float(fps)
+
+
+def rotation_speed_histogram(
+    speeds: Sequence[ArrayLike], *, bin_width: float = 2.0, max_speed: float = 300.0
+) -> NDArray[np.float64]:
+    """Normalised histogram of rotation speeds (:func:`rotation_speed`), all joints pooled.
+
+    Speeds above ``max_speed`` go to the last bin (a hand's fast flicks are part of its motion,
+    unlike GENEA's position histogram, which drops them).
+
+    Parameters
+    ----------
+    speeds : sequence of array_like, each (T_i − 1, J)
+        Degrees per second; the sequences are pooled.
+    bin_width, max_speed : float
+        Bin edges ``0, w, 2w, …`` up to the first multiple of ``w`` at or above ``max_speed``.
+
+    Returns
+    -------
+    ndarray, shape (B,)
+        Sums to 1 (all zeros when there is no speed).
+    """
+    if bin_width <= 0 or max_speed <= 0:
+        raise ValueError("bin_width and max_speed must be positive")
+    flat = [np.asarray(s, dtype=np.float64).reshape(-1, 1) for s in speeds]
+    pooled = np.concatenate(flat, axis=0) if flat else np.zeros((0, 1))
+    hist, _ = _normalised_histogram(
+        pooled, bin_width=bin_width, max_speed=max_speed, clip_overflow=True, per_joint=False
+    )
+    return hist
+
+
+def channel_moments(values: ArrayLike) -> NDArray[np.float64]:
+    """Per channel: frame count, mean and sum of squared deviations, to pool takes exactly.
+
+    Parameters
+    ----------
+    values : array_like, shape (T, C)
+        Channel values of one take (e.g. BVH rotation channels, degrees).
+
+    Returns
+    -------
+    ndarray, shape (3, C)
+        Rows ``n``, ``mean``, ``m2`` (Chan's pairwise form: no cancellation between takes).
+    """
+    x = np.asarray(values, dtype=np.float64)
+    if x.ndim != 2:
+        raise ValueError(f"expected values of shape (T, C), got {x.shape}")
+    mean = x.mean(axis=0) if len(x) else np.zeros(x.shape[1])
+    m2 = ((x - mean) ** 2).sum(axis=0)
+    return np.stack([np.full(x.shape[1], float(len(x))), mean, m2])
+
+
+def moving_channels(moments: Sequence[ArrayLike], *, threshold: float = 0.01) -> NDArray[np.bool_]:
+    """Which channels move: pooled standard deviation over takes above ``threshold``.
+
+    Parameters
+    ----------
+    moments : sequence of array_like, each (3, C)
+        :func:`channel_moments` of each take, the same channels in the same order.
+    threshold : float
+        In the values' unit (0.01° for rotation channels: below it a channel is still).
+
+    Returns
+    -------
+    ndarray, shape (C,), bool
+    """
+    if not moments:
+        raise ValueError("no take given")
+    n, mean, m2 = (np.asarray(v, dtype=np.float64) for v in np.asarray(moments[0]))
+    for other in moments[1:]:
+        n_b, mean_b, m2_b = np.asarray(other, dtype=np.float64)
+        total = n + n_b
+        delta = mean_b - mean
+        safe = np.where(total > 0, total, 1.0)
+        m2 = m2 + m2_b + delta**2 * n * n_b / safe
+        mean = mean + delta * n_b / safe
+        n = total
+    std = np.sqrt(np.divide(m2, n, out=np.zeros_like(m2), where=n > 0))
+    return std > threshold
 
 
 # --------------------------------------------------------------------------------------------
@@ -644,6 +775,59 @@ def l1_diversity(positions_list: PositionsList) -> float:
         total += float(np.abs(flat - flat.mean(axis=0)).sum())
         frames += flat.shape[0]
     return total / frames
+
+
+def jerk_magnitude(positions: Positions, *, fps: float) -> NDArray[np.float64]:
+    """Jerk magnitude of every joint and frame, ``‖Δ³p[t, j]‖ · fps³`` in cm/s³.
+
+    Parameters
+    ----------
+    positions : array_like, shape (T, J, 3)
+        Motion in cm, at least 4 frames.
+    fps : float
+        Frame rate.
+
+    Returns
+    -------
+    ndarray, shape (T − 3, J)
+        Row ``i`` spans frames ``i`` to ``i + 3`` (centred on ``i + 1.5``).
+    """
+    if fps <= 0:
+        raise ValueError("fps must be positive")
+    x = _as_positions(positions, min_frames=4, what="jerk motion")
+    return np.linalg.norm(np.diff(x, n=3, axis=0), axis=-1) * float(fps) ** 3
+
+
+def boundary_jerk(
+    positions: Positions, boundaries: ArrayLike, *, fps: float, radius: int = 2
+) -> NDArray[np.float64]:
+    """The jerk magnitudes (:func:`jerk_magnitude`) within ``radius`` frames of boundaries.
+
+    A jerk sample counts for a boundary at frame ``b`` when its centre ``i + 1.5`` lies within
+    ``radius`` frames of ``b``: the samples that a pop or a velocity step at ``b`` raises.
+
+    Parameters
+    ----------
+    positions : array_like, shape (T, J, 3)
+    boundaries : array_like of float, shape (B,)
+        Frames (at ``fps``, fractional allowed) where the motion switches source.
+    fps : float
+    radius : int
+        Half-width of the window in frames.
+
+    Returns
+    -------
+    ndarray, shape (N,)
+        Every joint's jerk at every selected sample (each sample once, however many boundaries
+        it is near); empty without boundaries.
+    """
+    jerk = jerk_magnitude(positions, fps=fps)
+    centre = np.arange(len(jerk)) + 1.5
+    b = np.asarray(boundaries, dtype=np.float64).reshape(-1)
+    if b.size == 0:
+        return np.zeros(0)
+    near = (np.abs(centre[:, None] - b[None, :]) <= radius).any(axis=1)
+    return jerk[near].reshape(-1)
 
 
 def jerk_and_acceleration(positions: Positions, *, fps: float) -> tuple[float, float]:

@@ -2,11 +2,15 @@
 
 Every score compares joint positions by forward kinematics of the 15 upper-body joints, so a
 prediction must have the reference's joint names and hierarchy (:func:`skeleton_difference`);
-with ``--bones reference`` its rotations are read on the reference take's bone lengths.
+with ``--bones reference`` its rotations are read on the reference take's bone lengths. The
+whole-skeleton scores read, besides, the rotation speeds of the hands (the wrists and every
+joint below them), the spread of every rotation channel, and where the output switched source
+(from the trace beside the BVH, when there is one).
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
@@ -19,7 +23,15 @@ import numpy as np
 from ..bvh import BvhMotion, Skeleton, read_bvh
 from ..constants import FEATURE_FPS
 from ..errors import InputError
-from ..features import UPPER_BODY_JOINTS, joint_positions, motion_fps
+from ..features import (
+    HAND_JOINTS,
+    UPPER_BODY_JOINTS,
+    joint_positions,
+    local_rotations,
+    motion_fps,
+    resample_rotations,
+)
+from ..metrics import channel_moments, rotation_speed
 from .params import ScoreParams
 from .plan import EvalPlan, PlanTake
 
@@ -104,11 +116,68 @@ def _scored_positions(motion: BvhMotion, *, fps: float, path: Path) -> np.ndarra
 
 @dataclass
 class Motion:
-    """One scored take: its joint positions and the skeleton they came from."""
+    """One scored take: its joint positions and the skeleton they came from, and for the
+    whole-skeleton scores its hands' rotation speeds, channel moments and switch frames."""
 
     positions: np.ndarray  # (T, 15, 3) at params.fps
     skeleton: Skeleton
     bone_turn: float = 0.0  # largest bone direction change when put on the reference bones
+    hand_speed: np.ndarray | None = None  # (T − 1, H) deg/s at params.fps; None: no hand joint
+    channels: np.ndarray | None = None  # (3, C) channel_moments of every rotation channel
+    boundaries: np.ndarray | None = None  # frames at params.fps where the output switched
+
+
+def hand_joints(skeleton: Skeleton) -> list[int]:
+    """Indices of the wrists (:data:`~qpg_cli.features.HAND_JOINTS`) and every joint below them,
+    in file order (parents first)."""
+    inside: set[int] = set()
+    for j, (joint, parent) in enumerate(zip(skeleton.joints, skeleton.parents, strict=True)):
+        if joint.name in HAND_JOINTS or int(parent) in inside:
+            inside.add(j)
+    return sorted(inside)
+
+
+def _whole_skeleton(motion: BvhMotion, *, fps: float) -> dict:
+    """The hands' rotation speeds at ``fps`` and the moments of every rotation channel."""
+    skeleton = motion.skeleton
+    columns = [c for j in skeleton.joints for c in skeleton.rotation_columns(j.name)]
+    values = np.asarray(motion.values, dtype=np.float64)[:, columns]
+    hands = hand_joints(skeleton)
+    speed = None
+    if hands:
+        rot = local_rotations(motion)[:, hands]
+        rot = resample_rotations(rot, src_fps=motion_fps(motion), dst_fps=fps)
+        speed = rotation_speed(rot, fps=fps) if len(rot) >= 2 else None
+    return {"hand_speed": speed, "channels": channel_moments(values)}
+
+
+def trace_boundaries(path: Path, *, fps: float) -> np.ndarray | None:
+    """Frames (at ``fps``) where an output switched source, from its trace ``<stem>.json``.
+
+    ``qpg match`` traces list steps: with playback (``--decode frames|hybrid``) each step's
+    ``switch`` time (None where it continued the take before it); with the VQ-VAE decode every
+    step's ``start`` after the first. Random segments list each segment's ``start``. None when
+    there is no trace, or it says nothing about switches (a corpus take, another tool's file).
+    """
+    if not path.is_file():
+        return None
+    try:
+        trace = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        log.warning("%s: not read as a trace (%s): no transition score for it", path, exc)
+        return None
+    if not isinstance(trace, dict):
+        return None
+    items = trace.get("steps", trace.get("segments"))
+    if not isinstance(items, list) or not all(isinstance(i, dict) for i in items):
+        return None
+    if any("switch" in i for i in items):
+        times = [i["switch"] for i in items if i.get("switch") is not None]
+    else:
+        times = [i.get("start") for i in items[1:]]
+    if not all(isinstance(t, int | float) for t in times):
+        return None
+    return np.asarray(times, dtype=np.float64) * fps
 
 
 def bvh_files(folder: Path, *, what: str) -> dict[str, Path]:
@@ -126,7 +195,11 @@ def load_reference(files: dict[str, Path], *, fps: float) -> dict[str, Motion]:
     out = {}
     for stem, path in files.items():
         motion = read_bvh(path)
-        out[stem] = Motion(_scored_positions(motion, fps=fps, path=path), motion.skeleton)
+        out[stem] = Motion(
+            _scored_positions(motion, fps=fps, path=path),
+            motion.skeleton,
+            **_whole_skeleton(motion, fps=fps),
+        )
     return out
 
 
@@ -168,7 +241,13 @@ def load_system(
         if params.bones == "reference":
             motion, turn = _with_bones(motion, ref.skeleton)
         pos = _scored_positions(motion, fps=params.fps, path=path)
-        out[stem] = Motion(pos, motion.skeleton, turn)
+        out[stem] = Motion(
+            pos,
+            motion.skeleton,
+            turn,
+            **_whole_skeleton(motion, fps=params.fps),
+            boundaries=trace_boundaries(path.with_suffix(".json"), fps=params.fps),
+        )
     return out
 
 

@@ -36,6 +36,15 @@ _COLUMNS = (
     ("jerk cm/s³", ">"),
     ("acc cm/s²", ">"),
 )
+#: The whole-skeleton table: the hands, the channels that move, the jerk at the switches.
+_SKELETON_COLUMNS = (
+    ("system", "<"),
+    ("hands Hellinger↓", ">"),
+    ("moving channels", ">"),
+    ("switches", ">"),
+    ("jerk p99 at switches", ">"),
+    ("× reference p99", ">"),
+)
 _RESULT_FILES = ("results.json", "results.md", "results.txt")
 
 
@@ -60,6 +69,22 @@ def _row(name: str, s: dict) -> list[str]:
     ]
 
 
+def _skeleton_row(name: str, s: dict, reference: dict) -> list[str]:
+    t = s.get("transitions")
+    return [
+        name,
+        "–" if s.get("hand_hellinger") is None else number(s["hand_hellinger"], 3),
+        f"{s['moving_channels']} of {reference['moving_channels']}",
+        "–" if t is None else str(t["switches"]),
+        "–" if t is None or t["jerk"] is None else number(t["jerk"], 0),
+        "–" if t is None or t["ratio"] is None else f"{t['ratio']:.2f}",
+    ]
+
+
+def _skeleton_rows(result: ScoreResult) -> list[list[str]]:
+    return [_skeleton_row(n, s, result.reference) for n, s in result.systems.items()]
+
+
 def _caption(result: ScoreResult) -> str:
     r = result.reference
     p = result.params
@@ -73,7 +98,14 @@ def _caption(result: ScoreResult) -> str:
 def format_table(result: ScoreResult) -> list[str]:
     """The terminal table, in the paper's layout (Hellinger, FGD feature, FGD raw) and more."""
     rows = [[c for c, _ in _COLUMNS]] + [_row(n, s) for n, s in result.systems.items()]
-    return [_caption(result), *layout(rows, [a for _, a in _COLUMNS])]
+    skeleton = [[c for c, _ in _SKELETON_COLUMNS], *_skeleton_rows(result)]
+    return [
+        _caption(result),
+        *layout(rows, [a for _, a in _COLUMNS]),
+        "",
+        f"Whole skeleton (reference: jerk p99 {number(result.reference['jerk_p99'], 0)} cm/s³)",
+        *layout(skeleton, [a for _, a in _SKELETON_COLUMNS]),
+    ]
 
 
 def format_markdown(result: ScoreResult) -> list[str]:
@@ -97,6 +129,19 @@ def format_markdown(result: ScoreResult) -> list[str]:
         f"{result.params['min_shift']:g} s, {result.params['shifts']} shifts), and z says how "
         "many null standard deviations the value lies above it. L1div: mean L1 distance of a "
         "pose to its take's mean pose (cm). Jerk and acceleration: mean ± std over takes.",
+        "",
+        "## The whole skeleton",
+        "",
+        "| " + " | ".join(c for c, _ in _SKELETON_COLUMNS) + " |",
+        "|" + "|".join(":--" if a == "<" else "--:" for _, a in _SKELETON_COLUMNS) + "|",
+        *("| " + " | ".join(row) + " |" for row in _skeleton_rows(result)),
+        "",
+        "Hands Hellinger: distance of the histograms of the rotation speeds (deg/s) of the wrists "
+        "and every joint below them. Moving channels: rotation channels whose standard deviation "
+        "over the takes exceeds 0.01°, against the reference's count. Switches: where the output "
+        "changed source (from each take's trace); the jerk there is the 99th percentile of the "
+        "15 joints' jerk within 2 frames of a switch (cm/s³), against the 99th percentile of the "
+        f"reference's jerk everywhere ({number(result.reference['jerk_p99'], 0)} cm/s³).",
         "",
         "## The paper's numbers (BEAT, for comparison)",
         "",

@@ -2,8 +2,10 @@
 
 Per system: Hellinger distance of the joint-speed histograms, FGD on feature space (the
 extractor's features) and on raw data space (the z-scored windows), BeatAlign with its
-time-shifted null and z-score, L1 diversity, jerk and acceleration (definitions in
-docs/metrics.md, the math in :mod:`qpg_cli.metrics`).
+time-shifted null and z-score, L1 diversity, jerk and acceleration; and on the whole skeleton,
+the Hellinger distance of the hands' rotation-speed histograms, the count of moving channels,
+and the jerk around the output's switches (definitions in docs/metrics.md §9, the math in
+:mod:`qpg_cli.metrics`).
 """
 
 from __future__ import annotations
@@ -26,19 +28,34 @@ from ..metrics import (
     beat_align,
     beat_align_null,
     beat_align_z,
+    boundary_jerk,
     clip_windows,
     frechet_distance,
     hellinger_distance,
     jerk_and_acceleration,
+    jerk_magnitude,
     l1_diversity,
+    moving_channels,
+    rotation_speed_histogram,
     speed_histogram,
 )
 from .extractor import FgdExtractor, get_extractor
-from .motion import bvh_files, load_reference, load_system
+from .motion import Motion, bvh_files, load_reference, load_system
 from .params import ScoreParams
 from .plan import EvalPlan
 
 log = logging.getLogger("qpg")
+
+#: Bins of the hands' rotation-speed histogram (deg/s); faster speeds go to the last bin. The
+#: real BEAT sample's wrists move at 124 deg/s at the 95th percentile, its fingers at 27–62.
+HAND_BIN_WIDTH = 2.0
+HAND_MAX_SPEED = 300.0
+#: A rotation channel moves when its standard deviation over the takes exceeds this (degrees).
+MOVING_CHANNEL_STD = 0.01
+#: Frames either side of a switch whose jerk counts as the transition's.
+TRANSITION_RADIUS = 2
+#: The percentile of jerk compared at the transitions and in the reference.
+TRANSITION_PERCENTILE = 99.0
 
 #: The paper's BEAT table (QPGesture, CVPR 2023): Hellinger distance average, FGD on feature
 #: space, FGD on raw data space. Other data, extractor and clip count: compare rankings only.
@@ -121,13 +138,55 @@ def _histogram(positions: list[np.ndarray], params: ScoreParams) -> tuple[np.nda
     )
 
 
+def _hand_histogram(motion: Sequence[Motion], lengths: Sequence[int]) -> np.ndarray | None:
+    """The pooled rotation-speed histogram of the takes' hands, each cut to its length."""
+    speeds = [m.hand_speed[: max(0, n - 1)] for m, n in zip(motion, lengths, strict=True)]
+    if any(s is None for s in speeds):
+        return None
+    return rotation_speed_histogram(speeds, bin_width=HAND_BIN_WIDTH, max_speed=HAND_MAX_SPEED)
+
+
+def _moving_count(motion: Sequence[Motion]) -> int:
+    return int(moving_channels([m.channels for m in motion], threshold=MOVING_CHANNEL_STD).sum())
+
+
+def _transitions(
+    motion: Sequence[Motion], positions: list[np.ndarray], params: ScoreParams, reference: float
+) -> dict | None:
+    """The jerk percentile within :data:`TRANSITION_RADIUS` frames of every switch, or None."""
+    if any(m.boundaries is None for m in motion):
+        return None
+    near = [
+        boundary_jerk(p, m.boundaries, fps=params.fps, radius=TRANSITION_RADIUS)
+        for m, p in zip(motion, positions, strict=True)
+    ]
+    values = np.concatenate(near) if near else np.zeros(0)
+    inside = sum(
+        int(((m.boundaries >= 0) & (m.boundaries < len(p))).sum())
+        for m, p in zip(motion, positions, strict=True)
+    )
+    if values.size == 0:
+        return {"switches": inside, "jerk": None, "ratio": None}
+    jerk = float(np.percentile(values, TRANSITION_PERCENTILE))
+    return {"switches": inside, "jerk": jerk, "ratio": jerk / reference if reference else None}
+
+
 class _Reference:
     """Reference-side quantities for one set of per-take lengths (cached across systems)."""
 
-    def __init__(self, positions: list[np.ndarray], ex: FgdExtractor, params: ScoreParams):
+    def __init__(
+        self,
+        positions: list[np.ndarray],
+        ex: FgdExtractor,
+        params: ScoreParams,
+        motion: Sequence[Motion],
+    ):
         self.clips = _clips(positions, ex, params)
         self.features = ex.embed(self.clips) if len(self.clips) else np.zeros((0, 1))
         self.hist, self.overflow = _histogram(positions, params)
+        self.hand_hist = _hand_histogram(motion, [len(p) for p in positions])
+        jerk = np.concatenate([jerk_magnitude(p, fps=params.fps).reshape(-1) for p in positions])
+        self.jerk = float(np.percentile(jerk, TRANSITION_PERCENTILE))
 
 
 def _beat_scores(
@@ -275,8 +334,11 @@ def score_folders(
         Per system: ``hellinger``, ``fgd_feature``, ``fgd_raw`` (with ``clips``, the N of both
         sets), ``speed_overflow`` (fraction of speeds above the top bin), ``beat_align``
         (``value``, ``null_mean``, ``null_std``, ``z``, ``takes``), ``l1_diversity`` (cm),
-        ``jerk`` and ``acceleration`` (mean and std over takes, cm/s³ and cm/s²), and the
-        trimmed frames.
+        ``jerk`` and ``acceleration`` (mean and std over takes, cm/s³ and cm/s²), the trimmed
+        frames, and on the whole skeleton ``hand_hellinger`` (None when a side has no hand
+        joint), ``moving_channels`` (the reference's count is in ``reference``) and
+        ``transitions`` (``switches``, ``jerk``: the 99th percentile of jerk within 2 frames of
+        them, ``ratio`` to the reference's ``jerk_p99``; None without traces).
 
     Raises
     ------
@@ -343,6 +405,7 @@ def score_folders(
                 [reference[s].positions[:n] for s, n in zip(stems, lengths, strict=True)],
                 ex,
                 params,
+                [reference[s] for s in stems],
             )
         ref = cache[lengths]
         if len(ref.clips) < 2:
@@ -357,6 +420,12 @@ def score_folders(
         hist, overflow = _histogram(pos, params)
         same_hist = np.array_equal(hist, ref.hist)
         jerks = np.array([jerk_and_acceleration(p, fps=params.fps) for p in pos])
+        takes = [motion[s] for s in stems]
+        hand_hist = _hand_histogram(takes, lengths)
+        hands = None
+        if hand_hist is not None and ref.hand_hist is not None:
+            same = np.array_equal(hand_hist, ref.hand_hist)
+            hands = 0.0 if same else hellinger_distance(hand_hist, ref.hand_hist)
         results[name] = {
             "folder": str(folder),
             "takes": len(stems),
@@ -372,6 +441,9 @@ def score_folders(
             "l1_diversity": l1_diversity(pos),
             "jerk": {"mean": float(jerks[:, 0].mean()), "std": float(jerks[:, 0].std())},
             "acceleration": {"mean": float(jerks[:, 1].mean()), "std": float(jerks[:, 1].std())},
+            "hand_hellinger": hands,
+            "moving_channels": _moving_count(takes),
+            "transitions": _transitions(takes, pos, params, ref.jerk),
             "frames_dropped": int(
                 sum(motion[s].positions.shape[0] - n for s, n in zip(stems, lengths, strict=True))
             ),
@@ -384,7 +456,9 @@ def score_folders(
         histograms[name] = np.asarray(hist).tolist()
     full = tuple(reference[s].positions.shape[0] for s in stems)
     if full not in cache:
-        cache[full] = _Reference([reference[s].positions for s in stems], ex, params)
+        cache[full] = _Reference(
+            [reference[s].positions for s in stems], ex, params, [reference[s] for s in stems]
+        )
     ref_all = cache[full]
     histograms["reference"] = np.asarray(ref_all.hist).tolist()
     n_bins = ref_all.hist.shape[-1]
@@ -399,6 +473,8 @@ def score_folders(
         "audio_folder": None if audio_dir is None else str(audio_dir),
         "takes_with_audio": len(onsets),
         "audio_onsets": int(sum(len(v) for v in onsets.values())),
+        "moving_channels": _moving_count([reference[s] for s in stems]),
+        "jerk_p99": ref_all.jerk,
     }
     ex_info = {
         "file": None if extractor is None else str(extractor),

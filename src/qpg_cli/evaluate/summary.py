@@ -22,6 +22,7 @@ SUMMARY_METRICS: tuple[tuple[str, str, int, int], ...] = (
     ("fgd_raw", "FGD raw↓", -1, 1),
     ("beat_z", "BeatAlign z↑", 1, 1),
     ("l1_diversity", "L1div", 0, 1),
+    ("hand_hellinger", "hands Hellinger↓", -1, 3),
 )
 
 

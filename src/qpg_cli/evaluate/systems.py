@@ -2,10 +2,12 @@
 
 ``gt`` is the take's own motion, audio and words, cut to the part the database uses: the
 reference of the scores and the input of every other system. ``full``, ``no-phase``,
-``no-text`` and ``no-audio`` are ``qpg match`` with the paper's ablations; ``random`` is random
-one-step continuations of the database (the chance level of the search); ``reconstructed`` is
-the take's own stored codes decoded (the VQ-VAE's error alone). Every output is written
-atomically, so an interrupted batch leaves no partial file and resumes where it stopped.
+``no-text`` and ``no-audio`` are ``qpg match`` with the paper's ablations, decoded as ``qpg
+match`` decodes by default; ``full-vqvae`` and ``full-hybrid`` are ``full`` with the other
+``--decode`` modes. ``random`` is random one-step continuations of the database, decoded as
+``full`` (the chance level of the search); ``reconstructed`` is the take's own stored codes
+through the VQ-VAE decoder (its error alone: the ceiling of ``full-vqvae``). Every output is
+written atomically, so an interrupted batch leaves no partial file and resumes where it stopped.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import numpy as np
 from ..atomic import atomic_path, atomic_text, check_writable
 from ..audio import load_audio
 from ..bvh import read_bvh, write_bvh
-from ..constants import FEATURE_FPS, FRAMES_PER_CODE, SAMPLE_RATE
+from ..constants import CODE_SECONDS, DEFAULT_DECODE, FEATURE_FPS, FRAMES_PER_CODE, SAMPLE_RATE
 from ..database import GestureDatabase, open_database
 from ..errors import DatabaseError, InputError
 from ..outputs import check_outputs
@@ -37,9 +39,11 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("qpg")
 
-#: The systems that are ``qpg match`` runs, with their ablation switches.
-MATCH_SYSTEMS: dict[str, dict[str, bool]] = {
+#: The systems that are ``qpg match`` runs, with their ablation switches and decode modes.
+MATCH_SYSTEMS: dict[str, dict[str, bool | str]] = {
     "full": {},
+    "full-vqvae": {"decode": "vqvae"},
+    "full-hybrid": {"decode": "hybrid"},
     "no-phase": {"use_phase": False},
     "no-text": {"use_text": False},
     "no-audio": {"use_audio": False},
@@ -217,16 +221,26 @@ def _run_decoded(plan: EvalPlan, system: str, take: PlanTake, out: Path) -> None
             codes, starts = random_codes(db, n_codes=n_codes, rng=rng)
             takes = db.takes
             trace["seed"] = plan.seed
+            trace["decode"] = DEFAULT_DECODE
             trace["segments"] = [
                 {
+                    "start": round(i * RANDOM_SEGMENT_CODES * CODE_SECONDS, 4),
                     "take": takes[int(db.code_take[p])].stem,
-                    "take_time": round(int(db.code_position[p]) * FRAMES_PER_CODE / FEATURE_FPS, 4),
+                    "take_time": round(int(db.code_position[p]) * CODE_SECONDS, 4),
                 }
-                for p in starts
+                for i, p in enumerate(starts)
             ]
+            # played as full is, so that random differs from full by the search alone
+            motion = decode_motion(
+                db,
+                codes,
+                duration=duration,
+                mode=DEFAULT_DECODE,
+                positions=np.asarray(starts, dtype=np.int64),
+            )
         else:
-            codes = db.take_codes(take.index)
-        motion = decode_motion(db, codes, duration=duration)
+            trace["decode"] = "vqvae"
+            motion = decode_motion(db, db.take_codes(take.index), duration=duration, mode="vqvae")
     write_bvh(out, motion)
     with atomic_text(out.with_suffix(".json")) as fh:
         json.dump(trace, fh, indent=1)
