@@ -195,6 +195,37 @@ def test_the_presets_are_the_choices_the_cli_offers():
     assert tuple(PRESETS) == PRESET_NAMES and DEFAULT_PRESET in PRESETS
 
 
+def test_training_budget_cuts_epochs_of_a_large_corpus_and_epochs_asked_for_are_kept(
+    tmp_path, small_corpus, monkeypatch
+):
+    """A corpus whose epochs would pass the preset's budget of windows trains fewer of them
+    (at least one); ``--epochs`` trains what it asks for."""
+    from dataclasses import replace
+
+    from qpg_cli.build.presets import budget_epochs
+
+    assert budget_epochs(8, 2272, 72_000) == 8  # the demo database: the preset's epochs
+    assert budget_epochs(8, 27_000, 72_000) == 2  # a 4-hour speaker
+    assert budget_epochs(8, 500_000, 72_000) == 1  # all of BEAT: still one whole epoch
+    assert budget_epochs(8, 500_000, None) == 8
+    tight = replace(PRESETS["tiny"], vq_max_windows=1, pae_max_windows=1)
+    monkeypatch.setitem(PRESETS, "tiny", tight)
+
+    def epochs_trained(path: Path) -> tuple[int, int, dict]:
+        with h5py.File(path, "r") as h5:
+            vq = json.loads(h5["models/vqvae"].attrs["history"])
+            phase = json.loads(h5["models/pae"].attrs["history"])
+            config = json.loads(h5.attrs["config"])
+        return len(vq), len(phase), config["hyper_parameters"]
+
+    build_database(small_corpus, out=tmp_path / "cut.h5", preset="tiny", progress=False)
+    vq, phase, stored = epochs_trained(tmp_path / "cut.h5")
+    assert (vq, phase) == (1, 1) and stored["vq_max_windows"] == 1
+    build_database(small_corpus, out=tmp_path / "asked.h5", preset="tiny", epochs=4)
+    vq, phase, stored = epochs_trained(tmp_path / "asked.h5")
+    assert (vq, phase) == (4, 2) and stored["vq_max_windows"] is None
+
+
 def test_no_usable_takes_names_the_folder_and_filters(tmp_path, small_corpus):
     with pytest.raises(CorpusError) as info:
         build_database(small_corpus, out=tmp_path / "x.h5", speakers=[99], preset="tiny")

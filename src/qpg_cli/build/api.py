@@ -83,7 +83,8 @@ def build_database(
     preset : {"tiny", "cpu", "paper"}, optional
         Default ``"cpu"``; with ``models_from``, the source's (and none may be given).
     epochs : int, optional
-        Overrides the preset's VQ-VAE epochs (the PAE gets half as many, at least 1).
+        Overrides the preset's VQ-VAE epochs (the PAE gets half as many, at least 1), and its
+        training budget: these epochs are trained whatever the corpus size.
     audio_tokens : {"stroke", "kmeans"}, optional
         Overrides the preset's audio tokenizer (default ``"stroke"``): see
         :mod:`qpg_cli.tokens.stroke` and :mod:`qpg_cli.tokens.kmeans`.
@@ -204,8 +205,13 @@ def _hyper_parameters(
     if epochs is not None:
         if epochs < 1:
             raise InputError(f"--epochs must be at least 1, not {epochs}")
+        # epochs asked for are trained whatever the corpus size: no budget
         hyper_parameters = replace(
-            hyper_parameters, vq_epochs=epochs, pae_epochs=max(1, epochs // 2)
+            hyper_parameters,
+            vq_epochs=epochs,
+            pae_epochs=max(1, epochs // 2),
+            vq_max_windows=None,
+            pae_max_windows=None,
         )
     if audio_tokens is not None:
         if audio_tokens not in AUDIO_TOKENS:

@@ -39,6 +39,10 @@ class Preset:
     # the paper's decoder and loss unless a preset says otherwise (docs/method.md §2.1, §2.3)
     vq_upsampling: str = "free"  # models.vqvae.UPSAMPLING_BASES, or "free"
     vq_alpha_jerk: float = 0.0
+    # Training budgets in windows shown (None: the preset's epochs whatever the corpus size):
+    # a corpus too large for them trains fewer epochs, at least one (see :func:`budget_epochs`)
+    vq_max_windows: int | None = None
+    pae_max_windows: int | None = None
 
     def vqvae_kwargs(self) -> dict:
         """Keyword arguments of :func:`qpg_cli.models.vqvae.train_vqvae` for this preset."""
@@ -109,6 +113,9 @@ PRESETS: dict[str, Preset] = {
         pae_lr=1e-3,
         vq_upsampling="linear",  # smooth decoded motion (docs/method.md §2.1, docs/history.md)
         vq_alpha_jerk=1.0,
+        # 8 epochs up to about an hour of training motion, then fewer (docs/method.md §9)
+        vq_max_windows=72_000,
+        pae_max_windows=120_000,
     ),
     # The paper's hyper-parameters (docs/method.md §9): a GPU job.
     "paper": Preset(
@@ -127,3 +134,17 @@ PRESETS: dict[str, Preset] = {
         pae_stride=1,
     ),
 }
+
+
+def budget_epochs(epochs: int, windows: int, budget: int | None) -> int:
+    """The epochs a training runs: ``epochs``, or fewer when ``epochs × windows`` would pass
+    ``budget``, but at least one.
+
+    A larger corpus shows the model more varied windows per epoch, so it needs fewer passes; the
+    budget keeps the build time of the ``cpu`` preset from growing with the epochs × the hours
+    (a 4-hour speaker: 2 VQ-VAE epochs instead of 8; docs/method.md §9). Whole epochs, so that
+    a resumed build continues from an epoch's checkpoint as before.
+    """
+    if budget is None or windows <= 0:
+        return epochs
+    return max(1, min(epochs, budget // windows))

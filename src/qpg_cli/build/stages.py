@@ -58,7 +58,7 @@ from ..tokens.stroke import StrokeAudioTokenizer, stroke_targets
 from ..tokens.windows import audio_windows
 from ..transcript import read_transcript, words_within
 from .interrupt import StopRequest
-from .presets import Preset
+from .presets import Preset, budget_epochs
 from .scratch import STAGES, Layers, Scratch, forget_lock
 from .source import ModelSource
 from .windows import FeatureReader, PhaseWindows, VQWindows
@@ -278,6 +278,22 @@ def _train_and_store(
     return model, history, _store_model(ctx.h5, name, model, history)
 
 
+def _epochs(label: str, epochs: int, windows: int, budget: int | None) -> int:
+    """The preset's epochs within its training budget (:func:`~.presets.budget_epochs`),
+    logged when the budget cuts them."""
+    trained = budget_epochs(epochs, windows, budget)
+    if trained < epochs:
+        log.info(
+            "%-8s trains %d of the preset's %d epochs: %d windows an epoch, budget %d",
+            label,
+            trained,
+            epochs,
+            windows,
+            budget,
+        )
+    return trained
+
+
 def _progress(total: int, desc: str, enabled: bool) -> tqdm:
     return tqdm(
         total=total, desc=desc, unit="it", disable=not enabled, leave=False, dynamic_ncols=True
@@ -494,6 +510,7 @@ def _train_vqvae(
     )
     if len(train_windows) == 0:
         raise CorpusError("no training take is 4 s long or more; the VQ-VAE needs 240 frames")
+    epochs = _epochs("vq-vae", preset.vq_epochs, len(train_windows), preset.vq_max_windows)
     try:
         model, _, group = _train_and_store(
             ctx,
@@ -502,8 +519,8 @@ def _train_vqvae(
             val_windows,
             name="vqvae",
             label="vq-vae",
-            epochs=preset.vq_epochs,
-            options=preset.vqvae_kwargs(),
+            epochs=epochs,
+            options={**preset.vqvae_kwargs(), "epochs": epochs},
         )
     finally:
         train_windows.close()
@@ -586,6 +603,7 @@ def _train_pae(ctx: StageContext) -> tuple[pae.PhaseAutoencoder, h5py.Group]:
         reader, ctx.train_ids, mean=mean, std=std, **windows, ahead=ctx.ahead, pin=ctx.ahead
     )
     val_windows = PhaseWindows(reader, ctx.val_ids, mean=mean, std=std, **windows)
+    epochs = _epochs("phase", preset.pae_epochs, len(train_windows), preset.pae_max_windows)
     try:
         model, history, pae_group = _train_and_store(
             ctx,
@@ -594,8 +612,8 @@ def _train_pae(ctx: StageContext) -> tuple[pae.PhaseAutoencoder, h5py.Group]:
             val_windows if len(val_windows) else None,
             name="pae",
             label="phase",
-            epochs=preset.pae_epochs,
-            options=options,
+            epochs=epochs,
+            options={**options, "epochs": epochs},
         )
     finally:
         train_windows.close()
