@@ -18,7 +18,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from .constants import DEFAULT_SPLIT_RULE, SPLITS
+from .constants import DEFAULT_SPLIT_RULE, FEATURE_FPS, SPLITS
 from .errors import CorpusError
 from .transcript import sniff_transcript
 
@@ -101,6 +101,12 @@ class Take:
         a, b = self.span
         end = "end" if math.isinf(b) else f"{b:g}s"
         return f"{self.stem}[{a:g}s-{end}]"
+
+    @property
+    def first_frame(self) -> int:
+        """The first 60-fps frame of the take that its split uses (0 for the whole take): where
+        the build crops its features, motion and phases, and where evaluation cuts it."""
+        return 0 if self.span is None else int(round(self.span[0] * FEATURE_FPS))
 
 
 def length_mismatch(take: Take, *, audio_seconds: float, motion_seconds: float) -> str | None:

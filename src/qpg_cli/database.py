@@ -507,9 +507,9 @@ CONFIG_KEYS = {
 MODEL_DTYPES = (np.dtype(np.float32), np.dtype(np.int64))
 """The types of every model weight (``models.weights.save_module``)."""
 
-# Entries per group of each tokenizer kind, read from its arrays: rebuilding the tokenizer here
-# would import torch (the stroke tokenizer's module), seconds for ``qpg info``; ``qpg match``
-# rebuilds and checks it when it loads it.
+# Entries per group of each tokenizer kind, read from its arrays: the schema check stays a read
+# of shapes, with no tokenizer module imported; ``qpg match`` rebuilds the tokenizer and checks
+# it when it loads it.
 _TOKENIZER_ENTRIES = {
     "stroke-prosody-v1": ("levels", 1, lambda shape: max(2, shape[0] + 1)),
     "kmeans-envelope-prosody-v1": ("centroids_0", 2, lambda shape: shape[0]),

@@ -175,10 +175,12 @@ def local_rotations(motion: BvhMotion, *, compat_euler: bool = False) -> np.ndar
     return _joint_rotations(motion, range(len(motion.skeleton.joints)), compat_euler=compat_euler)
 
 
-def _resample_plan(
+def resample_plan(
     n: int, *, src_fps: float, dst_fps: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Source frames (i0, i1) and weights w so that output frame t = (1 - w) x[i0] + w x[i1]."""
+    """Source frames (i0, i1) and weights w so that output frame t = (1 - w) x[i0] + w x[i1]:
+    the one frame plan of every resampling (:func:`resample_rotations`; the build's playback
+    motion keeps the same source frames as the features)."""
     if not (src_fps > 0 and dst_fps > 0):
         raise ValueError(f"frame rates must be positive, got {src_fps} and {dst_fps}")
     ratio = src_fps / dst_fps
@@ -223,7 +225,7 @@ def resample_rotations(rotations: np.ndarray, *, src_fps: float, dst_fps: float)
     rot = np.asarray(rotations, dtype=np.float64)
     if rot.ndim != 4 or rot.shape[-2:] != (3, 3):
         raise ValueError(f"rotations must have shape (T, J, 3, 3), got {rot.shape}")
-    i0, i1, w = _resample_plan(rot.shape[0], src_fps=src_fps, dst_fps=dst_fps)
+    i0, i1, w = resample_plan(rot.shape[0], src_fps=src_fps, dst_fps=dst_fps)
     out = rot[i0]
     mixed = w > 0
     if np.any(mixed):
@@ -234,7 +236,7 @@ def resample_rotations(rotations: np.ndarray, *, src_fps: float, dst_fps: float)
 
 def _resample_linear(x: np.ndarray, *, src_fps: float, dst_fps: float) -> np.ndarray:
     """Resample (T, ...) values with the same frame plan as :func:`resample_rotations`."""
-    i0, i1, w = _resample_plan(x.shape[0], src_fps=src_fps, dst_fps=dst_fps)
+    i0, i1, w = resample_plan(x.shape[0], src_fps=src_fps, dst_fps=dst_fps)
     w = w.reshape((-1,) + (1,) * (x.ndim - 1))
     return (1.0 - w) * x[i0] + w * x[i1]
 

@@ -26,10 +26,10 @@ from ..database import SCHEMA_VERSION, open_database
 from ..features import (
     FEATURE_FPS,
     UPPER_BODY_JOINTS,
-    _resample_plan,
     local_rotations,
     motion_fps,
     normalization_stats,
+    resample_plan,
     resample_rotations,
 )
 from ..inertialize import continuous_euler
@@ -314,7 +314,7 @@ def _write_motion(
                 read_bvh(take.bvh),
                 template,
                 joints,
-                start=_crop_start(take),
+                start=take.first_frame,
                 n_frames=rows,
                 source=str(take.bvh),
                 warn=warn,
@@ -347,12 +347,6 @@ def _write_motion(
             for start in range(0, n_rows, step):
                 frames[start : start + step] = work[start : start + step][:, columns]
         del work
-
-
-def _crop_start(take: Take) -> int:
-    """The first 60-fps frame of a take that the database uses (its span's start), as the
-    features stage crops it."""
-    return int(round(take.span[0] * FEATURE_FPS)) if take.span is not None else 0
 
 
 def take_motion(
@@ -393,7 +387,7 @@ def take_motion(
     """
     skeleton = motion.skeleton
     fps = motion_fps(motion)
-    i0, _, w = _resample_plan(motion.num_frames, src_fps=fps, dst_fps=FEATURE_FPS)
+    i0, _, w = resample_plan(motion.num_frames, src_fps=fps, dst_fps=FEATURE_FPS)
     keep = slice(start, start + n_frames)
     if len(i0[keep]) < n_frames:
         raise ValueError(f"{source}: {len(i0)} frames at 60 fps, {start + n_frames} used")

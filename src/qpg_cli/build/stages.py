@@ -186,11 +186,9 @@ def _take_features(job: tuple[Take, bool]) -> tuple[np.ndarray, np.ndarray, str 
     wav = load_audio(take.wav, sr=SAMPLE_RATE)
     audio_seconds = len(wav) / SAMPLE_RATE
     end = min(len(features), int(audio_seconds * FEATURE_FPS))
-    start = 0
-    if take.span is not None:
-        start = int(round(take.span[0] * FEATURE_FPS))
-        if math.isfinite(take.span[1]):  # (start, inf) means "to the end of the take"
-            end = min(end, int(round(take.span[1] * FEATURE_FPS)))
+    start = take.first_frame
+    if take.span is not None and math.isfinite(take.span[1]):  # (start, inf): to the end
+        end = min(end, int(round(take.span[1] * FEATURE_FPS)))
     # speed sample i lies between frames i and i + 1: the frames start..end-1 have end-1-start
     mismatch = length_mismatch(take, audio_seconds=audio_seconds, motion_seconds=motion.duration)
     return features[start:end], speed[start : end - 1].astype(np.float32), mismatch

@@ -217,7 +217,7 @@ def plan_evaluation(
                 path=corpus,
                 hint="rebuild the database",
             )
-        start = 0 if take.span is None else int(round(take.span[0] * FEATURE_FPS))
+        start = take.first_frame
         item = PlanTake(
             stem=take.stem,
             index=i,
