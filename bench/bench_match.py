@@ -720,7 +720,7 @@ def print_size_table(rows: list[list[dict]], seconds: float) -> None:
         "  loop = search - audio - text (best run); tables: arrays, index, text blocks and the\n"
         "  window strings converted; work: tracemalloc peak of a first search (on fresh tables,\n"
         "  after the other measurements); base: resident after\n"
-        "  the imports (numpy, rapidfuzz, torch); peak: peak resident memory of the measuring\n"
+        "  the imports (numpy, h5py, rapidfuzz); peak: peak resident memory of the measuring\n"
         "  process (imports, tables, searches)"
     )
     if not all(x["deterministic"] for reports in rows for x in reports):
