@@ -18,6 +18,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from ..blas import one_blas_thread
 from ..constants import HOP_LENGTH, SAMPLE_RATE, TOKEN_RATE
 from ..errors import CorpusError, DatabaseError
 from .frames import FEATURE_NAMES, GROUP_COLUMNS, frame_features, reservoir_add
@@ -26,13 +27,17 @@ from .windows import ENTRIES, GROUPS
 
 
 def _assign(x: np.ndarray, centroids: np.ndarray) -> np.ndarray:
-    """Index of the nearest centroid (lowest index among exact ties), (T, F) -> (T,) int32."""
+    """Index of the nearest centroid (lowest index among exact ties), (T, F) -> (T,) int32.
+
+    The product runs on one BLAS thread: a near-tie decided in the last bits must not depend on
+    the machine's thread count (:mod:`qpg_cli.blas`)."""
     c = centroids.astype(np.float64)
     c2 = np.einsum("ij,ij->i", c, c)
     out = np.empty(x.shape[0], dtype=np.int32)
-    for lo in range(0, x.shape[0], 8192):
-        xb = x[lo : lo + 8192].astype(np.float64)
-        out[lo : lo + 8192] = np.argmin(c2[None, :] - 2.0 * xb @ c.T, axis=1)
+    with one_blas_thread():
+        for lo in range(0, x.shape[0], 8192):
+            xb = x[lo : lo + 8192].astype(np.float64)
+            out[lo : lo + 8192] = np.argmin(c2[None, :] - 2.0 * xb @ c.T, axis=1)
     return out
 
 
