@@ -90,7 +90,8 @@ class FeatureReader:
 
 
 class _Planned:
-    """Batches prepared ahead, in the order of an epoch's plan, by one background thread.
+    """Normalised windows of a :class:`FeatureReader`'s takes, in batches prepared ahead, in the
+    order of an epoch's plan, by one background thread.
 
     ``plan(batches)`` (called by :func:`~qpg_cli.models.training.fit_epochs` at each epoch's
     start) starts the thread when ``ahead`` is on; a request for the plan's next batch takes it
@@ -98,7 +99,12 @@ class _Planned:
     same: preparing a batch is a pure function of its indices.
     """
 
-    def __init__(self, *, ahead: bool, pin: bool) -> None:
+    def __init__(
+        self, reader: FeatureReader, *, mean: np.ndarray, std: np.ndarray, ahead: bool, pin: bool
+    ) -> None:
+        self.reader = reader
+        self.mean = np.asarray(mean, dtype=np.float32)
+        self.std = np.asarray(std, dtype=np.float32)
         self.ahead = ahead
         self.pin = pin
         self._thread: threading.Thread | None = None
@@ -196,10 +202,7 @@ class VQWindows(_Planned):
         ahead: bool = False,
         pin: bool = False,
     ) -> None:
-        super().__init__(ahead=ahead, pin=pin)
-        self.reader = reader
-        self.mean = np.asarray(mean, dtype=np.float32)
-        self.std = np.asarray(std, dtype=np.float32)
+        super().__init__(reader, mean=mean, std=std, ahead=ahead, pin=pin)
         self.length = length
         # the mirror as a column permutation and signs (read off mirror_features itself): one
         # gather and one product per batch, each value still the same one value times ±1
@@ -261,10 +264,7 @@ class PhaseWindows(_Planned):
         ahead: bool = False,
         pin: bool = False,
     ) -> None:
-        super().__init__(ahead=ahead, pin=pin)
-        self.reader = reader
-        self.mean = np.asarray(mean, dtype=np.float32)
-        self.std = np.asarray(std, dtype=np.float32)
+        super().__init__(reader, mean=mean, std=std, ahead=ahead, pin=pin)
         self.window = window
         self.channels = reader.width
         rows = []
