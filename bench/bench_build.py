@@ -13,8 +13,8 @@ Writes a demo corpus (2 speakers × ``--takes`` takes of ``--seconds``) to a tem
    corpus per second of processing, best of two runs: the motion features (``read_bvh`` and
    ``motion_features``, in one process and in the build's 2 worker processes), the audio tokens
    (decoding the wav, the frame features, tokenizing with a tokenizer fitted beforehand, the
-   per-code windows) and the text (reading the TextGrid, per-code contexts, the sentence
-   embedding of the distinct contexts on 1 thread, as the build runs it, and on every core).
+   per-code windows) and the text (reading the TextGrid, per-code contexts, and embedding the
+   distinct contexts with the numpy sentence model on one BLAS thread, as the build does).
    Both audio tokenizers are timed: the default stroke tokenizer and the k-means one.
    librosa's first-use imports, fitting the audio tokenizers and loading the sentence model are
    printed apart: they do not grow with the corpus (the stroke tokenizer's fit does, up to its
@@ -192,21 +192,14 @@ def bench_features(stems: list[Path], corpus_s: float, *, repeat: int) -> list[n
         return out
 
     dt_ctx, strings = timed(contexts, repeat)
-    threads = torch.get_num_threads()
     embedder = SentenceEmbedder()
     dt_model, _ = timed(lambda: embedder.embed([""]))  # imports and loads the model
     embed_unique(strings[:64], embedder)  # the first batches warm the model up
-    rows = {}
-    for n_threads in sorted({1, threads}):
-        torch.set_num_threads(n_threads)
-        dt, (vectors, _) = timed(lambda: embed_unique(strings, embedder), repeat)
-        rows[n_threads] = dt
-    torch.set_num_threads(threads)
+    # the numpy sentence model runs on one BLAS thread whatever the machine (qpg_cli.blas)
+    dt_embed, (vectors, _) = timed(lambda: embed_unique(strings, embedder), repeat)
     print(rate_line("read TextGrid + code_contexts", corpus_s, dt_ctx))
-    for n_threads, dt in rows.items():
-        label = f"embed {len(vectors)} distinct contexts, {n_threads} thr"
-        print(rate_line(label, corpus_s, dt))
-    print(rate_line("text (contexts + embedding, 1 thread)", corpus_s, dt_ctx + rows[1]))
+    print(rate_line(f"embed {len(vectors)} distinct contexts", corpus_s, dt_embed))
+    print(rate_line("text (contexts + embedding)", corpus_s, dt_ctx + dt_embed))
     print(
         f"  {'(sentence model import + load + 1 string)':>42}: {dt_model:6.2f} s  (once per build)"
     )
