@@ -107,6 +107,52 @@ def test_whole_skeleton_scores_tell_playback_from_the_vqvae_decode(evaluated):
     assert full["transitions"]["switches"] <= vqvae["transitions"]["switches"]
 
 
+def _without_fingers(motion):
+    """The motion on its skeleton cut below the wrists (a 15-joint exporter's file)."""
+    from qpg_cli.evaluate.motion import hand_joints
+
+    skeleton = motion.skeleton
+    wrists = {skeleton.index(name) for name in ("RightHand", "LeftHand")}
+    drop = set(hand_joints(skeleton)) - wrists
+    kept = [j for j in range(len(skeleton.joints)) if j not in drop]
+    new_index = {old: new for new, old in enumerate(kept)}
+    joints = []
+    for j in kept:
+        joint = skeleton.joints[j]
+        parent = -1 if joint.parent < 0 else new_index[joint.parent]
+        end = (0.0, 5.0, 0.0) if j in wrists else joint.end_site
+        joints.append(replace(joint, parent=parent, end_site=end))
+    columns = np.concatenate([skeleton.channel_columns(skeleton.joints[j].name) for j in kept])
+    return replace(motion, skeleton=Skeleton(tuple(joints)), values=motion.values[:, columns])
+
+
+def test_a_skeleton_without_fingers_is_scored_on_its_wrists_and_its_own_channels(
+    evaluated, tmp_path
+):
+    plan, _ = evaluated
+    ref, pred = tmp_path / "ref", tmp_path / "pred"
+    ref.mkdir()
+    pred.mkdir()
+    shutil.copy2(plan.output("gt", STEM), ref / f"{STEM}.bvh")
+    full = read_bvh(plan.output("full", STEM))
+    write_bvh(pred / f"{STEM}.bvh", _without_fingers(full))
+    shutil.copy2(plan.output("full", STEM), ref / "other.bvh")  # a second take, other layout
+    write_bvh(pred / "other.bvh", full)
+    scored = ev.score_folders(ref, [pred], params=FAST).systems["pred"]
+    same = ev.score_folders(ref, [ref], params=FAST).systems["ref"]
+    # the take without fingers is scored on its wrists alone: the hands differ from the ref's
+    assert same["hand_hellinger"] == 0.0 < scored["hand_hellinger"]
+    # channels pooled by name across the two layouts: the finger channels the full take moves
+    # still count, and those both takes have, once
+    twice = tmp_path / "twice"
+    twice.mkdir()
+    for stem in (STEM, "other"):
+        write_bvh(twice / f"{stem}.bvh", full)
+    unstripped = ev.score_folders(ref, [twice], params=FAST).systems["twice"]
+    assert scored["moving_channels"] == unstripped["moving_channels"] > 60
+    assert scored["transitions"] is None  # no trace beside the files
+
+
 def test_results_json_md_txt_and_plots_are_written(evaluated):
     plan, result = evaluated
     out = Path(plan.out_dir)

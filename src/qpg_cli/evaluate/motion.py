@@ -124,6 +124,7 @@ class Motion:
     bone_turn: float = 0.0  # largest bone direction change when put on the reference bones
     hand_speed: np.ndarray | None = None  # (T − 1, H) deg/s at params.fps; None: no hand joint
     channels: np.ndarray | None = None  # (3, C) channel_moments of every rotation channel
+    channel_names: tuple[str, ...] = ()  # "joint.channel" of each of them
     boundaries: np.ndarray | None = None  # frames at params.fps where the output switched
 
 
@@ -140,6 +141,9 @@ def hand_joints(skeleton: Skeleton) -> list[int]:
 def _whole_skeleton(motion: BvhMotion, *, fps: float) -> dict:
     """The hands' rotation speeds at ``fps`` and the moments of every rotation channel."""
     skeleton = motion.skeleton
+    rotation = [
+        (j.name, ch) for j in skeleton.joints for ch in j.channels if ch.endswith("rotation")
+    ]
     columns = [c for j in skeleton.joints for c in skeleton.rotation_columns(j.name)]
     values = np.asarray(motion.values, dtype=np.float64)[:, columns]
     hands = hand_joints(skeleton)
@@ -148,7 +152,11 @@ def _whole_skeleton(motion: BvhMotion, *, fps: float) -> dict:
         rot = local_rotations(motion)[:, hands]
         rot = resample_rotations(rot, src_fps=motion_fps(motion), dst_fps=fps)
         speed = rotation_speed(rot, fps=fps) if len(rot) >= 2 else None
-    return {"hand_speed": speed, "channels": channel_moments(values)}
+    return {
+        "hand_speed": speed,
+        "channels": channel_moments(values),
+        "channel_names": tuple(f"{name}.{ch}" for name, ch in rotation),
+    }
 
 
 def trace_boundaries(path: Path, *, fps: float) -> np.ndarray | None:

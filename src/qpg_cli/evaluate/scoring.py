@@ -139,15 +139,25 @@ def _histogram(positions: list[np.ndarray], params: ScoreParams) -> tuple[np.nda
 
 
 def _hand_histogram(motion: Sequence[Motion], lengths: Sequence[int]) -> np.ndarray | None:
-    """The pooled rotation-speed histogram of the takes' hands, each cut to its length."""
-    speeds = [m.hand_speed[: max(0, n - 1)] for m, n in zip(motion, lengths, strict=True)]
-    if any(s is None for s in speeds):
+    """The pooled rotation-speed histogram of the takes' hands, each cut to its length; None
+    when a take has no hand joint."""
+    if any(m.hand_speed is None for m in motion):
         return None
+    speeds = [m.hand_speed[: max(0, n - 1)] for m, n in zip(motion, lengths, strict=True)]
     return rotation_speed_histogram(speeds, bin_width=HAND_BIN_WIDTH, max_speed=HAND_MAX_SPEED)
 
 
 def _moving_count(motion: Sequence[Motion]) -> int:
-    return int(moving_channels([m.channels for m in motion], threshold=MOVING_CHANNEL_STD).sum())
+    """Rotation channels that move over the takes, pooled by name (takes of other skeletons
+    add their own channels)."""
+    names = sorted({name for m in motion for name in m.channel_names})
+    slot = {name: k for k, name in enumerate(names)}
+    moments = []
+    for m in motion:
+        full = np.zeros((3, len(names)))  # a channel a take lacks: 0 frames
+        full[:, [slot[name] for name in m.channel_names]] = m.channels
+        moments.append(full)
+    return int(moving_channels(moments, threshold=MOVING_CHANNEL_STD).sum())
 
 
 def _transitions(
@@ -335,8 +345,8 @@ def score_folders(
         sets), ``speed_overflow`` (fraction of speeds above the top bin), ``beat_align``
         (``value``, ``null_mean``, ``null_std``, ``z``, ``takes``), ``l1_diversity`` (cm),
         ``jerk`` and ``acceleration`` (mean and std over takes, cm/s³ and cm/s²), the trimmed
-        frames, and on the whole skeleton ``hand_hellinger`` (None when a side has no hand
-        joint), ``moving_channels`` (the reference's count is in ``reference``) and
+        frames, and on the whole skeleton ``hand_hellinger`` (a file without fingers is scored
+        on its wrists), ``moving_channels`` (the reference's count is in ``reference``) and
         ``transitions`` (``switches``, ``jerk``: the 99th percentile of jerk within 2 frames of
         them, ``ratio`` to the reference's ``jerk_p99``; None without traces).
 
