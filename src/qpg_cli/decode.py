@@ -202,8 +202,14 @@ def _decode_vqvae(
     times = ease_times(len(feats), window=edges * FEATURE_FPS)
     moved = np.flatnonzero(times != np.arange(len(feats)))
     if len(moved):
-        rot = rotation_project(feats.reshape(-1, 15, 3, 3).astype(np.float64))
-        eased = quat_to_matrix(sample_rotations(quat_from_matrix(rot), times[moved]))
+        # only the frames the eased ones lie between are read (as playback.ease_edges does)
+        below = np.clip(np.floor(times[moved]).astype(np.int64), 0, len(feats) - 1)
+        near = np.unique(np.concatenate([below, np.minimum(below + 1, len(feats) - 1)]))
+        q = np.zeros((len(feats), 15, 4))
+        q[near] = quat_from_matrix(
+            rotation_project(feats[near].reshape(-1, 15, 3, 3).astype(np.float64))
+        )
+        eased = quat_to_matrix(sample_rotations(q, times[moved]))
         feats[moved] = eased.reshape(len(moved), -1).astype(np.float32)
     if fps != FEATURE_FPS:
         rot = rotation_project(feats.reshape(-1, 15, 3, 3).astype(np.float64))

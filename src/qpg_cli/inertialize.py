@@ -182,22 +182,6 @@ def quat_exp(v: np.ndarray) -> np.ndarray:
     return out
 
 
-def angular_velocity(q0: np.ndarray, q1: np.ndarray, *, dt: float) -> np.ndarray:
-    """Angular velocity (rad/s, parent frame) that turns ``q0`` into ``q1`` in ``dt`` seconds.
-
-    Parameters
-    ----------
-    q0, q1 : np.ndarray, shape (..., 4)
-    dt : float
-
-    Returns
-    -------
-    np.ndarray, shape (..., 3), float64
-        ``log(q1 · q0⁻¹) / dt``.
-    """
-    return quat_log(quat_mul(q1, quat_inv(q0))) / dt
-
-
 def halflife_to_damping(halflife: float) -> float:
     """The decay rate ``y = 2·ln 2 / halflife`` (1/s) of a critically damped spring whose offset
     envelope halves every ``halflife`` seconds."""

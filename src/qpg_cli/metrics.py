@@ -21,6 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.signal import argrelextrema
 
 from .errors import AudioError, InputError
+from .rotations import rotation_angle
 
 __all__ = [
     "audio_onsets",
@@ -410,8 +411,7 @@ def rotation_speed(rotations: ArrayLike, *, fps: float) -> NDArray[np.float64]:
     r = np.asarray(rotations, dtype=np.float64)
     if r.ndim != 4 or r.shape[-2:] != (3, 3) or r.shape[0] < 2:
         raise ValueError(f"expected rotations of shape (T >= 2, J, 3, 3), got {r.shape}")
-    cos = (np.einsum("tjab,tjab->tj", r[1:], r[:-1]) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) * float(fps)
+    return rotation_angle(r[1:], r[:-1]) * float(fps)
 
 
 def rotation_speed_histogram(

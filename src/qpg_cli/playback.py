@@ -460,8 +460,9 @@ def play_motion(
     )
     at = cache.index(plan.rows)
     angles = cache.angles[at]  # the stored channels: the first clip's are written as they are
-    matrices = quat_to_matrix(cache.quaternions[at])
-    if plan.starts:
+    if not plan.starts:
+        matrices = quat_to_matrix(cache.quaternions[at])
+    else:
         played = inertialize_clips(
             rotations=cache.quaternions[at],
             starts=plan.starts,

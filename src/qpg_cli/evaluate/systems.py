@@ -30,6 +30,7 @@ from ..constants import CODE_SECONDS, DEFAULT_DECODE, FEATURE_FPS, FRAMES_PER_CO
 from ..database import GestureDatabase, open_database
 from ..errors import DatabaseError, InputError
 from ..outputs import check_outputs
+from ..search import CODES_PER_STEP
 from ..transcript import Transcript, read_transcript, words_within, write_textgrid
 from .motion import crop_rows
 from .plan import EvalPlan, PlanTake, read_plan, take_prerequisites, write_plan
@@ -49,7 +50,7 @@ MATCH_SYSTEMS: dict[str, dict[str, bool | str]] = {
     "no-audio": {"use_audio": False},
 }
 #: Codes per random segment: one matching step (0.53 s).
-RANDOM_SEGMENT_CODES = 4
+RANDOM_SEGMENT_CODES = CODES_PER_STEP  # its starts are played back as step positions
 
 
 def _check_fingerprint(plan: EvalPlan, database: GestureDatabase) -> None:
