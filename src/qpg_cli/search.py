@@ -231,7 +231,7 @@ class SearchTables:
             lo, hi = index.offsets[picks], index.offsets[picks + 1]
             cells = np.concatenate([index.cells[a:b] for a, b in zip(lo, hi, strict=True)])
             rows, cols = np.divmod(cells.astype(np.int64), width)
-            found = windows[self.candidates[self.order[rows]], cols]
+            found = windows[self.sorted_positions[rows], cols]
             if not np.array_equal(found, np.repeat(index.symbols[picks], hi - lo)):
                 raise ValueError("the symbol index does not describe these audio windows")
         self._index = index
@@ -290,7 +290,7 @@ class SearchTables:
                 new = np.r_[True, ranked[1:] != ranked[:-1]]
                 inverse = np.empty(len(packed), dtype=np.int32)
                 inverse[by_value] = np.cumsum(new, dtype=np.int32) - 1
-                firsts = self.candidates[self.order[by_value[new]]]  # a position of each
+                firsts = rows[by_value[new]]  # a position of each
                 strings = np.array(windows_to_strings(windows[firsts]), dtype=object)
                 self._distinct = (strings, inverse)
         return self._distinct if self._packs else None
@@ -330,8 +330,8 @@ class SearchTables:
 
         The same table as :func:`candidate_windows`, from the order already computed.
         """
-        order = self.order if rows is None else self.order[rows]
-        return np.asarray(self.audio_windows)[self.candidates[order]]
+        positions = self.sorted_positions
+        return np.asarray(self.audio_windows)[positions if rows is None else positions[rows]]
 
     @property
     def sorted_rows(self) -> np.ndarray:

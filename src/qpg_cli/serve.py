@@ -170,18 +170,16 @@ def _fps(name: str, text: str) -> float:
     return check_range(value, name, *FPS_RANGE, unit=" frames per second")
 
 
-def _engine(name: str, text: str) -> str:
-    value = text.strip()
-    if value not in ENGINES:
-        raise _bad(f"{name} must be one of {', '.join(ENGINES)}, not {text!r}")
-    return value
+def _choice(choices: tuple[str, ...]) -> Callable[[str, str], str]:
+    """The parser of a field that takes one of ``choices`` (the CLI's choice list)."""
 
+    def parse(name: str, text: str) -> str:
+        value = text.strip()
+        if value not in choices:
+            raise _bad(f"{name} must be one of {', '.join(choices)}, not {text!r}")
+        return value
 
-def _decode(name: str, text: str) -> str:
-    value = text.strip()
-    if value not in DECODE_MODES:
-        raise _bad(f"{name} must be one of {', '.join(DECODE_MODES)}, not {text!r}")
-    return value
+    return parse
 
 
 def _speaker(name: str, text: str) -> int:
@@ -200,8 +198,8 @@ MATCH_OPTIONS: dict[str, tuple[Callable[[str, str], Any], str, Any]] = {
     "no_audio": (lambda n, t: not _flag(n, t), "use_audio", True),
     "no_text": (lambda n, t: not _flag(n, t), "use_text", True),
     "no_phase": (lambda n, t: not _flag(n, t), "use_phase", True),
-    "engine": (_engine, "engine", DEFAULT_ENGINE),
-    "decode": (_decode, "decode", DEFAULT_DECODE),
+    "engine": (_choice(ENGINES), "engine", DEFAULT_ENGINE),
+    "decode": (_choice(DECODE_MODES), "decode", DEFAULT_DECODE),
     "speaker": (_speaker, "speaker", None),
 }
 
@@ -702,7 +700,7 @@ def _match_body(fps_range: tuple[float, float]) -> dict:
                         "no_audio": {"type": "boolean", "default": False},
                         "no_text": {"type": "boolean", "default": False},
                         "no_phase": {"type": "boolean", "default": False},
-                        "engine": {"type": "string", "enum": ["fast", "reference"]},
+                        "engine": {"type": "string", "enum": list(ENGINES)},
                         "decode": {
                             "type": "string",
                             "enum": list(DECODE_MODES),

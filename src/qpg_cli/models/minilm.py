@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["BertLayer", "BertWeights", "encode", "erf", "gelu", "layer_norm", "mean_pool"]
+__all__ = ["BertLayer", "BertWeights", "encode", "gelu", "layer_norm", "mean_pool"]
 
 # Chebyshev fit of erfc(z) = t·exp(-z² + P(t)), t = 1 / (1 + z/2), z >= 0, fractional error
 # below 1.2e-7 for every z (Press et al., Numerical Recipes, §6.2): P's coefficients, t⁰ first.
@@ -51,25 +51,6 @@ def _erfc_abs(z: np.ndarray, out: np.ndarray) -> np.ndarray:
     np.exp(out, out=out)
     out *= t
     return out
-
-
-def erf(x: np.ndarray) -> np.ndarray:
-    """The error function, elementwise (absolute error below 1.2e-7 in float64).
-
-    Parameters
-    ----------
-    x : np.ndarray, any shape, float32 or float64
-
-    Returns
-    -------
-    np.ndarray, the shape and floating dtype of ``x``
-    """
-    x = np.asarray(x)
-    if x.dtype not in (np.float32, np.float64):
-        x = x.astype(np.float64)
-    out = _erfc_abs(np.abs(x), np.empty_like(x))
-    np.subtract(1.0, out, out=out)
-    return np.copysign(out, x, out=out)
 
 
 def gelu(x: np.ndarray) -> np.ndarray:
@@ -253,15 +234,14 @@ def encode(weights: BertWeights, ids: np.ndarray, mask: np.ndarray) -> np.ndarra
     return x.astype(np.float32, copy=False)
 
 
-def mean_pool(states: np.ndarray, mask: np.ndarray, *, normalise: bool = True) -> np.ndarray:
-    """The mean of each sequence's real-token states, optionally scaled to unit length.
+def mean_pool(states: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The mean of each sequence's real-token states, scaled to unit length (divided by its
+    Euclidean norm, at least 1e-12), as the sentence model's pooling and normalisation do.
 
     Parameters
     ----------
     states : np.ndarray, shape (B, L, H)
     mask : np.ndarray, shape (B, L), bool or 0/1
-    normalise : bool
-        Divide each mean by its Euclidean norm (at least 1e-12).
 
     Returns
     -------
@@ -271,7 +251,6 @@ def mean_pool(states: np.ndarray, mask: np.ndarray, *, normalise: bool = True) -
     summed = (states * m).sum(axis=1)
     count = np.maximum(m.sum(axis=1), np.float32(1e-9))
     pooled = summed / count
-    if normalise:
-        norm = np.sqrt(np.einsum("ij,ij->i", pooled, pooled))[:, None]
-        pooled = pooled / np.maximum(norm, np.float32(1e-12))
+    norm = np.sqrt(np.einsum("ij,ij->i", pooled, pooled))[:, None]
+    pooled = pooled / np.maximum(norm, np.float32(1e-12))
     return pooled.astype(np.float32, copy=False)

@@ -38,6 +38,7 @@ from torch import nn
 from ..errors import CorpusError
 from .checkpoint import TrainingCheckpoint
 from .training import ProgressFn, fit_epochs
+from .vqvae_numpy import check_codes
 
 __all__ = [
     "UPSAMPLING_BASES",
@@ -909,13 +910,7 @@ def decode_codes(model: GestureVQVAE, codes: np.ndarray, *, chunk: int | None = 
     np.ndarray, shape (L · frames_per_code, in_dim), float32
         Normalised motion.
     """
-    codes = np.asarray(codes)
-    if codes.ndim != 1 or len(codes) == 0:
-        raise ValueError(f"expected a non-empty (L,) code array, got shape {codes.shape}")
-    if not np.issubdtype(codes.dtype, np.integer):
-        raise ValueError(f"codes must be integers, got {codes.dtype}")
-    if codes.min() < 0 or codes.max() >= model.codebook_size:
-        raise ValueError(f"codes must lie in [0, {model.codebook_size})")
+    codes = check_codes(codes, codebook_size=model.codebook_size)
     was_training = model.training
     model.eval()
     device = next(model.parameters()).device

@@ -114,6 +114,19 @@ class _ConvTranspose:
         return out
 
 
+def check_codes(codes: np.ndarray, *, codebook_size: int) -> np.ndarray:
+    """``codes`` as an array, checked: non-empty, 1-D, integers in ``[0, codebook_size)`` (for
+    both decoders, the numpy one here and :func:`~qpg_cli.models.vqvae.decode_codes`)."""
+    codes = np.asarray(codes)
+    if codes.ndim != 1 or len(codes) == 0:
+        raise ValueError(f"expected a non-empty (L,) code array, got shape {codes.shape}")
+    if not np.issubdtype(codes.dtype, np.integer):
+        raise ValueError(f"codes must be integers, got {codes.dtype}")
+    if codes.min() < 0 or codes.max() >= codebook_size:
+        raise ValueError(f"codes must lie in [0, {codebook_size})")
+    return codes
+
+
 def _relu(x: np.ndarray) -> np.ndarray:
     return np.maximum(x, 0.0, dtype=x.dtype)
 
@@ -181,13 +194,7 @@ class NumpyDecoder:
         -------
         np.ndarray, shape (L · frames_per_code, in_dim), float32
         """
-        codes = np.asarray(codes)
-        if codes.ndim != 1 or len(codes) == 0:
-            raise ValueError(f"expected a non-empty (L,) code array, got shape {codes.shape}")
-        if not np.issubdtype(codes.dtype, np.integer):
-            raise ValueError(f"codes must be integers, got {codes.dtype}")
-        if codes.min() < 0 or codes.max() >= self.codebook_size:
-            raise ValueError(f"codes must lie in [0, {self.codebook_size})")
+        codes = check_codes(codes, codebook_size=self.codebook_size)
         x = self.inp(np.ascontiguousarray(self.codebook[codes].T))  # (width, L)
         for units, up in self.blocks:
             for conv, proj in units:

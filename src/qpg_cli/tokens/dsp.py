@@ -143,21 +143,6 @@ def cepstrum(log_mel: np.ndarray, n_out: int) -> np.ndarray:
     return fft.dct(log_mel, axis=0, type=2, norm="ortho")[:n_out]
 
 
-def _next_fast_len(n: int) -> int:
-    """The smallest product of 2s, 3s and 5s that is at least ``n`` (a fast real FFT size)."""
-    best = 1 << max(n - 1, 0).bit_length()
-    p5 = 1
-    while p5 < best:
-        p35 = p5
-        while p35 < best:
-            q = -(-n // p35)  # the power of two needed on top, at least
-            p2 = 1 << max(q - 1, 0).bit_length()
-            best = min(best, p2 * p35)
-            p35 *= 3
-        p5 *= 5
-    return best
-
-
 def _parabolic_shifts(x: np.ndarray) -> np.ndarray:
     """Per frame (rows of ``x``, lags along axis 1): the offset of the parabola's vertex through
     each lag and its neighbours, 0 where it would move by a lag or more and at both ends."""
@@ -209,7 +194,7 @@ def yin(
     min_period = int(np.floor(sr / fmax))
     max_period = min(int(np.ceil(sr / fmin)), frame_length - 1)
     frames = _frames(y, frame_length, hop_length)[:n_frames]
-    n_fft = _next_fast_len(2 * frame_length - 1)
+    n_fft = fft.next_fast_len(2 * frame_length - 1, real=True)
     lags = np.arange(1, max_period + 1)
     f0 = np.empty(len(frames), dtype=np.float64)
     for lo in range(0, len(frames), _BLOCK):
@@ -236,12 +221,17 @@ def yin(
     return f0
 
 
+def _edge_padded(x: np.ndarray, size: int) -> np.ndarray:
+    """``x`` as float64 with ``size // 2`` samples before and the rest of ``size - 1`` after, the
+    first and last values repeated: what a centred window of ``size`` reads at the edges."""
+    before = size // 2
+    return np.pad(np.asarray(x, dtype=np.float64), (before, size - before - 1), mode="edge")
+
+
 def _edge_windows(x: np.ndarray, size: int) -> np.ndarray:
     """Windows ``(n, size)`` of ``x`` centred on each sample (``size // 2`` before), the first and
     last values repeated past the ends: a view into a padded copy."""
-    before = size // 2
-    padded = np.pad(np.asarray(x, dtype=np.float64), (before, size - before - 1), mode="edge")
-    return np.lib.stride_tricks.sliding_window_view(padded, size)
+    return np.lib.stride_tricks.sliding_window_view(_edge_padded(x, size), size)
 
 
 def running_max(x: np.ndarray, size: int) -> np.ndarray:
@@ -271,8 +261,7 @@ def running_mean(x: np.ndarray, size: int) -> np.ndarray:
     np.ndarray, shape (n,), float64
         ``scipy.ndimage.uniform_filter1d(x, size, mode="nearest")``.
     """
-    before = size // 2
-    padded = np.pad(np.asarray(x, dtype=np.float64), (before, size - before - 1), mode="edge")
+    padded = _edge_padded(x, size)
     steps = np.concatenate([padded[:size], padded[size:] - padded[:-size]])
     return np.cumsum(steps)[size - 1 :] / size
 
