@@ -30,7 +30,7 @@ import os
 import signal
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sized
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -243,18 +243,22 @@ def _store_model(h5: Layers, name: str, model: torch.nn.Module, history: list) -
 def _train_and_store(
     ctx: StageContext,
     train: Callable[..., tuple[torch.nn.Module, list]],
-    train_data: object,
+    train_data: Sized,
     val_data: object,
     *,
     name: str,
     label: str,
-    epochs: int,
     options: dict,
+    budget: int | None,
 ) -> tuple[torch.nn.Module, list, h5py.Group]:
     """Train one model (``vqvae.train_vqvae``, ``pae.train_pae``) with the build's seed, device,
     progress bar and log, and store it under ``/models/<name>``: (model on the CPU in eval mode,
-    training history, its group). The training saves its checkpoint in the scratch folder after
-    every epoch and continues from it when an interrupted build is resumed."""
+    training history, its group). ``options["epochs"]`` are cut to the preset's training
+    ``budget`` of windows (:func:`~.presets.budget_epochs`). The training saves its checkpoint in
+    the scratch folder after every epoch and continues from it when an interrupted build is
+    resumed."""
+    epochs = _epochs(label, options["epochs"], len(train_data), budget)
+    options = {**options, "epochs": epochs}
     checkpoint = ctx.scratch.checkpoint(ctx.scratch.stage or "")
     if (saved := checkpoint.progress()) is not None:
         log.info("%-8s continues its training after epoch %d of %d", label, *saved)
@@ -508,7 +512,6 @@ def _train_vqvae(
     )
     if len(train_windows) == 0:
         raise CorpusError("no training take is 4 s long or more; the VQ-VAE needs 240 frames")
-    epochs = _epochs("vq-vae", preset.vq_epochs, len(train_windows), preset.vq_max_windows)
     try:
         model, _, group = _train_and_store(
             ctx,
@@ -517,8 +520,8 @@ def _train_vqvae(
             val_windows,
             name="vqvae",
             label="vq-vae",
-            epochs=epochs,
-            options={**preset.vqvae_kwargs(), "epochs": epochs},
+            options=preset.vqvae_kwargs(),
+            budget=preset.vq_max_windows,
         )
     finally:
         train_windows.close()
@@ -601,7 +604,6 @@ def _train_pae(ctx: StageContext) -> tuple[pae.PhaseAutoencoder, h5py.Group]:
         reader, ctx.train_ids, mean=mean, std=std, **windows, ahead=ctx.ahead, pin=ctx.ahead
     )
     val_windows = PhaseWindows(reader, ctx.val_ids, mean=mean, std=std, **windows)
-    epochs = _epochs("phase", preset.pae_epochs, len(train_windows), preset.pae_max_windows)
     try:
         model, history, pae_group = _train_and_store(
             ctx,
@@ -610,8 +612,8 @@ def _train_pae(ctx: StageContext) -> tuple[pae.PhaseAutoencoder, h5py.Group]:
             val_windows if len(val_windows) else None,
             name="pae",
             label="phase",
-            epochs=epochs,
-            options={**options, "epochs": epochs},
+            options=options,
+            budget=preset.pae_max_windows,
         )
     finally:
         train_windows.close()
