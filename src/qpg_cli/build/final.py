@@ -394,6 +394,7 @@ def take_motion(
     kept = i0[keep]
     interpolate = bool(np.any(w[keep] > 0))
     values = np.asarray(motion.values, dtype=np.float32)
+    kept_values = values[kept]  # the 60-fps rows kept, once for every joint
     rest = np.asarray(template.values[0], dtype=np.float32)
     out = np.empty((n_frames, 3 * len(joints)), dtype=np.float32)
     rotations: np.ndarray | None = None
@@ -407,7 +408,7 @@ def take_motion(
         own = skeleton.joints[skeleton.index(name)].rotation_order
         cols = skeleton.rotation_columns(name)
         if own == order and not interpolate:
-            out[:, 3 * k : 3 * k + 3] = values[kept][:, cols]
+            out[:, 3 * k : 3 * k + 3] = kept_values[:, cols]
             continue
         if rotations is None:
             rotations = local_rotations(motion)
@@ -416,7 +417,7 @@ def take_motion(
             mats = resample_rotations(mats[:, None], src_fps=fps, dst_fps=FEATURE_FPS)[keep, 0]
         else:
             mats = mats[kept]
-        anchor = values[kept[0], cols] if own == order else None
+        anchor = kept_values[0, cols] if own == order else None
         out[:, 3 * k : 3 * k + 3] = continuous_euler(matrix_to_euler(mats, order), start=anchor)
         if own != order:
             converted.append(name)

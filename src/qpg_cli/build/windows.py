@@ -61,15 +61,6 @@ class FeatureReader:
                 self._fds[name] = os.open(name, os.O_RDONLY)
             self._where.append((self._fds[name], int(offset)))
 
-    def __len__(self) -> int:
-        return len(self._datasets)
-
-    def read(self, take: int, start: int, stop: int) -> np.ndarray:
-        """Frames ``start:stop`` of take ``take`` (0 <= start <= stop <= its length), (n, D)."""
-        out = np.empty((stop - start, self.width), dtype=self.dtype)
-        self.read_into(take, start, out)
-        return out
-
     def read_into(self, take: int, start: int, out: np.ndarray) -> None:
         """Frames ``start:start + len(out)`` of take ``take`` into ``out``, a C-contiguous
         (n, D) float32 array (read straight into it)."""

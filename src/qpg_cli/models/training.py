@@ -176,14 +176,13 @@ def fit_epochs(
         started = time.perf_counter()
         model.train()
         order = torch.randperm(n_items, generator=generator).numpy()
+        batches = [order[step * batch_size : (step + 1) * batch_size] for step in range(n_steps)]
         if data is not None and hasattr(data, "plan"):
-            data.plan(
-                [order[step * batch_size : (step + 1) * batch_size] for step in range(n_steps)]
-            )
+            data.plan(batches)
         current_lr = optimiser.param_groups[0]["lr"]
         total = 0.0
-        for step in range(n_steps):
-            loss = batch_loss(order[step * batch_size : (step + 1) * batch_size])
+        for step, batch in enumerate(batches):
+            loss = batch_loss(batch)
             if not torch.isfinite(loss):
                 raise QpgError(
                     f"{title} training diverged (non-finite loss) at epoch {epoch}, "
