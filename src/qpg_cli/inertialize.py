@@ -472,11 +472,7 @@ def inertialize_clips(
     # every clip's offset at once (decay_offset's formula, vectorised over the clips)
     out = q.copy()
     frames = np.arange(starts[0], len(q))
-    clip = np.searchsorted(np.asarray(starts), frames, side="right") - 1
-    t = ((frames - np.asarray(starts)[clip]) * dt)[:, None, None]
-    x0, p1, c = (coefficients[clip, i] for i in range(3))
-    offset = (x0 + p1 * t + c * t * t) * np.exp(-y * t)
-    out[frames] = quat_mul(quat_exp(offset), q[frames])
+    out[frames] = output(frames, len(starts))
     return out
 
 
