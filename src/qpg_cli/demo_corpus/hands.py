@@ -145,9 +145,17 @@ def _gain_matrix(side: str) -> tuple[list[str], np.ndarray]:
     return names, gains.reshape(len(HAND_PARAMETERS), -1)
 
 
-def _stroke_pulse(tt: np.ndarray) -> np.ndarray:
-    """A fast rise at ``tt = 0`` (its speed peak) and a slower return, like the arm's stroke."""
-    return ndtr(tt / 0.035) - ndtr((tt - 0.3) / 0.13)
+#: The stroke's time course: the spread of its descent (s; its speed peak is ~1/(2.5 of it)),
+#: and the delay and spread of the slower return. The arms and the hands share it.
+STROKE_RISE = 0.035
+STROKE_RECOVERY = (0.3, 0.13)
+
+
+def stroke_pulse(tt: np.ndarray) -> np.ndarray:
+    """A fast rise at ``tt = 0`` (its speed peak) and a slower return: a beat stroke's course
+    over the times ``tt`` (s) from it."""
+    delay, spread = STROKE_RECOVERY
+    return ndtr(tt / STROKE_RISE) - ndtr((tt - delay) / spread)
 
 
 def _window(t: np.ndarray, a: float, b: float) -> slice:
@@ -204,7 +212,7 @@ def hand_motion(
             tt = t[k] - s.time
             w = ndtr((tt + 0.25) / 0.08) * (1.0 - ndtr((tt - 0.35) / 0.12))
             beat_w[k] = np.maximum(beat_w[k], w)
-            pulse[k] += s.amplitude / _UNIT_BEAT * _stroke_pulse(tt)
+            pulse[k] += s.amplitude / _UNIT_BEAT * stroke_pulse(tt)
         b = _BEAT_SHAPE * beat_w[:, None]
         p = (1.0 - b) * p + b * beat_shape
         # Semantic gestures: their own hand shape, formed just before the stroke, over the word.

@@ -16,7 +16,7 @@ from ..beat_skeleton import beat_skeleton
 from ..bvh import Skeleton
 from ..kinematics import forward_kinematics, forward_kinematics_rotations
 from ..rotations import euler_to_matrix, matrix_to_euler
-from .hands import hand_motion, shoulder_motion
+from .hands import hand_motion, shoulder_motion, stroke_pulse
 from .plan import FPS, TakePlan
 from .randomness import HAND_STREAM, MOTION_STREAM, smooth_noise, take_rng
 from .speakers import DemoSpeaker, demo_speaker
@@ -35,8 +35,6 @@ _SEMANTIC_TARGETS = {
 }
 _PREPARATION = 1.0  # seconds for the hands to rise into gesture space (or return to rest)
 _REST_GAP = 0.6  # pauses at least this long (s) let the hands return to rest
-_STROKE_RISE = 0.035  # s, spread of the stroke's descent (its speed peak is ~1/(2.5 of it))
-_STROKE_RECOVERY = (0.3, 0.13)  # s, delay and spread of the slower return
 _SWAY = (0.015, 0.035, 0.25)  # idle sway at rest and in gesture space (arm lengths), time scale (s)
 _POLE = np.array([-0.45, -0.55, -0.7])  # elbows point back, down and out
 _SWIVEL = (20.0, 0.25)  # elbow swivel about the shoulder-wrist line: std (deg), time scale (s)
@@ -232,8 +230,7 @@ def synthesize_motion(plan: TakePlan) -> np.ndarray:
             lo, hi = np.searchsorted(t, [s.time - 0.6, s.time + 1.0])
             tt = t[lo:hi] - s.time
             # Fast descent (speed peak at the stroke time), slower recovery.
-            delay, spread = _STROKE_RECOVERY
-            shape = ndtr(tt / _STROKE_RISE) - ndtr((tt - delay) / spread)
+            shape = stroke_pulse(tt)
             target[lo:hi] += (
                 amp_side * s.amplitude * shape[:, None] * _mirror(side, np.array(s.direction))
             )
