@@ -364,9 +364,23 @@ def embed_unique(
     index : np.ndarray, shape (N,), int32
         Row of ``vectors`` for each input string.
     """
+    unique, index = unique_contexts(strings)
+    if not len(unique):
+        return np.zeros((0, EMBEDDING_DIM), dtype=np.float16), index
+    vectors = embedder.embed(list(unique)).astype(np.float16)
+    return vectors, index
+
+
+def unique_contexts(strings: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct strings, sorted, and the row of each input string among them.
+
+    Returns
+    -------
+    unique : np.ndarray, shape (U,), object
+    index : np.ndarray, shape (N,), int32
+    """
     strings = [str(s) for s in strings]
     if not strings:
-        return np.zeros((0, EMBEDDING_DIM), dtype=np.float16), np.zeros(0, dtype=np.int32)
+        return np.zeros(0, dtype=object), np.zeros(0, dtype=np.int32)
     unique, index = np.unique(np.array(strings, dtype=object), return_inverse=True)
-    vectors = embedder.embed(list(unique)).astype(np.float16)
-    return vectors, index.astype(np.int32).reshape(-1)
+    return unique, index.astype(np.int32).reshape(-1)

@@ -50,7 +50,7 @@ from ..models import pae, vqvae
 from ..models.weights import load_module, save_module
 from ..rotations import rotation_angle, rotation_project
 from ..search import to_text_grid
-from ..text import EMBEDDING_DIM, MODEL_NAME, SentenceEmbedder, code_contexts
+from ..text import EMBEDDING_DIM, MODEL_NAME, SentenceEmbedder, code_contexts, unique_contexts
 from ..tokens import AudioTokenizer, tokenizer_from_arrays
 from ..tokens.frames import frame_features
 from ..tokens.kmeans import KMeansAudioTokenizer
@@ -780,12 +780,9 @@ def text_stage(ctx: StageContext) -> str:
         ctx.warn(f"{missing} training take(s) without a timed transcript: built with empty text")
         ctx.report.warnings.append(f"{missing} takes without text")
     share = float(np.mean([context != "" for context in contexts])) if contexts else 0.0
-    if contexts:
-        distinct, context_of_code = np.unique(np.array(contexts, dtype=object), return_inverse=True)
-    else:
-        distinct, context_of_code = np.zeros(0, dtype=object), np.zeros(0, dtype=np.int64)
+    distinct, context_of_code = unique_contexts(contexts)
     del contexts
-    _replace_dataset(text_group, "index", context_of_code.astype(np.int32).reshape(-1))
+    _replace_dataset(text_group, "index", context_of_code)
     del context_of_code
     blocks = ctx.h5.require_group("work/text_vectors")
     embedder = SentenceEmbedder()
