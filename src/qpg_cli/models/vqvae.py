@@ -26,6 +26,7 @@ Differences from the reference, on purpose:
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import warnings
 from collections.abc import Callable, Sequence
@@ -489,11 +490,18 @@ def tie_upsampling(model: GestureVQVAE, *, mode: str) -> None:
     model : GestureVQVAE
     mode : {"nearest", "linear"}
     """
-    basis = torch.tensor(UPSAMPLING_BASES[mode], dtype=torch.float64).T  # (4, m)
-    projector = basis @ torch.linalg.pinv(basis)  # (4, 4), symmetric
     for block in model.decoder.blocks:
         w = block[1].weight  # (in, out, 4)
-        w.copy_(w @ projector.to(device=w.device, dtype=w.dtype))
+        w.copy_(w @ _upsampling_projector(mode, w.device, w.dtype))
+
+
+@functools.cache
+def _upsampling_projector(mode: str, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+    """The (4, 4) orthogonal projector onto :data:`UPSAMPLING_BASES` ``[mode]``, made once per
+    device and type (it is applied after every training step)."""
+    basis = torch.tensor(UPSAMPLING_BASES[mode], dtype=torch.float64).T  # (4, m)
+    projector = basis @ torch.linalg.pinv(basis)  # symmetric
+    return projector.to(device=device, dtype=dtype)
 
 
 # ---------------------------------------------------------------------------------------------
