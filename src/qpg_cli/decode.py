@@ -34,7 +34,7 @@ from .inertialize import (
     sample_rotations,
 )
 from .models.vqvae_numpy import NumpyDecoder, decoder_shapes
-from .playback import play_motion
+from .playback import play_motion, played_joints
 from .rotations import rotation_project
 
 #: Codes of mirrored context decoded before and after the codes of a clip, then cut away: the
@@ -166,7 +166,7 @@ def decode_motion(
         db, codes, duration=duration, fps=fps, model=model, template=template, edges=edges
     )
     if mode == "hybrid":
-        others = [name for name in db.motion_joints if name not in UPPER_BODY_JOINTS]
+        others = played_joints(db, mode)
         motion = play_motion(
             db,
             positions,

@@ -40,9 +40,8 @@ from .constants import (
 from .database import GestureDatabase, locate_database, open_database
 from .decode import decode_motion, load_vqvae
 from .errors import DatabaseError, InputError, QpgError, check_range, check_seed
-from .features import UPPER_BODY_JOINTS
 from .outputs import check_outputs
-from .playback import playback_switches
+from .playback import playback_switches, played_joints
 from .search import (
     CODES_PER_STEP,
     ENGINES,
@@ -207,9 +206,7 @@ def _switch_times(
     db: GestureDatabase, result: SearchResult, *, duration: float, decode: str
 ) -> dict[int, float]:
     """Step index → output time (s) of the playback's transition into that step."""
-    played = db.motion_joints
-    if decode == "hybrid":
-        played = [name for name in played if name not in UPPER_BODY_JOINTS]
+    played = played_joints(db, decode)
     positions = [step.position for step in result.steps]
     n_frames = max(1, int(round(duration * FEATURE_FPS)))
     frames = playback_switches(db, positions, n_frames=n_frames, joints=played)

@@ -25,7 +25,7 @@ from .bvh import BvhMotion
 from .constants import FEATURE_FPS, FRAMES_PER_CODE
 from .database import GestureDatabase
 from .errors import DatabaseError
-from .features import resample_rotations
+from .features import UPPER_BODY_JOINTS, resample_rotations
 from .inertialize import (
     continuous_euler,
     ease_times,
@@ -280,6 +280,14 @@ def _plan(
         velocity_weight=velocity_weight,
     )
     return plan, cache
+
+
+def played_joints(db: GestureDatabase, mode: str) -> list[str]:
+    """The stored joints playback plays in a ``--decode`` mode: all of them with ``frames``,
+    those the VQ-VAE does not decode with ``hybrid`` (the wrists' children, the fingers)."""
+    if mode == "hybrid":
+        return [name for name in db.motion_joints if name not in UPPER_BODY_JOINTS]
+    return list(db.motion_joints)
 
 
 def playback_switches(
