@@ -53,10 +53,8 @@ minute).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -86,6 +84,9 @@ from qpg_cli.tokens.kmeans import KMeansAudioTokenizer
 from qpg_cli.tokens.stroke import StrokeAudioTokenizer, stroke_targets
 from qpg_cli.tokens.windows import audio_windows
 from qpg_cli.transcript import read_transcript
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_match import json_child
 
 VQ_LENGTH = 240  # frames per VQ-VAE training window (build/stages.py)
 TAKE_SECONDS = 60.0  # BEAT speech takes last about a minute
@@ -420,15 +421,11 @@ def run_build(corpus: Path, out: Path, preset: str, src: str | None, epochs: int
         env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
     for leftover in (out, out.with_name(out.name + ".lock")):
         leftover.unlink(missing_ok=True)
-    result = subprocess.run(
+    row = json_child(
         [sys.executable, "-c", CHILD, str(corpus), str(out), preset, str(epochs or "")],
-        capture_output=True,
-        text=True,
+        what=f"build of {corpus}",
         env=env,
     )
-    if result.returncode != 0:
-        raise SystemExit(f"build of {corpus} failed:\n{result.stderr[-3000:]}")
-    row = json.loads(result.stdout.strip().splitlines()[-1])
     out.unlink()
     return row
 
@@ -498,7 +495,8 @@ def bench_whole_builds(
             f"(least squares) -> 76 h: {base + 76 * per_hour:.1f} GB; wall: "
             f"{wall_per_hour:.0f} s per hour -> a 4-h speaker "
             f"{(wall0 + 4 * wall_per_hour) / 60:.0f} min, 76 h "
-            f"{(wall0 + 76 * wall_per_hour) / 3600:.1f} h (linear; training epochs scale so)"
+            f"{(wall0 + 76 * wall_per_hour) / 3600:.1f} h (linear: an over-estimate past the "
+            "training budget, where the epochs fall)"
         )
         if len(sizes) >= 3:  # the stroke tokenizer's sample and other caps fill up early
             last = (peaks[-1] - peaks[-2]) / (sizes[-1] - sizes[-2])

@@ -456,10 +456,7 @@ def write_tables(folder: Path, windows: int, *, seconds: float, seed: int, token
 def run_worker_process(folder: Path, *, repeat: int, reference_steps: int, speaker: int) -> dict:
     cmd = [sys.executable, __file__, "--worker", str(folder), "--repeat", str(repeat)]
     cmd += ["--reference-steps", str(reference_steps), "--speaker-windows", str(speaker)]
-    done = subprocess.run(cmd, capture_output=True, text=True, check=False)
-    if done.returncode != 0:
-        raise RuntimeError(f"worker for {folder} failed:\n{done.stderr}")
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    return json_child(cmd, what=f"worker for {folder}")
 
 
 def measure_size(
@@ -512,23 +509,31 @@ def qpg_command() -> list[str]:
     return [found]
 
 
-def run_checked(cmd: list[str], *, what: str) -> float:
+def run_checked(cmd: list[str], *, what: str, env: dict | None = None) -> tuple[float, str, str]:
+    """Run a command that must succeed: its wall seconds, standard output and standard error."""
     t0 = time.perf_counter()
-    done = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    done = subprocess.run(cmd, capture_output=True, text=True, check=False, env=env)
+    wall = time.perf_counter() - t0
     if done.returncode != 0:
-        raise SystemExit(f"{what} failed ({' '.join(cmd)}):\n{done.stdout}{done.stderr}")
-    return time.perf_counter() - t0
+        raise SystemExit(f"{what} failed ({' '.join(cmd)}):\n{done.stdout}{done.stderr[-3000:]}")
+    return wall, done.stdout, done.stderr
+
+
+def json_child(cmd: list[str], *, what: str, env: dict | None = None) -> dict:
+    """Run a measuring child process that must succeed; the JSON object of its last line."""
+    _, stdout, _ = run_checked(cmd, what=what, env=env)
+    return json.loads(stdout.strip().splitlines()[-1])
 
 
 def build_demo_database(folder: Path) -> Path:
     qpg = qpg_command()
     corpus, db = folder / "corpus", folder / "demo.h5"
-    dt = run_checked(
+    dt, _, _ = run_checked(
         [*qpg, "demo-corpus", str(corpus), "--speakers", "2", "--takes", "6", "--seconds", "60"],
         what="qpg demo-corpus",
     )
     print(f"  qpg demo-corpus (2 speakers x 6 takes x 60 s): {dt:.1f} s")
-    dt = run_checked(
+    dt, _, _ = run_checked(
         [*qpg, "build-db", str(corpus), "-o", str(db), "--preset", "tiny", "--epochs", "2"],
         what="qpg build-db",
     )
@@ -564,7 +569,7 @@ def run_match_worker(db: Path, wav: Path, transcript: Path, out: Path, *, import
     from qpg_cli import match as qmatch
     from qpg_cli.audio import SAMPLE_RATE, load_audio
     from qpg_cli.bvh import write_bvh
-    from qpg_cli.constants import FRAMES_PER_CODE
+    from qpg_cli.constants import DEFAULT_DECODE, FRAMES_PER_CODE
     from qpg_cli.database import open_database
     from qpg_cli.decode import decode_motion
     from qpg_cli.features import FEATURE_FPS
@@ -572,7 +577,7 @@ def run_match_worker(db: Path, wav: Path, transcript: Path, out: Path, *, import
     from qpg_cli.tokens.frames import frame_features
     from qpg_cli.transcript import read_transcript
 
-    seconds: dict[str, float] = {"import qpg_cli.match (torch, h5py)": import_s}
+    seconds: dict[str, float] = {"import qpg_cli.match (h5py, no torch)": import_s}
     t0 = time.perf_counter()
     database = open_database(db)
     wav_data = load_audio(wav, sr=SAMPLE_RATE)
@@ -605,7 +610,14 @@ def run_match_worker(db: Path, wav: Path, transcript: Path, out: Path, *, import
     result = search_codes(tables, query)
     seconds["search"] = time.perf_counter() - t
     t = time.perf_counter()
-    write_bvh(out, decode_motion(database, result.codes, duration=duration))
+    motion = decode_motion(
+        database,
+        result.codes,
+        duration=duration,
+        mode=DEFAULT_DECODE,  # as qpg match decodes
+        positions=np.array([step.position for step in result.steps], dtype=np.int64),
+    )
+    write_bvh(out, motion)
     seconds["decode + write BVH"] = time.perf_counter() - t
     seconds["total"] = sum(seconds.values())
     info = {
@@ -628,21 +640,17 @@ def bench_qpg_match(db: Path | None, *, seconds: float, repeat: int) -> None:
         cmd = [*qpg_command(), "match", str(wav), str(transcript), "--db", str(db)]
         walls = []
         for i in range(repeat):
-            walls.append(run_checked([*cmd, "-o", str(folder / f"out{i}.bvh")], what="qpg match"))
+            out = str(folder / f"out{i}.bvh")
+            walls.append(run_checked([*cmd, "-o", out], what="qpg match")[0])
         same = all(
             (folder / f"out{i}.bvh").read_bytes() == (folder / "out0.bvh").read_bytes()
             for i in range(repeat)
         )
-        done = subprocess.run(
+        steps = json_child(
             [sys.executable, "-c", MATCH_WORKER, str(Path(__file__).resolve().parent)]
             + [str(p) for p in (db, wav, transcript, folder / "steps.bvh")],
-            capture_output=True,
-            text=True,
-            check=False,
+            what="match breakdown",
         )
-        if done.returncode != 0:
-            raise SystemExit(f"match breakdown failed:\n{done.stderr}")
-        steps = json.loads(done.stdout.strip().splitlines()[-1])
         same_steps = (folder / "steps.bvh").read_bytes() == (folder / "out0.bvh").read_bytes()
     print(
         f"database {db.name}: preset {steps['preset']}, {steps['windows']} windows "

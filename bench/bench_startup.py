@@ -25,18 +25,21 @@ Without ``--db``, a demo database is built first in a temporary folder (``qpg de
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 BENCH = Path(__file__).resolve().parent
 sys.path.insert(0, str(BENCH))
-from bench_match import build_demo_database, qpg_command, write_clip  # noqa: E402
+from bench_match import (  # noqa: E402
+    build_demo_database,
+    json_child,
+    qpg_command,
+    run_checked,
+    write_clip,
+)
 
 #: Packages whose import time part 2 reports (top-level entries of -X importtime).
 PACKAGES = (
@@ -75,12 +78,8 @@ def match_command(src: Path | None, db: Path, wav: Path, grid: Path, out: Path) 
 
 def run(cmd: list[str], *, env: dict | None = None) -> tuple[float, str]:
     """Wall seconds of a command and its standard error (it must succeed)."""
-    t0 = time.perf_counter()
-    done = subprocess.run(cmd, capture_output=True, text=True, check=False, env=env)
-    wall = time.perf_counter() - t0
-    if done.returncode != 0:
-        raise SystemExit(f"failed: {' '.join(cmd)}\n{done.stdout}{done.stderr[-3000:]}")
-    return wall, done.stderr
+    wall, _, stderr = run_checked(cmd, what="qpg match", env=env)
+    return wall, stderr
 
 
 def stage_seconds(stderr: str) -> dict[str, float]:
@@ -182,13 +181,8 @@ def model_rows(db: Path, grid: Path, seconds: float, repeat: int) -> None:
     for kind in ("embed-numpy", "embed-torch", "decode-numpy", "decode-torch"):
         rows = []
         for _ in range(repeat):
-            done = subprocess.run(
-                [sys.executable, "-c", MODEL_WORKER, kind, str(db), str(grid), str(seconds)],
-                capture_output=True,
-                text=True,
-                check=True,
-            )
-            rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
+            cmd = [sys.executable, "-c", MODEL_WORKER, kind, str(db), str(grid), str(seconds)]
+            rows.append(json_child(cmd, what=f"model timing {kind}"))
         best[kind] = {k: min(r[k] for r in rows) for k in ("load", "work", "total")}
         best[kind]["items"] = rows[0]["items"]
     for what in ("embed", "decode"):
