@@ -69,6 +69,7 @@ from qpg_cli.tokens.windows import ENTRIES, GROUPS, audio_windows, code_token, w
 CODEBOOK = 512
 TAKE_CODES = 450  # a 60-s take: 450 codes of 2/15 s
 PHASE_COLUMNS = 16  # phase and amplitude of 8 phase channels
+MOTION_JOINTS = 51  # joints whose motion the demo database stores (arms, hands and fingers)
 CONTEXTS_PER_CODE = 0.5  # ~2.5 words/s enter and leave a ±0.47-s context: a new one every 2 codes
 TABLE_FIELDS = (
     "codes",
@@ -79,6 +80,7 @@ TABLE_FIELDS = (
     "audio_windows",
     "text_vectors",
     "text_index",
+    "keys",
 )
 INDEX_FIELDS = ("symbols", "offsets", "cells", "width")
 
@@ -260,11 +262,29 @@ def write_arrays(folder: Path, arrays: dict[str, np.ndarray]) -> None:
         np.save(folder / f"{name}.npy", arr, allow_pickle=False)
 
 
+def write_keys(folder: Path, n_positions: int, *, rng: np.random.Generator) -> None:
+    """Random join keys (unit quaternions and angular velocities of :data:`MOTION_JOINTS`
+    joints, float16) straight into a mapped file: at 2M positions they are 1.4 GB."""
+    keys = np.lib.format.open_memmap(
+        folder / "keys.npy", mode="w+", dtype=np.float16, shape=(n_positions, MOTION_JOINTS, 7)
+    )
+    for lo in range(0, n_positions, 65536):
+        block = rng.standard_normal((min(65536, n_positions - lo), MOTION_JOINTS, 7))
+        block[..., :4] /= np.linalg.norm(block[..., :4], axis=-1, keepdims=True)
+        keys[lo : lo + len(block)] = block
+    keys.flush()
+    del keys
+
+
+#: Tables memory-mapped as ``qpg match`` maps or reads them from the database file, a few rows
+#: per step, never loaded whole.
+MAPPED = ("phase", "keys")
+
+
 def read_arrays(folder: Path, names) -> dict[str, np.ndarray]:
-    """The arrays, in memory, but the phase table memory-mapped: like ``qpg match``, which reads
-    two 8-row slices of it per step from the database file and never loads it whole."""
+    """The arrays, in memory, but the tables of :data:`MAPPED` memory-mapped."""
     return {
-        n: np.load(folder / f"{n}.npy", allow_pickle=False, mmap_mode="r" if n == "phase" else None)
+        n: np.load(folder / f"{n}.npy", allow_pickle=False, mmap_mode="r" if n in MAPPED else None)
         for n in names
     }
 
@@ -446,8 +466,10 @@ def write_tables(folder: Path, windows: int, *, seconds: float, seed: int, token
         )
         write_arrays(folder, {f"index_{k}": v for k, v in index.to_arrays().items()})
         del index
+    n_positions = len(tables["codes"])
     write_arrays(folder, tables)
     del tables
+    write_keys(folder, n_positions, rng=rng)
     write_arrays(folder, synthetic_query(seconds, rng=rng, tokens=tokens))
     (folder / "complete").write_text("")
     return time.perf_counter() - t0

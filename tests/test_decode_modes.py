@@ -303,6 +303,14 @@ def _set_motion(name: str, change):
             "non-finite",
         ),
         (_set_motion("frames", lambda x: x[:-8]), "/motion/frames has shape"),
+        (_set_motion("keys", lambda x: x[:-1]), "/motion/keys has shape"),
+        (_set_motion("keys", lambda x: x.astype(np.float32)), "holds float32, expected float16"),
+        (
+            _set_motion(
+                "keys", lambda x: np.where(np.arange(len(x))[:, None, None] == 0, np.inf, x)
+            ),
+            "non-finite",
+        ),
     ],
 )
 def test_damaged_motion_tables_are_refused(demo_db, tmp_path, damage, words):

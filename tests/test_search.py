@@ -25,6 +25,13 @@ from qpg_cli.search import (
 from qpg_cli.tokens.windows import windows_to_strings
 
 
+def random_keys(rng: np.random.Generator, p: int, joints: int = 5) -> np.ndarray:
+    """Join keys of ``p`` positions: unit quaternions and angular velocities, float16 as stored."""
+    keys = rng.normal(size=(p, joints, 7))
+    keys[..., :4] /= np.linalg.norm(keys[..., :4], axis=-1, keepdims=True)
+    return keys.astype(np.float16)
+
+
 def make_tables(rng: np.random.Generator, *, takes=6, codes_per_take=60, k=48, vocab=12):
     """Tables shaped like a real database, with small alphabets so that ties are frequent."""
     p = takes * codes_per_take
@@ -41,6 +48,7 @@ def make_tables(rng: np.random.Generator, *, takes=6, codes_per_take=60, k=48, v
     text_vectors = to_text_grid(contexts)  # int16 grid units, as the database holds them
     text_index = rng.integers(0, 20, size=p)
     return SearchTables(
+        keys=random_keys(rng, p),
         codes=codes,
         candidates=candidates,
         code_distance=code_distance.astype(np.float32),
@@ -124,6 +132,7 @@ def test_a_database_of_one_code_continues_that_code(rng, ends, use_audio, use_te
         audio_windows=tables.audio_windows,
         text_vectors=tables.text_vectors,
         text_index=tables.text_index,
+        keys=tables.keys,
     )
     assert one.present.tolist() == [5]
     query = make_query(rng, one, 23)
@@ -230,6 +239,7 @@ def test_text_minima_are_the_exact_integer_maxima_on_any_thread_count(rng, monke
             "audio_windows": base.audio_windows,
             "text_vectors": to_text_grid(contexts),
             "text_index": rng.integers(0, 900, size=len(base.codes)),
+            "keys": base.keys,
         }
     )
     queries = tables.text_vectors[rng.integers(0, 900, size=30)]
@@ -245,8 +255,9 @@ def test_text_minima_are_the_exact_integer_maxima_on_any_thread_count(rng, monke
     assert np.array_equal(found.minimum, text_distance(truth))
     for row, i in [(0, 0), (7, 5), (29, len(tables.present) - 1)]:
         lo = tables.seg_start[i]
-        first = lo + int(np.flatnonzero(per_candidate[row, lo:] == truth[row, i])[0])
-        assert found.first(row, i) == first  # database order within the code
+        hi = tables.seg_start[i + 1] if i + 1 < len(tables.present) else len(tables.order)
+        at = lo + np.flatnonzero(per_candidate[row, lo:hi] == truth[row, i])
+        assert np.array_equal(found.tied(row, i), at)  # every one, in database order
 
 
 def test_one_speakers_search_multiplies_only_its_contexts(rng):
@@ -258,7 +269,7 @@ def test_one_speakers_search_multiplies_only_its_contexts(rng):
     tables.text_vectors = to_text_grid(contexts / np.linalg.norm(contexts, axis=1, keepdims=True))
     take = tables.candidates // 60
     kept = {k: getattr(tables, k) for k in ("codes", "code_distance", "usage", "phase")}
-    kept |= {k: getattr(tables, k) for k in ("audio_windows", "text_vectors", "text_index")}
+    kept |= {k: getattr(tables, k) for k in ("audio_windows", "text_vectors", "text_index", "keys")}
     one = SearchTables(candidates=tables.candidates[take % 4 == 1], **kept)  # 2 of the 8 takes
     assert len(one.text_blocks.vectors) == len(np.unique(one.text_index[one.candidates]))
     assert len(one.text_blocks.vectors) < 0.3 * len(tables.text_vectors)
@@ -306,7 +317,7 @@ def test_a_stored_symbol_index_gives_the_same_search(rng):
     arrays = SymbolIndex.build(windows).to_arrays()
     stored = SymbolIndex.from_arrays({k: v.copy() for k, v in arrays.items()})
     names = ("codes", "candidates", "code_distance", "usage", "phase", "audio_windows")
-    kept = {k: getattr(built, k) for k in (*names, "text_vectors", "text_index")}
+    kept = {k: getattr(built, k) for k in (*names, "text_vectors", "text_index", "keys")}
     with_index = SearchTables(**kept)
     with_index.use_index(stored)
     assert with_index.symbol_index is stored
@@ -420,3 +431,33 @@ def test_the_context_table_is_mapped_from_the_open_file(demo_db, tmp_path):
         from_copy = search_codes(tables, query)
     assert [s.position for s in from_map.steps] == [s.position for s in from_copy.steps]
     assert [s.text_distance for s in from_map.steps] == [s.text_distance for s in from_copy.steps]
+
+
+def test_equally_good_positions_go_to_the_one_that_joins_best(rng):
+    """Of a winner code's candidates at its minimum, the search takes the one whose first frame
+    joins best onto the frame after the last step (rotations and angular velocities), the first
+    among equals: checked at every step against a plain recomputation, and the rule must have
+    had a choice to make (else the test proves nothing)."""
+    from qpg_cli.inertialize import pose_difference
+
+    tables = make_tables(rng, takes=20, k=16, vocab=4)  # ~70 windows a code, 4 symbols: ties
+    query = make_query(rng, tables, 120, vocab=4)
+    result = search_codes(tables, query, seed=2, use_text=False, use_phase=False)
+    cand = set(tables.candidates.tolist())
+    keys = tables.keys.astype(np.float64)
+    q, w = keys[..., :4] / np.linalg.norm(keys[..., :4], axis=-1, keepdims=True), keys[..., 4:]
+    onto = result.seed_position + 1
+    chose_other_than_first = 0
+    for step in result.steps:
+        window = query.audio_windows[step.query_code]
+        same_code = [p for p in tables.candidates if tables.codes[p] == tables.codes[step.position]]
+        d = np.array(
+            [Levenshtein.distance(list(window), list(tables.audio_windows[p])) for p in same_code]
+        )
+        tied = np.array(same_code)[d == d.min()]
+        assert step.position in tied and d.min() == step.audio_distance
+        cost = pose_difference(q[onto][None], w[onto][None], q[tied], w[tied])
+        assert step.position == tied[int(np.argmin(cost))]
+        chose_other_than_first += step.position != tied[0]
+        onto = step.position + 4 if step.position + 1 in cand else step.position + 3
+    assert chose_other_than_first >= 5

@@ -32,7 +32,7 @@ from .rotations import EULER_ORDERS
 from .text import EMBEDDING_DIM
 from .tokens.windows import window_offsets, windows_pack
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 GROUPS = ("takes", "gesture", "phase", "audio", "text", "models", "skeleton", "motion")
 
 
@@ -216,12 +216,17 @@ class GestureDatabase:
         at full-BEAT scale the table is 0.8 GB, which a read copies (0.4-1 s), while a search
         of one speaker touches only the rows its candidates use.
         """
-        item = self._h5.get("text/vectors")
+        return self._mapped("text/vectors")
+
+    def _mapped(self, name: str) -> np.ndarray:
+        """A dataset mapped read-only from the open file when it is stored contiguous (as
+        ``build-db`` writes the large tables the search reads a few rows of), else read."""
+        item = self._h5.get(name)
         if not isinstance(item, h5py.Dataset) or item.chunks is not None or not item.size:
-            return self._array("text/vectors")
+            return self._array(name)
         offset = item.id.get_offset()
         if offset is None:  # not allocated: nothing to map
-            return self._array("text/vectors")
+            return self._array(name)
         start = offset - offset % mmap.ALLOCATIONGRANULARITY
         try:  # the file handle h5py reads, not the path: a rename since open cannot interfere
             mapped = mmap.mmap(
@@ -232,12 +237,12 @@ class GestureDatabase:
             )
         except (OSError, ValueError) as exc:
             raise DatabaseError(
-                f"dataset /text/vectors cannot be read (truncated or damaged?): {exc}",
+                f"dataset /{name} cannot be read (truncated or damaged?): {exc}",
                 path=self.path,
                 hint=_REBUILD,
             ) from None
-        vectors = np.frombuffer(mapped, item.dtype, count=item.size, offset=offset - start)
-        return vectors.reshape(item.shape)
+        values = np.frombuffer(mapped, item.dtype, count=item.size, offset=offset - start)
+        return values.reshape(item.shape)
 
     @cached_property
     def text_index(self) -> np.ndarray:
@@ -319,6 +324,14 @@ class GestureDatabase:
     @cached_property
     def _motion_frames(self) -> h5py.Dataset:
         return self._h5["motion/frames"]  # looked up once: h5py's lookup costs a millisecond
+
+    @cached_property
+    def motion_keys(self) -> np.ndarray:
+        """Every searchable code's first frame as the search compares it to join one step onto
+        the last: each of :attr:`motion_joints`' rotation (quaternion ``w, x, y, z``) and
+        angular velocity (rad/s), shape (P, J, 7), float16, mapped from the file
+        (docs/method.md §6.8)."""
+        return self._mapped("motion/keys")
 
     def motion_frames(self, start: int, stop: int) -> np.ndarray:
         """Stored motion of database frames ``start .. stop-1`` (frame ``8p + k`` is frame ``k``
@@ -462,6 +475,9 @@ TABLES: tuple[Table, ...] = (
     Table("motion/joints", "str", ("J",), hand_over=False),
     Table("motion/channels", "int64", ("M",), low=0, high="CH", hand_over=False),
     Table("motion/frames", "float32", ("8*P", "M"), finite=True, sampled=True),
+    # every searchable code's first frame as the search's join compares it; mapped, a few rows
+    # read per step, so sampled at open
+    Table("motion/keys", "float16", ("P", "J", 7), finite=True, sampled=True, hand_over=False),
 )
 """Every dataset the reader uses, in checking order (a symbol is defined before it is used)."""
 
@@ -1133,17 +1149,20 @@ def database_summary(db: GestureDatabase) -> dict:
 
 
 def motion_storage(db: GestureDatabase) -> dict:
-    """What the stored playback motion costs: ``joints`` (names), ``channels``, ``hours`` of
-    searchable motion, ``bytes`` on disk (compressed) and ``bytes_per_hour`` of motion."""
+    """What the stored motion costs: ``joints`` (names), ``channels``, ``hours`` of searchable
+    motion, ``bytes`` on disk of the frames (compressed) and the search's join keys together,
+    ``key_bytes`` of the keys alone, and ``bytes_per_hour`` of motion."""
     frames = db.h5["motion/frames"]
     hours = frames.shape[0] / float(db.config.get("feature_fps", 60)) / 3600
-    stored = int(frames.id.get_storage_size())
+    keys = int(db.h5["motion/keys"].id.get_storage_size())
+    stored = int(frames.id.get_storage_size()) + keys
     return {
         "joints": db.motion_joints,
         "channels": int(frames.shape[1]),
         "moving_std_deg": float(db.h5["motion"].attrs["moving_std_deg"]),
         "hours": hours,
         "bytes": stored,
+        "key_bytes": keys,
         "bytes_per_hour": stored / hours if hours > 0 else 0.0,
     }
 
@@ -1210,7 +1229,8 @@ def describe_database(db: GestureDatabase) -> list[str]:
     m = s["motion"]
     lines.append(
         f"motion    {len(m['joints'])} moving joints ({m['channels']} channels, std over "
-        f"{m['moving_std_deg']:g}°) stored for --decode frames|hybrid: {m['bytes'] / 1e6:.2f} MB, "
+        f"{m['moving_std_deg']:g}°) stored for --decode frames|hybrid and the search's joins: "
+        f"{m['bytes'] / 1e6:.2f} MB ({m['key_bytes'] / 1e6:.2f} MB of join keys), "
         f"{m['bytes_per_hour'] / 1e6:.1f} MB per hour of motion"
     )
     return lines

@@ -182,6 +182,81 @@ def quat_exp(v: np.ndarray) -> np.ndarray:
     return out
 
 
+#: Seconds: how much an angular-velocity difference (rad/s) counts against a rotation one (rad)
+#: wherever two poses are compared to be joined, where a transition switches clips and which of
+#: equally good search positions joins on best (docs/method.md §6.8, §7.3).
+VELOCITY_WEIGHT = 0.2
+
+
+def pose_difference(
+    rotations_a: np.ndarray,
+    velocities_a: np.ndarray,
+    rotations_b: np.ndarray,
+    velocities_b: np.ndarray,
+    *,
+    velocity_weight: float = VELOCITY_WEIGHT,
+) -> np.ndarray:
+    """How far apart two poses in motion are, for joining one onto the other.
+
+    ``Σ_j |log(a_j b_j⁻¹)| + velocity_weight · Σ_j |ω_a,j − ω_b,j|`` over the joint axis: the
+    rotation each joint would have to make (rad) and its angular-velocity difference (rad/s).
+
+    Parameters
+    ----------
+    rotations_a, rotations_b : np.ndarray, shape (..., J, 4)
+        Unit quaternions (broadcast against each other).
+    velocities_a, velocities_b : np.ndarray, shape (..., J, 3)
+        Angular velocities in the parents' frames, rad/s.
+    velocity_weight : float
+        Seconds.
+
+    Returns
+    -------
+    np.ndarray, shape (...), float64
+    """
+    turn = quat_mul(rotations_a, quat_inv(rotations_b))
+    pose = np.linalg.norm(quat_log(turn), axis=-1).sum(-1)
+    speed = np.linalg.norm(
+        np.asarray(velocities_a, dtype=np.float64) - np.asarray(velocities_b, dtype=np.float64),
+        axis=-1,
+    ).sum(-1)
+    return pose + velocity_weight * speed
+
+
+def pose_keys(
+    rotations: np.ndarray, *, frames: np.ndarray, first: np.ndarray, last: np.ndarray, fps: float
+) -> np.ndarray:
+    """Each joint's rotation and angular velocity at some frames of a clip, as one array.
+
+    The velocity is the central difference of the frames before and after, one-sided where
+    the frame is the first or last of its take (``first``, ``last``), as playback's switch
+    measures it.
+
+    Parameters
+    ----------
+    rotations : np.ndarray, shape (T, J, 4)
+        Unit quaternions of every frame.
+    frames : np.ndarray of int, shape (n,)
+        The frames wanted.
+    first, last : np.ndarray of int, shape (n,)
+        The first and last frame of each one's take.
+    fps : float
+        Frame rate.
+
+    Returns
+    -------
+    np.ndarray, shape (n, J, 7), float64
+        ``[w, x, y, z, ωx, ωy, ωz]``.
+    """
+    frames = np.asarray(frames, dtype=np.int64)
+    before = np.maximum(frames - 1, np.asarray(first, dtype=np.int64))
+    after = np.minimum(frames + 1, np.asarray(last, dtype=np.int64))
+    q = np.asarray(rotations, dtype=np.float64)
+    span = np.maximum(after - before, 1).astype(np.float64)
+    omega = quat_log(quat_mul(q[after], quat_inv(q[before]))) * (fps / span)[:, None, None]
+    return np.concatenate([q[frames], omega], axis=-1)
+
+
 def halflife_to_damping(halflife: float) -> float:
     """The decay rate ``y = 2·ln 2 / halflife`` (1/s) of a critically damped spring whose offset
     envelope halves every ``halflife`` seconds."""

@@ -21,15 +21,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .bvh import BvhMotion
+from .bvh import BvhMotion, Skeleton
 from .constants import FEATURE_FPS, FRAMES_PER_CODE
 from .database import GestureDatabase
 from .errors import DatabaseError
 from .features import UPPER_BODY_JOINTS, resample_rotations
 from .inertialize import (
+    VELOCITY_WEIGHT,
     continuous_euler,
     ease_times,
     inertialize_clips,
+    pose_difference,
     quat_from_euler,
     quat_from_matrix,
     quat_inv,
@@ -43,12 +45,11 @@ from .search import CODES_PER_STEP
 
 #: Half-life (s) of the decay of a transition's offset (pose, velocity and acceleration), and
 #: how far (frames at 60 fps) a transition may move from its step boundary to where the two
-#: clips differ least, with the weight (s) of a velocity difference against a rotation one:
-#: chosen by the output's jerk, overall and at the switches, against the corpus's own
-#: (docs/method.md §7.3).
+#: clips differ least (:func:`~qpg_cli.inertialize.pose_difference`, weighing velocities by
+#: ``inertialize.VELOCITY_WEIGHT``): chosen by the output's jerk, overall and at the switches,
+#: against the corpus's own (docs/method.md §7.3).
 TRANSITION_HALFLIFE = 0.2
 SWITCH_WINDOW = 12
-SWITCH_VELOCITY_WEIGHT = 0.2
 #: Output frames per search step at 60 fps.
 _STEP_FRAMES = CODES_PER_STEP * FRAMES_PER_CODE
 
@@ -195,10 +196,13 @@ def shift_switches(
     ok &= (frame_take(out_safe) == takes[:, :1, None]).all(-1)
     ok &= (frame_take(in_safe) == takes[:, 1:, None]).all(-1)
     at_out, at_in = out_safe[..., 1], in_safe[..., 1]  # the two clips' frames at the switch
-    turn = quat_mul(rotations(at_out), quat_inv(rotations(at_in)))
-    pose = np.linalg.norm(quat_log(turn), axis=-1)  # (K, W, J)
-    speed = np.linalg.norm(velocities(at_out) - velocities(at_in), axis=-1)
-    cost = pose.sum(-1) + velocity_weight * speed.sum(-1)
+    cost = pose_difference(
+        rotations(at_out),
+        velocities(at_out),
+        rotations(at_in),
+        velocities(at_in),
+        velocity_weight=velocity_weight,
+    )  # (K, W)
     cost = np.where(ok, cost, np.inf)
     # the least cost, ties to the smaller move (|shift| ascending, then the earlier)
     order = np.argsort(np.abs(shifts), kind="stable")
@@ -234,9 +238,7 @@ class _FrameCache:
         runs = np.split(self.rows, np.flatnonzero(np.diff(self.rows) != 1) + 1)
         data = np.concatenate([db.motion_frames(int(r[0]), int(r[-1]) + 1) for r in runs])
         self.angles = data[:, columns].reshape(len(self.rows), -1, 3).astype(np.float64)
-        self.quaternions = np.empty((*self.angles.shape[:-1], 4))
-        for order, idx in groups.items():
-            self.quaternions[:, idx] = quat_from_euler(self.angles[:, idx], order)
+        self.quaternions = euler_quaternions(self.angles, groups)
 
     def velocities(self, rows: np.ndarray) -> np.ndarray:
         """Angular velocities (rad/s) at ``rows`` from the frames before and after them, shape
@@ -297,7 +299,7 @@ def playback_switches(
     n_frames: int,
     joints: Sequence[str] | None = None,
     switch_window: int = SWITCH_WINDOW,
-    velocity_weight: float = SWITCH_VELOCITY_WEIGHT,
+    velocity_weight: float = VELOCITY_WEIGHT,
 ) -> list[int]:
     """The 60-fps output frames where :func:`play_motion` switches clips (inertialized
     transitions), for the trace and the tests; arguments as for :func:`play_motion`."""
@@ -307,7 +309,7 @@ def playback_switches(
     stored = db.motion_joints
     index = np.array([stored.index(name) for name in chosen])
     skeleton = db.template.skeleton
-    groups = _by_order([skeleton.joints[skeleton.index(name)].rotation_order for name in chosen])
+    groups = joint_orders(skeleton, chosen)
     plan, _ = _plan(
         db,
         positions,
@@ -318,6 +320,21 @@ def playback_switches(
         velocity_weight=velocity_weight,
     )
     return plan.starts
+
+
+def euler_quaternions(angles: np.ndarray, groups: dict[str, list[int]]) -> np.ndarray:
+    """Quaternions of stored joints' Euler angles, (..., J, 3) degrees → (..., J, 4); ``groups``
+    lists the joints of each rotation order (:func:`joint_orders`)."""
+    angles = np.asarray(angles, dtype=np.float64)
+    out = np.empty((*angles.shape[:-1], 4))
+    for order, idx in groups.items():
+        out[..., idx, :] = quat_from_euler(angles[..., idx, :], order)
+    return out
+
+
+def joint_orders(skeleton: Skeleton, joints: Sequence[str]) -> dict[str, list[int]]:
+    """Which of ``joints`` (indices into it) have each rotation order in ``skeleton``."""
+    return _by_order([skeleton.joints[skeleton.index(name)].rotation_order for name in joints])
 
 
 def _by_order(orders: list[str]) -> dict[str, list[int]]:
@@ -395,7 +412,7 @@ def play_motion(
     edge_seconds: float = 0.0,
     match_acceleration: bool = True,
     switch_window: int = SWITCH_WINDOW,
-    velocity_weight: float = SWITCH_VELOCITY_WEIGHT,
+    velocity_weight: float = VELOCITY_WEIGHT,
 ) -> BvhMotion:
     """Play back the stored motion at the steps' database positions, as BVH motion.
 
@@ -456,7 +473,7 @@ def play_motion(
         return template.with_values(values, frame_time=1.0 / fps)
     index = [stored.index(name) for name in chosen]
     columns = (3 * np.asarray(index)[:, None] + np.arange(3)).reshape(-1)
-    groups = _by_order([skeleton.joints[skeleton.index(name)].rotation_order for name in chosen])
+    groups = joint_orders(skeleton, chosen)
     plan, cache = _plan(
         db,
         positions,

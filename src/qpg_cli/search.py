@@ -13,8 +13,10 @@ the clean per-step algorithm of QPGesture (docs/method.md §6):
 * each modality's winner is the code with the best combined rank; phase guidance (docs/method.md
   §5.4) picks between the audio and the text winner; the winner's 4-code continuation is emitted.
 
-Ties are broken deterministically: sorts are stable, a per-code minimum keeps the first database
-position (take order, then time), and among equal scores the lower code id wins. Scores are kept
+Ties are broken deterministically: sorts are stable and among equal scores the lower code id wins;
+of the database positions at a code's minimum, the one whose first frame joins best onto the end
+of the last step (rotations and angular velocities, :func:`~qpg_cli.inertialize.pose_difference`)
+is taken, the first in database order among equals. Scores are kept
 as integers (20·rank_pose + rank_usage + 20·rank_modality, i.e. the 0.05 weight times 20), so both
 engines compare exactly the same numbers. Codes absent from the database are never candidates.
 
@@ -46,6 +48,7 @@ from rapidfuzz.process import cdist
 
 from .blas import one_blas_thread
 from .constants import ENGINES
+from .inertialize import pose_difference
 from .tokens.windows import windows_pack, windows_to_strings
 
 CODES_PER_STEP = 4
@@ -162,6 +165,10 @@ class SearchTables:
     text_vectors : (U, E) int16
         Distinct context vectors on the text grid (:func:`to_text_grid`); ``text_index`` (P,)
         maps positions to rows.
+    keys : (P, J, 7) array-like
+        Each position's first frame as the join compares it: every stored joint's rotation
+        (quaternion) and angular velocity (rad/s). Only the rows a step compares are read, so a
+        mapped table serves.
 
     The audio symbol index (:attr:`symbol_index`) is built on first use, unless one stored with
     the database is handed over with :meth:`use_index`. What only one modality needs (the
@@ -177,6 +184,7 @@ class SearchTables:
     audio_windows: np.ndarray
     text_vectors: np.ndarray
     text_index: np.ndarray
+    keys: np.ndarray
     cand_code: np.ndarray = field(init=False)
     order: np.ndarray = field(init=False)
     present: np.ndarray = field(init=False)
@@ -377,8 +385,8 @@ class TextBlocks:
     context lies in that block are listed there grouped by code (one *run* per code and block,
     by context row within it), so the block's per-run maxima are one gather and one
     ``reduceat`` while the block is in cache, and the (queries × contexts) products are never
-    stored. A code's maximum is then the maximum over its runs, and its first candidate at the
-    maximum is searched only in the runs that reach it.
+    stored. A code's maximum is then the maximum over its runs, and its candidates at the
+    maximum are searched only in the runs that reach it.
 
     Attributes
     ----------
@@ -713,9 +721,9 @@ class BulkMinima(ABC):
     minimum: np.ndarray
 
     @abstractmethod
-    def first(self, row: int, i: int) -> int:
-        """Code-ordered candidate row of present code ``i``'s first candidate at its minimum for
-        the query of step ``row`` (database order within the code)."""
+    def tied(self, row: int, i: int) -> np.ndarray:
+        """Code-ordered candidate rows of present code ``i``'s candidates at its minimum for the
+        query of step ``row``, ascending (database order within the code)."""
 
 
 @dataclass
@@ -729,11 +737,11 @@ class DistinctAudioMinima(BulkMinima):
     distances: np.ndarray = field(default_factory=lambda: np.empty((0, 0), np.uint8))
     query_of: np.ndarray = field(default_factory=lambda: np.empty(0, np.int64))
 
-    def first(self, row: int, i: int) -> int:
+    def tied(self, row: int, i: int) -> np.ndarray:
         lo, hi = _code_range(self.tables, i)
         _, inverse = self.tables.distinct_windows
         d = self.distances[self.query_of[row]][inverse[lo:hi]]
-        return lo + int(np.flatnonzero(d == self.minimum[row, i])[0])
+        return lo + np.flatnonzero(d == self.minimum[row, i])
 
 
 @dataclass
@@ -747,22 +755,15 @@ class ComparedAudioMinima(BulkMinima):
 
     matches: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
 
-    def first(self, row: int, i: int) -> int:
+    def tied(self, row: int, i: int) -> np.ndarray:
         lo, hi = _code_range(self.tables, i)
         m = self.minimum[row, i]
-        rows, dist = self.matches[row]
+        if m >= self.tables.audio_windows.shape[1]:
+            # W, the largest distance, is the minimum: every window of the code is at W
+            return np.arange(lo, hi)
+        rows, dist = self.matches[row]  # only a compared window can be nearer than W
         a, b = np.searchsorted(rows, [lo, hi])
-        rows, dist = rows[a:b], dist[a:b]
-        width = self.tables.audio_windows.shape[1]
-        if m < width:  # only a compared window can be nearer than W
-            return int(rows[np.flatnonzero(dist == m)[0]])
-        # at W: the code's first window that was not compared (W by definition) or compared at W
-        options = [int(r) for r in rows[dist == width][:1]]
-        gaps = np.flatnonzero(rows != lo + np.arange(len(rows)))
-        first_other = lo + (int(gaps[0]) if len(gaps) else len(rows))
-        if first_other < hi:
-            options.append(first_other)
-        return min(options)
+        return rows[a:b][dist[a:b] == m].astype(np.int64)
 
 
 @dataclass
@@ -777,15 +778,15 @@ class TextMinima(BulkMinima):
     best: np.ndarray = field(default_factory=lambda: np.empty((0, 0), np.float32))
     run_max: np.ndarray = field(default_factory=lambda: np.empty((0, 0), np.float32))
 
-    def first(self, row: int, i: int) -> int:
-        # only the code's runs that reach its maximum hold the first candidate at it; their
-        # products again, in integers (a few thousand at most; no BLAS, no threads)
+    def tied(self, row: int, i: int) -> np.ndarray:
+        # only the code's runs that reach its maximum hold candidates at it; their products
+        # again, in integers (a few thousand at most; no BLAS, no threads)
         blocks = self.tables.text_blocks
         j = self.query_of[row]
         runs = blocks.code_runs[blocks.code_run_start[i] : blocks.code_run_start[i + 1]]
         top = self.best[j, i]
         members, products = blocks.products(runs[self.run_max[j, runs] == top], self.queries[j])
-        return int(members[products == top].min())  # runs are by row: the lowest, not the first
+        return np.sort(members[products == top]).astype(np.int64)  # runs are by text row
 
 
 def audio_minima_bulk(tables: SearchTables, windows: np.ndarray) -> BulkMinima:
@@ -998,8 +999,8 @@ class BulkModality:
     """One modality's per-code minima, step by step, for the fast engine.
 
     The distances do not depend on the path, so they are computed for ``QUERY_CHUNK`` steps at a
-    time, in bulk, when the loop first reaches a chunk; the first database position at a code's
-    minimum is looked up only for the codes a step compares (one or two).
+    time, in bulk, when the loop first reaches a chunk; the database positions at a code's
+    minimum are looked up only for the codes a step compares (one or two).
 
     Parameters
     ----------
@@ -1027,10 +1028,11 @@ class BulkModality:
         found, row = self._chunk(step)
         return found.minimum[row]
 
-    def first(self, step: int, i: int) -> int:
-        """Index into ``tables.candidates`` of present code ``i``'s first window at its minimum."""
+    def tied(self, step: int, i: int) -> np.ndarray:
+        """Indices into ``tables.candidates`` of present code ``i``'s windows at its minimum,
+        ascending."""
         found, row = self._chunk(step)
-        return int(self.tables.order[found.first(row, i)])
+        return self.tables.order[found.tied(row, i)]
 
 
 def _both_chunks(audio: BulkModality, text: BulkModality, step: int) -> None:
@@ -1047,26 +1049,55 @@ def _both_chunks(audio: BulkModality, text: BulkModality, step: int) -> None:
 
 
 class ReferenceModality:
-    """Per-code minima and first positions of every step, from the plain loop (the oracle)."""
+    """Per-code minima and the candidates at them, every step, from the plain loop (the
+    oracle)."""
 
     def __init__(self, tables: SearchTables, name: str, features: np.ndarray) -> None:
         self.name = name
-        self._minimum, self._first = _reference_minima(tables, features, name)
+        self._minimum, self._tied = _reference_minima(tables, features, name)
 
     def minimum(self, step: int) -> np.ndarray:
         return self._minimum[step]
 
-    def first(self, step: int, i: int) -> int:
-        return int(self._first[step][i])
+    def tied(self, step: int, i: int) -> np.ndarray:
+        return np.asarray(self._tied[step][i], dtype=np.int64)
 
 
-def _position(
+def _tied_positions(
     tables: SearchTables, found: BulkModality | ReferenceModality | None, s: int, i: int
-) -> int:
-    """Database position of present code ``i`` as found at step ``s`` (pose: first occurrence)."""
+) -> np.ndarray:
+    """Database positions of present code ``i`` at its minimum at step ``s``, ascending (pose
+    alone: every candidate of the code)."""
     if found is None:
-        return int(tables.candidates[tables.order[tables.seg_start[i]]])
-    return int(tables.candidates[found.first(s, i)])
+        lo, hi = _code_range(tables, i)
+        return tables.candidates[tables.order[lo:hi]]
+    return tables.candidates[found.tied(s, i)]
+
+
+def _key(tables: SearchTables, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotations (unit quaternions) and angular velocities of positions' first frames,
+    (n, J, 4) and (n, J, 3) float64, from the stored float16 keys."""
+    keys = np.asarray(tables.keys[np.asarray(positions, dtype=np.int64)], dtype=np.float64)
+    q = keys[..., :4]
+    norm = np.linalg.norm(q, axis=-1, keepdims=True)
+    return q / np.where(norm > 0, norm, 1.0), keys[..., 4:]
+
+
+def _joined(tables: SearchTables, positions: np.ndarray, onto: int) -> int:
+    """Of equally good ``positions`` (ascending), the one whose first frame joins best onto
+    position ``onto``'s (:func:`~qpg_cli.inertialize.pose_difference`); the first among equals."""
+    if len(positions) == 1:
+        return int(positions[0])
+    q, w = _key(tables, positions)
+    q0, w0 = _key(tables, np.array([onto]))
+    return int(positions[int(np.argmin(pose_difference(q0, w0, q, w)))])
+
+
+def _continues(tables: SearchTables, position: int) -> bool:
+    """Whether the step from candidate ``position`` is followed by more of its take: then the
+    next position is a candidate too (its 4 codes lie in the take)."""
+    k = int(np.searchsorted(tables.candidates, position + 1))
+    return k < len(tables.candidates) and int(tables.candidates[k]) == position + 1
 
 
 def search_codes(
@@ -1126,6 +1157,9 @@ def search_codes(
     seed_pos = int(tables.candidates[rng.integers(len(tables.candidates))])
     last_code = int(tables.codes[seed_pos])
     seed_phase = _phase_rows(tables, seed_pos)
+    # what the next step joins onto: the first frame of the code after the last one emitted
+    # (a candidate's next code is in its take)
+    onto = seed_pos + 1
     emitted: list[int] = []
     steps: list[Step] = []
     for s, q_code in enumerate(step_codes):
@@ -1154,7 +1188,9 @@ def search_codes(
             order = np.argsort(np.where(mask, pose_score, np.iinfo(np.int64).max), kind="stable")
             cands = [("pose", int(order[0]))]
 
-        positions = [_position(tables, found[m], s, i) for m, i in cands]
+        positions = [
+            _joined(tables, _tied_positions(tables, found[m], s, i), onto) for m, i in cands
+        ]
         phase_d: dict[str, float] | None = None
         choice = 0
         if use_phase and len(cands) == 2:
@@ -1170,6 +1206,8 @@ def search_codes(
         last_code = chunk[-1]
         tail = pos + CODES_PER_STEP - 1
         seed_phase = _phase_rows(tables, tail)
+        # at a take's end there is no next code: its last code's first frame, 8 frames early
+        onto = tail + 1 if _continues(tables, pos) else tail
         steps.append(
             Step(
                 index=s,
@@ -1198,19 +1236,21 @@ def search_codes(
 
 def _reference_minima(
     tables: SearchTables, features: np.ndarray, modality: str
-) -> tuple[np.ndarray, np.ndarray]:
-    """Per-code minima by a plain loop over all candidates (the oracle for the bulk path)."""
+) -> tuple[np.ndarray, list[list[list[int]]]]:
+    """Per-code minima by a plain loop over all candidates, and per step and present code the
+    candidates (indices into ``tables.candidates``) at the minimum (the oracle for the bulk
+    path)."""
     present_index = {int(c): i for i, c in enumerate(tables.present)}
     n_present = len(tables.present)
     n_steps = len(features)
     minimum = np.zeros((n_steps, n_present), dtype=np.uint8 if modality == "audio" else np.float32)
-    first = np.zeros((n_steps, n_present), dtype=np.int64)
+    tied: list[list[list[int]]] = []
     db_windows = [list(map(int, tables.audio_windows[p])) for p in tables.candidates]
     db_rows = [int(tables.text_index[p]) for p in tables.candidates]
     db_vectors = tables.text_vectors.astype(np.float32) if modality == "text" else None
     scale = np.float32(TEXT_GRID**-2)  # as text_distance: 1 − dot / 2048², in float32
     for s in range(n_steps):
-        best: dict[int, tuple[float, int]] = {}
+        best: dict[int, tuple[float, list[int]]] = {}
         if modality == "audio":
             query = list(map(int, features[s]))
         else:
@@ -1221,9 +1261,13 @@ def _reference_minima(
             else:
                 d = float(np.float32(1.0) - np.dot(db_vectors[db_rows[n]], query) * scale)
             code = int(tables.codes[p])
-            if code not in best or d < best[code][0]:  # strict: first occurrence wins ties
-                best[code] = (d, n)
-        for code, (d, n) in best.items():
+            if code not in best or d < best[code][0]:
+                best[code] = (d, [n])
+            elif d == best[code][0]:
+                best[code][1].append(n)
+        at = [[] for _ in range(n_present)]
+        for code, (d, ns) in best.items():
             minimum[s, present_index[code]] = d
-            first[s, present_index[code]] = n
-    return minimum, first
+            at[present_index[code]] = ns
+        tied.append(at)
+    return minimum, tied

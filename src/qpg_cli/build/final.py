@@ -32,8 +32,9 @@ from ..features import (
     resample_plan,
     resample_rotations,
 )
-from ..inertialize import continuous_euler
+from ..inertialize import continuous_euler, pose_keys
 from ..inspect import bvh_summary
+from ..playback import euler_quaternions, joint_orders
 from ..rotations import EULER_ORDERS, euler_to_matrix, matrix_to_euler
 from ..search import CODES_PER_STEP, SymbolIndex, candidate_windows
 from ..tokens.windows import windows_pack
@@ -286,7 +287,8 @@ def _write_motion(
     warn: Callable[[str], None],
 ) -> None:
     """``/motion``: every moving joint's rotation channels over the searchable takes, at 60 fps,
-    row ``8p + k`` being frame ``k`` of searchable code ``p`` (docs/db-format.md).
+    row ``8p + k`` being frame ``k`` of searchable code ``p``, and each code's first frame as the
+    search's join compares it (``keys``: rotations and angular velocities; docs/db-format.md).
 
     The values are the corpus's channel values as read (float32 degrees, exactly what the BVH
     holds), so that playback of one contiguous run gives back the take's frames; rounding them
@@ -346,6 +348,27 @@ def _write_motion(
             step = MOTION_CHUNK_ROWS * 256
             for start in range(0, n_rows, step):
                 frames[start : start + step] = work[start : start + step][:, columns]
+        # contiguous and uncompressed: the search maps it and reads the few rows it compares
+        keys = group.create_dataset(
+            "keys", shape=(len(tables.train_codes), len(names), 7), dtype=np.float16
+        )
+        groups = joint_orders(skeleton, names)
+        for index in train:
+            first = FRAMES_PER_CODE * int(tables.db_start[index])
+            rows = FRAMES_PER_CODE * int(tables.n_codes[index])
+            if not rows or not len(names):
+                continue
+            angles = work[first : first + rows][:, columns].reshape(rows, len(names), 3)
+            starts = np.arange(0, rows, FRAMES_PER_CODE)
+            found = pose_keys(
+                euler_quaternions(angles, groups),
+                frames=starts,
+                first=np.zeros_like(starts),
+                last=np.full_like(starts, rows - 1),
+                fps=FEATURE_FPS,
+            )
+            code0 = int(tables.db_start[index])
+            keys[code0 : code0 + len(starts)] = found.astype(np.float16)
         del work
 
 
