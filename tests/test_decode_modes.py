@@ -20,7 +20,13 @@ from click.testing import CliRunner
 
 from qpg_cli.bvh import read_bvh
 from qpg_cli.cli import main
-from qpg_cli.constants import CODE_SECONDS, DECODE_MODES, DEFAULT_DECODE, FEATURE_FPS
+from qpg_cli.constants import (
+    CODE_SECONDS,
+    DECODE_MODES,
+    DEFAULT_DECODE,
+    FEATURE_FPS,
+    JOINED_DECODES,
+)
 from qpg_cli.database import SCHEMA_VERSION, open_database
 from qpg_cli.decode import EDGE_SECONDS, decode_motion
 from qpg_cli.errors import DatabaseError
@@ -253,6 +259,20 @@ def test_every_mode_keeps_length_rate_bytes_and_trace(outputs, again, held_out, 
     at_24 = local_rotations(motion)[::2]
     n = min(len(at_24), len(at_60))
     assert rotation_angle(at_24[:n], at_60[:n]).max() < 1e-3
+
+
+def test_only_playback_of_the_upper_body_joins_equally_near_positions(outputs):
+    """`frames` plays the tied position that joins best onto the motion so far, `vqvae` and
+    `hybrid` (whose upper body the VQ-VAE decodes from the codes) the first: the trace says
+    which, the two VQ-VAE modes search alike, and on a held-out take the join changes steps."""
+
+    def played(mode):
+        data = json.loads(outputs["held-out", mode][1].read_text())
+        assert data["ties"] == ("joined" if mode in JOINED_DECODES else "first")
+        return [(s["take"], s["take_time"]) for s in data["steps"]]
+
+    assert played("vqvae") == played("hybrid")
+    assert played("frames") != played("vqvae")
 
 
 def test_the_default_decode_is_the_cli_default(outputs, demo_db, held_out, tmp_path):

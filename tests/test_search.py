@@ -69,11 +69,12 @@ def make_query(rng, tables, n_codes, *, vocab=12):
 FLAGS = list(itertools.product([True, False], repeat=3))
 
 
+@pytest.mark.parametrize("join", [True, False])
 @pytest.mark.parametrize(("use_audio", "use_text", "use_phase"), FLAGS)
-def test_fast_engine_equals_reference(rng, use_audio, use_text, use_phase):
+def test_fast_engine_equals_reference(rng, use_audio, use_text, use_phase, join):
     tables = make_tables(rng)
     query = make_query(rng, tables, 37)
-    kw = dict(seed=3, use_audio=use_audio, use_text=use_text, use_phase=use_phase)
+    kw = dict(seed=3, use_audio=use_audio, use_text=use_text, use_phase=use_phase, join=join)
     fast = search_codes(tables, query, engine="fast", **kw)
     ref = search_codes(tables, query, engine="reference", **kw)
     assert np.array_equal(fast.codes, ref.codes)
@@ -433,16 +434,17 @@ def test_the_context_table_is_mapped_from_the_open_file(demo_db, tmp_path):
     assert [s.text_distance for s in from_map.steps] == [s.text_distance for s in from_copy.steps]
 
 
-def test_equally_good_positions_go_to_the_one_that_joins_best(rng):
+@pytest.mark.parametrize("join", [True, False])
+def test_equally_good_positions_go_to_the_one_that_joins_best(rng, join):
     """Of a winner code's candidates at its minimum, the search takes the one whose first frame
     joins best onto the frame after the last step (rotations and angular velocities), the first
-    among equals: checked at every step against a plain recomputation, and the rule must have
-    had a choice to make (else the test proves nothing)."""
+    among equals; without ``join``, the first: checked at every step against a plain
+    recomputation, and the rule must have had a choice to make (else the test proves nothing)."""
     from qpg_cli.inertialize import pose_difference
 
     tables = make_tables(rng, takes=20, k=16, vocab=4)  # ~70 windows a code, 4 symbols: ties
     query = make_query(rng, tables, 120, vocab=4)
-    result = search_codes(tables, query, seed=2, use_text=False, use_phase=False)
+    result = search_codes(tables, query, seed=2, use_text=False, use_phase=False, join=join)
     cand = set(tables.candidates.tolist())
     keys = tables.keys.astype(np.float64)
     q, w = keys[..., :4] / np.linalg.norm(keys[..., :4], axis=-1, keepdims=True), keys[..., 4:]
@@ -457,7 +459,7 @@ def test_equally_good_positions_go_to_the_one_that_joins_best(rng):
         tied = np.array(same_code)[d == d.min()]
         assert step.position in tied and d.min() == step.audio_distance
         cost = pose_difference(q[onto][None], w[onto][None], q[tied], w[tied])
-        assert step.position == tied[int(np.argmin(cost))]
-        chose_other_than_first += step.position != tied[0]
+        assert step.position == (tied[int(np.argmin(cost))] if join else tied[0])
+        chose_other_than_first += tied[int(np.argmin(cost))] != tied[0]
         onto = step.position + 4 if step.position + 1 in cand else step.position + 3
     assert chose_other_than_first >= 5

@@ -153,7 +153,8 @@ def test_without_speaker_the_output_is_the_template_one(two_db, speech, tmp_path
         wav = load_audio(speech)
         tables = load_search_tables(db)
         assert np.array_equal(tables.candidates, db.candidates)
-        codes = search_codes(tables, speech_query(db, wav, None)).codes
+        # the VQ-VAE's decode takes the first of equally near positions (no join)
+        codes = search_codes(tables, speech_query(db, wav, None), join=False).codes
         motion = decode_motion(db, codes, duration=len(wav) / 16000)
         expected = tmp_path / "expected.bvh"
         write_bvh(expected, motion)

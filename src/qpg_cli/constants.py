@@ -55,6 +55,11 @@ DEFAULT_ENGINE = "fast"
 #: joint, or the VQ-VAE's joints with the other moving joints played back (docs/method.md §7).
 DECODE_MODES: tuple[str, ...] = ("vqvae", "frames", "hybrid")
 DEFAULT_DECODE = "frames"
+#: The decode modes whose search plays, of a code's equally near positions, the one that joins
+#: best onto the motion so far: those that play the positions' frames of the upper body. The
+#: VQ-VAE decodes only the codes, and for it the first position measured better
+#: (docs/method.md §6.8).
+JOINED_DECODES: tuple[str, ...] = ("frames",)
 #: Every system ``qpg eval-take`` can run, in table order (``gt`` is the reference).
 SYSTEMS: tuple[str, ...] = (
     "gt",

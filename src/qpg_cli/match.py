@@ -35,6 +35,7 @@ from .constants import (
     FEATURE_FPS,
     FPS_RANGE,
     FRAMES_PER_CODE,
+    JOINED_DECODES,
     SAMPLE_RATE,
 )
 from .database import GestureDatabase, locate_database, open_database
@@ -196,6 +197,8 @@ def _trace(
         "seed": seed,
         "engine": engine,
         "decode": decode,
+        # which of a code's equally near positions the search took (docs/method.md §6.8)
+        "ties": "joined" if decode in JOINED_DECODES else "first",
         "speaker": speaker,  # None: every speaker's takes searched, the template skeleton
         "aligner": report.aligner,
         **{f"use_{k}": v for k, v in flags.items()},
@@ -431,6 +434,7 @@ class Matcher:
             use_text=use_text,
             use_phase=use_phase,
             engine=engine,
+            join=decode in JOINED_DECODES,
         )
         seconds["search"] = time.perf_counter() - t1
         t1 = time.perf_counter()

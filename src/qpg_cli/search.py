@@ -16,7 +16,7 @@ the clean per-step algorithm of QPGesture (docs/method.md §6):
 Ties are broken deterministically: sorts are stable and among equal scores the lower code id wins;
 of the database positions at a code's minimum, the one whose first frame joins best onto the end
 of the last step (rotations and angular velocities, :func:`~qpg_cli.inertialize.pose_difference`)
-is taken, the first in database order among equals. Scores are kept
+is taken (``join``; else, and among equals, the first in database order). Scores are kept
 as integers (20·rank_pose + rank_usage + 20·rank_modality, i.e. the 0.05 weight times 20), so both
 engines compare exactly the same numbers. Codes absent from the database are never candidates.
 
@@ -1085,8 +1085,9 @@ def _key(tables: SearchTables, positions: np.ndarray) -> tuple[np.ndarray, np.nd
 
 def _joined(tables: SearchTables, positions: np.ndarray, onto: int) -> int:
     """Of equally good ``positions`` (ascending), the one whose first frame joins best onto
-    position ``onto``'s (:func:`~qpg_cli.inertialize.pose_difference`); the first among equals."""
-    if len(positions) == 1:
+    position ``onto``'s (:func:`~qpg_cli.inertialize.pose_difference`); the first among equals,
+    and the first of all when ``onto`` is negative (no join)."""
+    if onto < 0 or len(positions) == 1:
         return int(positions[0])
     q, w = _key(tables, positions)
     q0, w0 = _key(tables, np.array([onto]))
@@ -1109,6 +1110,7 @@ def search_codes(
     use_text: bool = True,
     use_phase: bool = True,
     engine: str = "fast",
+    join: bool = True,
     progress: Callable[[int, int], None] | None = None,
 ) -> SearchResult:
     """Choose database codes for an utterance.
@@ -1127,6 +1129,9 @@ def search_codes(
         20·(rank_pose + rank_audio + rank_text) + rank_usage decides, the position coming from
         the modality in which that code ranks better (audio on ties).
     engine : {"fast", "reference"}
+    join : bool
+        Of a code's candidates at its minimum, take the one whose first frame joins best onto
+        the frame after the last step (``tables.keys``); False: the first in database order.
 
     Returns
     -------
@@ -1159,7 +1164,7 @@ def search_codes(
     seed_phase = _phase_rows(tables, seed_pos)
     # what the next step joins onto: the first frame of the code after the last one emitted
     # (a candidate's next code is in its take)
-    onto = seed_pos + 1
+    onto = seed_pos + 1 if join else -1
     emitted: list[int] = []
     steps: list[Step] = []
     for s, q_code in enumerate(step_codes):
@@ -1207,7 +1212,8 @@ def search_codes(
         tail = pos + CODES_PER_STEP - 1
         seed_phase = _phase_rows(tables, tail)
         # at a take's end there is no next code: its last code's first frame, 8 frames early
-        onto = tail + 1 if _continues(tables, pos) else tail
+        if join:
+            onto = tail + 1 if _continues(tables, pos) else tail
         steps.append(
             Step(
                 index=s,
