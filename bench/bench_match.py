@@ -52,6 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from qpg_cli.constants import CODE_SECONDS
+from qpg_cli.database import ScatteredRows
 from qpg_cli.search import (
     CODES_PER_STEP,
     Query,
@@ -278,15 +279,29 @@ def write_keys(folder: Path, n_positions: int, *, rng: np.random.Generator) -> N
 
 #: Tables memory-mapped as ``qpg match`` maps or reads them from the database file, a few rows
 #: per step, never loaded whole.
-MAPPED = ("phase", "keys")
+MAPPED = ("phase",)
+
+
+def read_keys(path: Path) -> ScatteredRows:
+    """The join keys, read row by row from the file as ``GestureDatabase.motion_keys`` reads
+    them from the database (mapped, each row touched brought megabytes of the file in)."""
+    with open(path, "rb") as f:
+        major, _ = np.lib.format.read_magic(f)
+        header = np.lib.format.read_array_header_1_0 if major == 1 else None
+        shape, _, dtype = (header or np.lib.format.read_array_header_2_0)(f)
+        offset = f.tell()
+    fd = os.open(path, os.O_RDONLY)  # open for the worker's life, as the database's handle
+    return ScatteredRows(fd, offset, shape, dtype, name="keys", path=path)
 
 
 def read_arrays(folder: Path, names) -> dict[str, np.ndarray]:
-    """The arrays, in memory, but the tables of :data:`MAPPED` memory-mapped."""
-    return {
-        n: np.load(folder / f"{n}.npy", allow_pickle=False, mmap_mode="r" if n in MAPPED else None)
-        for n in names
-    }
+    """The arrays, in memory, but the tables of :data:`MAPPED` memory-mapped and the keys read
+    row by row (:func:`read_keys`)."""
+    out = {}
+    for n in names:
+        path, mode = folder / f"{n}.npy", "r" if n in MAPPED else None
+        out[n] = read_keys(path) if n == "keys" else np.load(path, mmap_mode=mode)
+    return out
 
 
 # ----------------------------------------------------------------------------------------------

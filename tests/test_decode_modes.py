@@ -9,6 +9,7 @@ output's length, frame rate, bytes and trace hold for every mode.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -27,7 +28,7 @@ from qpg_cli.constants import (
     FEATURE_FPS,
     JOINED_DECODES,
 )
-from qpg_cli.database import SCHEMA_VERSION, open_database
+from qpg_cli.database import SCHEMA_VERSION, ScatteredRows, open_database
 from qpg_cli.decode import EDGE_SECONDS, decode_motion
 from qpg_cli.errors import DatabaseError
 from qpg_cli.features import UPPER_BODY_JOINTS, joint_positions, local_rotations
@@ -302,6 +303,35 @@ def test_an_older_database_gets_one_line_that_says_rebuild(demo_db, held_out, tm
     result = invoke("match", held_out, "--db", old, "-o", out, "--decode", mode)
     assert result.exit_code == 2 and result.stderr.count("\n") == 1
     assert "/motion" in result.stderr and "rebuild" in result.stderr
+
+
+def test_join_keys_are_read_row_by_row_as_stored(demo_db, tmp_path):
+    with h5py.File(demo_db, "r") as f:
+        stored = f["motion/keys"][()]
+    rows = np.array([len(stored) - 1, 0, 7, 7])  # any order, repeats allowed
+    with open_database(demo_db) as db:
+        keys = db.motion_keys
+        assert isinstance(keys, ScatteredRows) and len(keys) == len(stored)
+        assert np.array_equal(keys[rows], stored[rows]) and keys[rows].dtype == np.float16
+        with pytest.raises(IndexError):
+            keys[np.array([len(stored)])]
+    chunked = tmp_path / "chunked.h5"  # another writer may chunk the table: read whole
+    shutil.copy(demo_db, chunked)
+    with h5py.File(chunked, "a") as f:
+        del f["motion/keys"]
+        f.create_dataset("motion/keys", data=stored, chunks=True, compression="gzip")
+    with open_database(chunked) as db:
+        assert np.array_equal(db.motion_keys[rows], stored[rows])
+    short = tmp_path / "short.bin"  # a table that claims more rows than the file holds
+    short.write_bytes(stored[:3].tobytes())
+    fd = os.open(short, os.O_RDONLY)
+    try:
+        cut = ScatteredRows(fd, 0, (4, *stored.shape[1:]), stored.dtype, name="k", path=short)
+        assert np.array_equal(cut[np.array([2])], stored[[2]])
+        with pytest.raises(DatabaseError, match="past the end of the file"):
+            cut[np.array([3])]
+    finally:
+        os.close(fd)
 
 
 def _set_motion(name: str, change):

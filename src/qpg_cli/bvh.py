@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -106,6 +107,14 @@ class Skeleton:
         return np.array(
             [c for c, ch in zip(cols, j.channels, strict=True) if ch.endswith("rotation")]
         )
+
+    def joints_by_order(self, names: Sequence[str]) -> dict[str, list[int]]:
+        """Which of ``names`` (indices into it) have each rotation order, e.g. ``{"ZXY": [0, 2]}``:
+        the groups that convert Euler angles one order at a time."""
+        groups: dict[str, list[int]] = {}
+        for k, name in enumerate(names):
+            groups.setdefault(self.joints[self.index(name)].rotation_order, []).append(k)
+        return groups
 
     def bone_offsets(self) -> np.ndarray:
         """Every OFFSET of the hierarchy: each joint's, then each End Site's (in joint order),

@@ -79,6 +79,51 @@ class TakeRecord:
     db_start: int
 
 
+class ScatteredRows:
+    """Rows of a contiguous table in an open file, read where they lie (``os.pread``).
+
+    The search reads a few hundred join keys of millions at each match. Mapped, each row it
+    touched brought megabytes of the file around it into the process's memory (docs/history.md
+    §10); read row by row, only the rows come in.
+    """
+
+    def __init__(
+        self,
+        fd: int,
+        offset: int,
+        shape: tuple[int, ...],
+        dtype: np.dtype,
+        *,
+        name: str,
+        path: Path,
+    ) -> None:
+        self.fd, self.offset, self.shape, self.dtype = fd, offset, tuple(shape), np.dtype(dtype)
+        self.name, self.path = name, path
+        self.row_bytes = int(np.prod(self.shape[1:], dtype=np.int64)) * self.dtype.itemsize
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, rows: np.ndarray) -> np.ndarray:
+        """The rows at ``rows`` (int array), shape (len(rows), *shape[1:])."""
+        rows = np.asarray(rows, dtype=np.int64).reshape(-1)
+        if rows.size and (rows.min() < 0 or rows.max() >= self.shape[0]):
+            raise IndexError(f"rows outside 0 .. {self.shape[0] - 1} of {self.name}")
+        out = np.empty((len(rows), *self.shape[1:]), dtype=self.dtype)
+        flat = out.reshape(len(rows), -1).view(np.uint8)
+        for k, row in enumerate(rows.tolist()):
+            data = os.pread(self.fd, self.row_bytes, self.offset + row * self.row_bytes)
+            if len(data) != self.row_bytes:
+                raise DatabaseError(
+                    f"dataset {self.name} cannot be read (truncated or damaged?): row {row} "
+                    "lies past the end of the file",
+                    path=self.path,
+                    hint=_REBUILD,
+                )
+            flat[k] = np.frombuffer(data, dtype=np.uint8)
+        return out
+
+
 class GestureDatabase:
     """Read access to a database file. Tables are loaded lazily and cached.
 
@@ -326,12 +371,25 @@ class GestureDatabase:
         return self._h5["motion/frames"]  # looked up once: h5py's lookup costs a millisecond
 
     @cached_property
-    def motion_keys(self) -> np.ndarray:
+    def motion_keys(self) -> ScatteredRows | np.ndarray:
         """Every searchable code's first frame as the search compares it to join one step onto
         the last: each of :attr:`motion_joints`' rotation (quaternion ``w, x, y, z``) and
-        angular velocity (rad/s), shape (P, J, 7), float16, mapped from the file
-        (docs/method.md §6.8)."""
-        return self._mapped("motion/keys")
+        angular velocity (rad/s), shape (P, J, 7), float16 (docs/method.md §6.8).
+
+        Stored contiguous (as ``build-db`` writes it), only the rows the search indexes are read
+        from the file; otherwise the table is read whole."""
+        item = self._h5["motion/keys"]
+        offset = item.id.get_offset() if item.chunks is None and item.size else None
+        if offset is None or not hasattr(os, "pread"):
+            return self._array("motion/keys")
+        return ScatteredRows(
+            self._h5.id.get_vfd_handle(),  # the handle h5py reads: a rename cannot interfere
+            offset,
+            item.shape,
+            item.dtype,
+            name="/motion/keys",
+            path=self.path,
+        )
 
     def motion_frames(self, start: int, stop: int) -> np.ndarray:
         """Stored motion of database frames ``start .. stop-1`` (frame ``8p + k`` is frame ``k``
@@ -475,8 +533,8 @@ TABLES: tuple[Table, ...] = (
     Table("motion/joints", "str", ("J",), hand_over=False),
     Table("motion/channels", "int64", ("M",), low=0, high="CH", hand_over=False),
     Table("motion/frames", "float32", ("8*P", "M"), finite=True, sampled=True),
-    # every searchable code's first frame as the search's join compares it; mapped, a few rows
-    # read per step, so sampled at open
+    # every searchable code's first frame as the search's join compares it; a few rows read
+    # per step, so sampled at open
     Table("motion/keys", "float16", ("P", "J", 7), finite=True, sampled=True, hand_over=False),
 )
 """Every dataset the reader uses, in checking order (a symbol is defined before it is used)."""

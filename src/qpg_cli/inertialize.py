@@ -95,6 +95,28 @@ def quat_from_euler(angles: np.ndarray, order: str) -> np.ndarray:
     return out
 
 
+def euler_quaternions(angles: np.ndarray, groups: dict[str, list[int]]) -> np.ndarray:
+    """Quaternions of joints' Euler angles, each joint in its own rotation order.
+
+    Parameters
+    ----------
+    angles : np.ndarray, shape (..., J, 3)
+        Degrees, in each joint's declared channel order.
+    groups : dict
+        The joints (indices along J) of each rotation order
+        (:meth:`~qpg_cli.bvh.Skeleton.joints_by_order`).
+
+    Returns
+    -------
+    np.ndarray, shape (..., J, 4)
+    """
+    angles = np.asarray(angles, dtype=np.float64)
+    out = np.empty((*angles.shape[:-1], 4))
+    for order, idx in groups.items():
+        out[..., idx, :] = quat_from_euler(angles[..., idx, :], order)
+    return out
+
+
 def quat_to_matrix(quaternions: np.ndarray) -> np.ndarray:
     """Rotation matrices of unit quaternions.
 

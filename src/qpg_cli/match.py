@@ -102,7 +102,7 @@ def load_search_tables(db: GestureDatabase, speaker: int | None = None) -> Searc
         audio_windows=db.audio_windows,
         text_vectors=db.text_vectors,
         text_index=db.text_index,
-        keys=db.motion_keys,  # mapped: the join reads a few rows a step
+        keys=db.motion_keys,  # read row by row: the join reads a few rows a step
     )
     # stored by build-db, except for windows of a small alphabet (the stroke tokenizer's), which
     # the search compares once per distinct window; older files are indexed on first use, and

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .bvh import BvhMotion, Skeleton
+from .bvh import BvhMotion
 from .constants import FEATURE_FPS, FRAMES_PER_CODE
 from .database import GestureDatabase
 from .errors import DatabaseError
@@ -30,9 +30,9 @@ from .inertialize import (
     VELOCITY_WEIGHT,
     continuous_euler,
     ease_times,
+    euler_quaternions,
     inertialize_clips,
     pose_difference,
-    quat_from_euler,
     quat_from_matrix,
     quat_inv,
     quat_log,
@@ -309,7 +309,7 @@ def playback_switches(
     stored = db.motion_joints
     index = np.array([stored.index(name) for name in chosen])
     skeleton = db.template.skeleton
-    groups = joint_orders(skeleton, chosen)
+    groups = skeleton.joints_by_order(chosen)
     plan, _ = _plan(
         db,
         positions,
@@ -320,28 +320,6 @@ def playback_switches(
         velocity_weight=velocity_weight,
     )
     return plan.starts
-
-
-def euler_quaternions(angles: np.ndarray, groups: dict[str, list[int]]) -> np.ndarray:
-    """Quaternions of stored joints' Euler angles, (..., J, 3) degrees → (..., J, 4); ``groups``
-    lists the joints of each rotation order (:func:`joint_orders`)."""
-    angles = np.asarray(angles, dtype=np.float64)
-    out = np.empty((*angles.shape[:-1], 4))
-    for order, idx in groups.items():
-        out[..., idx, :] = quat_from_euler(angles[..., idx, :], order)
-    return out
-
-
-def joint_orders(skeleton: Skeleton, joints: Sequence[str]) -> dict[str, list[int]]:
-    """Which of ``joints`` (indices into it) have each rotation order in ``skeleton``."""
-    return _by_order([skeleton.joints[skeleton.index(name)].rotation_order for name in joints])
-
-
-def _by_order(orders: list[str]) -> dict[str, list[int]]:
-    groups: dict[str, list[int]] = {}
-    for k, order in enumerate(orders):
-        groups.setdefault(order, []).append(k)
-    return groups
 
 
 def _angles(matrices: np.ndarray, groups: dict[str, list[int]]) -> np.ndarray:
@@ -473,7 +451,7 @@ def play_motion(
         return template.with_values(values, frame_time=1.0 / fps)
     index = [stored.index(name) for name in chosen]
     columns = (3 * np.asarray(index)[:, None] + np.arange(3)).reshape(-1)
-    groups = joint_orders(skeleton, chosen)
+    groups = skeleton.joints_by_order(chosen)
     plan, cache = _plan(
         db,
         positions,

@@ -32,9 +32,8 @@ from ..features import (
     resample_plan,
     resample_rotations,
 )
-from ..inertialize import continuous_euler, pose_keys
+from ..inertialize import continuous_euler, euler_quaternions, pose_keys
 from ..inspect import bvh_summary
-from ..playback import euler_quaternions, joint_orders
 from ..rotations import EULER_ORDERS, euler_to_matrix, matrix_to_euler
 from ..search import CODES_PER_STEP, SymbolIndex, candidate_windows
 from ..tokens.windows import windows_pack
@@ -348,11 +347,11 @@ def _write_motion(
             step = MOTION_CHUNK_ROWS * 256
             for start in range(0, n_rows, step):
                 frames[start : start + step] = work[start : start + step][:, columns]
-        # contiguous and uncompressed: the search maps it and reads the few rows it compares
+        # contiguous and uncompressed: the search reads the few rows it compares where they lie
         keys = group.create_dataset(
             "keys", shape=(len(tables.train_codes), len(names), 7), dtype=np.float16
         )
-        groups = joint_orders(skeleton, names)
+        groups = skeleton.joints_by_order(names)
         for index in train:
             first = FRAMES_PER_CODE * int(tables.db_start[index])
             rows = FRAMES_PER_CODE * int(tables.n_codes[index])
