@@ -107,6 +107,14 @@ def test_whole_skeleton_scores_tell_playback_from_the_vqvae_decode(evaluated):
     assert full["transitions"]["switches"] <= vqvae["transitions"]["switches"]
 
 
+def _folders(tmp_path: Path) -> tuple[Path, Path]:
+    """An empty reference and prediction folder for ``score_folders``."""
+    ref, pred = tmp_path / "ref", tmp_path / "pred"
+    ref.mkdir()
+    pred.mkdir()
+    return ref, pred
+
+
 def _without_fingers(motion):
     """The motion on its skeleton cut below the wrists (a 15-joint exporter's file)."""
     from qpg_cli.evaluate.motion import hand_joints
@@ -130,9 +138,7 @@ def test_a_skeleton_without_fingers_is_scored_on_its_wrists_and_its_own_channels
     evaluated, tmp_path
 ):
     plan, _ = evaluated
-    ref, pred = tmp_path / "ref", tmp_path / "pred"
-    ref.mkdir()
-    pred.mkdir()
+    ref, pred = _folders(tmp_path)
     shutil.copy2(plan.output("gt", STEM), ref / f"{STEM}.bvh")
     full = read_bvh(plan.output("full", STEM))
     write_bvh(pred / f"{STEM}.bvh", _without_fingers(full))
@@ -253,9 +259,7 @@ def test_score_identical_folders_gives_zero_and_reuses_its_extractor(evaluated, 
 
 def test_prediction_folder_missing_takes_names_them(evaluated, tmp_path):
     plan, _ = evaluated
-    ref, pred = tmp_path / "ref", tmp_path / "pred"
-    ref.mkdir()
-    pred.mkdir()
+    ref, pred = _folders(tmp_path)
     for stem in ("take_a", "take_b", "take_c"):
         shutil.copy2(plan.output("gt", STEM), ref / f"{stem}.bvh")
     shutil.copy2(plan.output("full", STEM), pred / "take_b.bvh")
@@ -273,9 +277,7 @@ def _reparented(skeleton: Skeleton, joint: str, new_parent: str) -> Skeleton:
 
 def test_another_skeleton_is_refused_saying_how_it_differs(evaluated, tmp_path):
     plan, _ = evaluated
-    ref, pred = tmp_path / "ref", tmp_path / "pred"
-    ref.mkdir()
-    pred.mkdir()
+    ref, pred = _folders(tmp_path)
     shutil.copy2(plan.output("gt", STEM), ref / f"{STEM}.bvh")
     motion = read_bvh(plan.output("full", STEM))
     other = replace(motion, skeleton=_reparented(motion.skeleton, "RightArm", "Spine3"))

@@ -792,10 +792,17 @@ def jerk_magnitude(positions: Positions, *, fps: float) -> NDArray[np.float64]:
     ndarray, shape (T − 3, J)
         Row ``i`` spans frames ``i`` to ``i + 3`` (centred on ``i + 1.5``).
     """
+    _, jerk = _frame_differences(positions, fps=fps)
+    return np.linalg.norm(jerk, axis=-1) * float(fps) ** 3
+
+
+def _frame_differences(positions: Positions, *, fps: float) -> tuple[NDArray, NDArray]:
+    """The second and third frame differences, (T − 2, J, 3) and (T − 3, J, 3), of motion
+    checked for the jerk measures (at least 4 frames, a positive ``fps``)."""
     if fps <= 0:
         raise ValueError("fps must be positive")
-    x = _as_positions(positions, min_frames=4, what="jerk motion")
-    return np.linalg.norm(np.diff(x, n=3, axis=0), axis=-1) * float(fps) ** 3
+    acc = np.diff(_as_positions(positions, min_frames=4, what="jerk motion"), n=2, axis=0)
+    return acc, np.diff(acc, axis=0)
 
 
 def boundary_jerk(
@@ -851,11 +858,7 @@ def jerk_and_acceleration(positions: Positions, *, fps: float) -> tuple[float, f
     aa : float
         Average acceleration in cm/s².
     """
-    if fps <= 0:
-        raise ValueError("fps must be positive")
-    x = _as_positions(positions, min_frames=4, what="jerk motion")
-    acc = np.diff(x, n=2, axis=0)
-    jerk = np.diff(acc, axis=0)
+    acc, jerk = _frame_differences(positions, fps=fps)
     fps = float(fps)
     aa = float(np.linalg.norm(acc, axis=-1).mean(axis=0).mean()) * fps**2
     aj = float(np.linalg.norm(jerk, axis=-1).mean(axis=0).mean()) * fps**3
