@@ -107,8 +107,7 @@ def main() -> None:
                 )
             print("target: frames under 0.2 s (on a busy machine, read the cpu column)")
             m = motion_storage(db)
-            frames = m["bytes"] - m["key_bytes"]
-            per_hour = 1 / (m["hours"] * 1e6) if m["hours"] > 0 else 0.0
+            mb_per_hour = 1 / (m["hours"] * 1e6) if m["hours"] > 0 else 0.0  # bytes -> MB/h
             print(
                 "\nstored motion: /motion/frames (float32 as read, gzip + shuffle) and "
                 "/motion/keys (the search's join keys, float16)"
@@ -116,9 +115,9 @@ def main() -> None:
             print(
                 f"{len(m['joints'])} joints, {m['channels']} channels, {m['hours']:.3f} h: "
                 f"{m['bytes'] / 1e6:.2f} MB on disk, {m['bytes_per_hour'] / 1e6:.1f} MB per "
-                f"hour of motion: frames {frames * per_hour:.1f} MB per hour "
-                f"({frames * per_hour / max(m['channels'], 1):.2f} per channel), keys "
-                f"{m['key_bytes'] * per_hour:.1f} MB per hour"
+                f"hour of motion: frames {m['frame_bytes'] * mb_per_hour:.1f} MB per hour "
+                f"({m['frame_bytes'] * mb_per_hour / max(m['channels'], 1):.2f} per channel), "
+                f"keys {m['key_bytes'] * mb_per_hour:.1f} MB per hour"
             )
 
 

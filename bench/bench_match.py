@@ -9,7 +9,8 @@ Usage: .venv/bin/python bench/bench_match.py [--sizes 10k,100k,500k,2M] [--quick
    Zipf-like use, 11-symbol audio windows cut by ``audio_windows`` from a stream of tokens at
    100 Hz — the default stroke tokenizer's 4 symbols, or with ``--tokens kmeans`` 2 × 320
    k-means entries — one distinct 384-d context vector per two codes on the text grid (int16), phase
-   (8P, 16) float32 memory-mapped from its file as ``qpg match`` reads it from the database),
+   (8P, 16) float32 left in its file (memory-mapped; ``qpg match`` reads its rows from the
+   database), and the join keys (P, 51, 7) float16, read row by row as ``qpg match`` reads them),
    written to a temporary folder (or kept in ``--tables DIR`` and reused), and searched for a
    24-s utterance (180 codes, 45 steps) by ``--runs`` fresh subprocesses (3 by default; the
    first search of a process is what ``qpg match`` runs) that load them. It prints, as the range
@@ -277,19 +278,18 @@ def write_keys(folder: Path, n_positions: int, *, rng: np.random.Generator) -> N
     del keys
 
 
-#: Tables memory-mapped as ``qpg match`` maps or reads them from the database file, a few rows
-#: per step, never loaded whole.
+#: Tables memory-mapped, never loaded whole: ``qpg match`` reads a few of their rows per step from
+#: the database file.
 MAPPED = ("phase",)
 
 
 def read_keys(path: Path) -> ScatteredRows:
     """The join keys, read row by row from the file as ``GestureDatabase.motion_keys`` reads
-    them from the database (mapped, each row touched brought megabytes of the file in)."""
-    with open(path, "rb") as f:
-        major, _ = np.lib.format.read_magic(f)
-        header = np.lib.format.read_array_header_1_0 if major == 1 else None
-        shape, _, dtype = (header or np.lib.format.read_array_header_2_0)(f)
-        offset = f.tell()
+    them from the database (not mapped: there each row touched brought megabytes of the file
+    in)."""
+    header = np.load(path, mmap_mode="r")  # where the values lie, and their shape
+    offset, shape, dtype = header.offset, header.shape, header.dtype
+    del header
     fd = os.open(path, os.O_RDONLY)  # open for the worker's life, as the database's handle
     return ScatteredRows(fd, offset, shape, dtype, name="keys", path=path)
 

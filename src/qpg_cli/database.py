@@ -17,6 +17,7 @@ import os
 import re
 from dataclasses import dataclass
 from functools import cached_property
+from itertools import pairwise
 from pathlib import Path
 from typing import NoReturn
 
@@ -79,6 +80,14 @@ class TakeRecord:
     db_start: int
 
 
+def _contiguous_offset(item: object) -> int | None:
+    """Where a dataset's values lie in its file, when they lie there as one contiguous,
+    uncompressed array (else None: chunked, empty or not allocated)."""
+    if not isinstance(item, h5py.Dataset) or item.chunks is not None or not item.size:
+        return None
+    return item.id.get_offset()
+
+
 class ScatteredRows:
     """Rows of a contiguous table in an open file, read where they lie (``os.pread``).
 
@@ -105,22 +114,27 @@ class ScatteredRows:
         return self.shape[0]
 
     def __getitem__(self, rows: np.ndarray) -> np.ndarray:
-        """The rows at ``rows`` (int array), shape (len(rows), *shape[1:])."""
+        """The rows at ``rows`` (int array), shape (len(rows), *shape[1:]); consecutive rows are
+        read together."""
         rows = np.asarray(rows, dtype=np.int64).reshape(-1)
         if rows.size and (rows.min() < 0 or rows.max() >= self.shape[0]):
             raise IndexError(f"rows outside 0 .. {self.shape[0] - 1} of {self.name}")
         out = np.empty((len(rows), *self.shape[1:]), dtype=self.dtype)
-        flat = out.reshape(len(rows), -1).view(np.uint8)
-        for k, row in enumerate(rows.tolist()):
-            data = os.pread(self.fd, self.row_bytes, self.offset + row * self.row_bytes)
-            if len(data) != self.row_bytes:
+        if not len(rows):
+            return out
+        flat = out.reshape(len(rows), -1).view(np.uint8)  # (n, row_bytes)
+        cuts = [0, *(np.flatnonzero(np.diff(rows) != 1) + 1).tolist(), len(rows)]
+        for lo, hi in pairwise(cuts):
+            first, size = int(rows[lo]), (hi - lo) * self.row_bytes
+            data = os.pread(self.fd, size, self.offset + first * self.row_bytes)
+            if len(data) != size:
                 raise DatabaseError(
-                    f"dataset {self.name} cannot be read (truncated or damaged?): row {row} "
-                    "lies past the end of the file",
+                    f"dataset {self.name} cannot be read (truncated or damaged?): row "
+                    f"{first + len(data) // self.row_bytes} lies past the end of the file",
                     path=self.path,
                     hint=_REBUILD,
                 )
-            flat[k] = np.frombuffer(data, dtype=np.uint8)
+            flat[lo:hi] = np.frombuffer(data, dtype=np.uint8).reshape(hi - lo, -1)
         return out
 
 
@@ -265,12 +279,10 @@ class GestureDatabase:
 
     def _mapped(self, name: str) -> np.ndarray:
         """A dataset mapped read-only from the open file when it is stored contiguous (as
-        ``build-db`` writes the large tables the search reads a few rows of), else read."""
+        ``build-db`` writes the context table), else read."""
         item = self._h5.get(name)
-        if not isinstance(item, h5py.Dataset) or item.chunks is not None or not item.size:
-            return self._array(name)
-        offset = item.id.get_offset()
-        if offset is None:  # not allocated: nothing to map
+        offset = _contiguous_offset(item)
+        if offset is None:
             return self._array(name)
         start = offset - offset % mmap.ALLOCATIONGRANULARITY
         try:  # the file handle h5py reads, not the path: a rename since open cannot interfere
@@ -379,7 +391,7 @@ class GestureDatabase:
         Stored contiguous (as ``build-db`` writes it), only the rows the search indexes are read
         from the file; otherwise the table is read whole."""
         item = self._h5["motion/keys"]
-        offset = item.id.get_offset() if item.chunks is None and item.size else None
+        offset = _contiguous_offset(item)
         if offset is None or not hasattr(os, "pread"):
             return self._array("motion/keys")
         return ScatteredRows(
@@ -1209,19 +1221,20 @@ def database_summary(db: GestureDatabase) -> dict:
 def motion_storage(db: GestureDatabase) -> dict:
     """What the stored motion costs: ``joints`` (names), ``channels``, ``hours`` of searchable
     motion, ``bytes`` on disk of the frames (compressed) and the search's join keys together,
-    ``key_bytes`` of the keys alone, and ``bytes_per_hour`` of motion."""
+    ``frame_bytes`` and ``key_bytes`` of each, and ``bytes_per_hour`` of motion."""
     frames = db.h5["motion/frames"]
     hours = frames.shape[0] / float(db.config.get("feature_fps", 60)) / 3600
+    frame_bytes = int(frames.id.get_storage_size())
     keys = int(db.h5["motion/keys"].id.get_storage_size())
-    stored = int(frames.id.get_storage_size()) + keys
     return {
         "joints": db.motion_joints,
         "channels": int(frames.shape[1]),
         "moving_std_deg": float(db.h5["motion"].attrs["moving_std_deg"]),
         "hours": hours,
-        "bytes": stored,
+        "bytes": frame_bytes + keys,
+        "frame_bytes": frame_bytes,
         "key_bytes": keys,
-        "bytes_per_hour": stored / hours if hours > 0 else 0.0,
+        "bytes_per_hour": (frame_bytes + keys) / hours if hours > 0 else 0.0,
     }
 
 

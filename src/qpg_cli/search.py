@@ -167,8 +167,9 @@ class SearchTables:
         maps positions to rows.
     keys : (P, J, 7) array-like
         Each position's first frame as the join compares it: every stored joint's rotation
-        (quaternion) and angular velocity (rad/s). Only the rows a step compares are read, so a
-        mapped table serves.
+        (quaternion) and angular velocity (rad/s). Only the rows a step compares are indexed
+        (an int array at a time), so rows read from the file on demand serve
+        (:class:`~qpg_cli.database.ScatteredRows`).
 
     The audio symbol index (:attr:`symbol_index`) is built on first use, unless one stored with
     the database is handed over with :meth:`use_index`. What only one modality needs (the
@@ -1070,7 +1071,7 @@ def _tied_positions(
     alone: every candidate of the code)."""
     if found is None:
         lo, hi = _code_range(tables, i)
-        return tables.candidates[tables.order[lo:hi]]
+        return tables.sorted_positions[lo:hi]
     return tables.candidates[found.tied(s, i)]
 
 
@@ -1083,15 +1084,16 @@ def _key(tables: SearchTables, positions: np.ndarray) -> tuple[np.ndarray, np.nd
     return q / np.where(norm > 0, norm, 1.0), keys[..., 4:]
 
 
-def _joined(tables: SearchTables, positions: np.ndarray, onto: int) -> int:
-    """Of equally good ``positions`` (ascending), the one whose first frame joins best onto
-    position ``onto``'s (:func:`~qpg_cli.inertialize.pose_difference`); the first among equals,
-    and the first of all when ``onto`` is negative (no join)."""
-    if onto < 0 or len(positions) == 1:
+def _joined(
+    tables: SearchTables, positions: np.ndarray, onto: tuple[np.ndarray, np.ndarray] | None
+) -> int:
+    """Of equally good ``positions`` (ascending), the one whose first frame joins best onto the
+    key ``onto`` (:func:`_key` of one position; :func:`~qpg_cli.inertialize.pose_difference`);
+    the first among equals, and the first of all without ``onto`` (no join)."""
+    if onto is None or len(positions) == 1:
         return int(positions[0])
     q, w = _key(tables, positions)
-    q0, w0 = _key(tables, np.array([onto]))
-    return int(positions[int(np.argmin(pose_difference(q0, w0, q, w)))])
+    return int(positions[int(np.argmin(pose_difference(*onto, q, w)))])
 
 
 def _continues(tables: SearchTables, position: int) -> bool:
@@ -1193,9 +1195,10 @@ def search_codes(
             order = np.argsort(np.where(mask, pose_score, np.iinfo(np.int64).max), kind="stable")
             cands = [("pose", int(order[0]))]
 
-        positions = [
-            _joined(tables, _tied_positions(tables, found[m], s, i), onto) for m, i in cands
-        ]
+        tied = [_tied_positions(tables, found[m], s, i) for m, i in cands]
+        chosen_among = onto >= 0 and any(len(t) > 1 for t in tied)
+        key = _key(tables, np.array([onto])) if chosen_among else None  # read once a step
+        positions = [_joined(tables, t, key) for t in tied]
         phase_d: dict[str, float] | None = None
         choice = 0
         if use_phase and len(cands) == 2:
