@@ -28,10 +28,7 @@ from .errors import DatabaseError
 from .features import FEATURE_FPS, UPPER_BODY_JOINTS, features_to_motion, resample_rotations
 from .inertialize import (
     continuous_euler,
-    ease_times,
-    quat_from_matrix,
-    quat_to_matrix,
-    sample_rotations,
+    ease_edge_rotations,
 )
 from .models.vqvae_numpy import NumpyDecoder, decoder_shapes
 from .playback import play_motion, played_joints
@@ -199,17 +196,14 @@ def _decode_vqvae(
     padded = np.pad(codes, context, mode="reflect" if len(codes) > 1 else "edge")
     feats = decode_features(db, padded, n_frames=FRAMES_PER_CODE * len(padded), model=model)
     feats = feats[FRAMES_PER_CODE * context : FRAMES_PER_CODE * context + n60]
-    times = ease_times(len(feats), window=edges * FEATURE_FPS)
-    moved = np.flatnonzero(times != np.arange(len(feats)))
+    moved, eased = ease_edge_rotations(
+        len(feats),
+        window=edges * FEATURE_FPS,
+        matrices_at=lambda rows: rotation_project(
+            feats[rows].reshape(-1, 15, 3, 3).astype(np.float64)
+        ),
+    )
     if len(moved):
-        # only the frames the eased ones lie between are read (as playback.ease_edges does)
-        below = np.clip(np.floor(times[moved]).astype(np.int64), 0, len(feats) - 1)
-        near = np.unique(np.concatenate([below, np.minimum(below + 1, len(feats) - 1)]))
-        q = np.zeros((len(feats), 15, 4))
-        q[near] = quat_from_matrix(
-            rotation_project(feats[near].reshape(-1, 15, 3, 3).astype(np.float64))
-        )
-        eased = quat_to_matrix(sample_rotations(q, times[moved]))
         feats[moved] = eased.reshape(len(moved), -1).astype(np.float32)
     if fps != FEATURE_FPS:
         rot = rotation_project(feats.reshape(-1, 15, 3, 3).astype(np.float64))

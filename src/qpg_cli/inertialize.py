@@ -18,6 +18,7 @@ i.e. in the parent's frame, where angular velocities are also expressed.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -260,7 +261,7 @@ def pose_keys(
         Unit quaternions of every frame.
     frames : np.ndarray of int, shape (n,)
         The frames wanted.
-    first, last : np.ndarray of int, shape (n,)
+    first, last : int or np.ndarray of int, shape (n,)
         The first and last frame of each one's take.
     fps : float
         Frame rate.
@@ -608,6 +609,43 @@ def ease_times(n_frames: int, *, window: float) -> np.ndarray:
     u = (np.arange(n_frames, dtype=np.float64)[tail] - start) / w
     t[tail] = np.arange(n_frames, dtype=np.float64)[tail] - w * u**3 / 3.0
     return t
+
+
+def ease_edge_rotations(
+    n_frames: int, *, window: float, matrices_at: Callable[[np.ndarray], np.ndarray]
+) -> tuple[np.ndarray, np.ndarray]:
+    """The frames of a clip eased in and out (:func:`ease_times`) that play another time than
+    their own, and their rotations at that time.
+
+    Only the frames the eased times lie between are asked for, so a caller converts (projects,
+    decodes) just those.
+
+    Parameters
+    ----------
+    n_frames : int
+    window : float
+        Frames of each window.
+    matrices_at : callable
+        ``matrices_at(rows)``: the clip's rotation matrices at frames ``rows`` (ascending),
+        shape (len(rows), J, 3, 3).
+
+    Returns
+    -------
+    moved : np.ndarray, shape (N,), int64
+        The frames eased (none when the clip is too short or ``window`` is 0).
+    matrices : np.ndarray, shape (N, J, 3, 3), float64
+        Their rotations, spherically interpolated between the neighbouring frames.
+    """
+    times = ease_times(n_frames, window=window)
+    moved = np.flatnonzero(times != np.arange(n_frames))
+    if not len(moved):
+        return moved, np.empty((0, 0, 3, 3))
+    below = np.floor(times[moved]).astype(np.int64)  # within [0, n - 1], as the times
+    near = np.unique(np.concatenate([below, np.minimum(below + 1, n_frames - 1)]))
+    at = matrices_at(near)
+    q = np.zeros((n_frames, *at.shape[1:-2], 4))
+    q[near] = quat_from_matrix(at)
+    return moved, quat_to_matrix(sample_rotations(q, times[moved]))
 
 
 def sample_rotations(rotations: np.ndarray, times: np.ndarray) -> np.ndarray:

@@ -29,16 +29,14 @@ from .features import UPPER_BODY_JOINTS, resample_rotations
 from .inertialize import (
     VELOCITY_WEIGHT,
     continuous_euler,
-    ease_times,
+    ease_edge_rotations,
     euler_quaternions,
     inertialize_clips,
     pose_difference,
-    quat_from_matrix,
     quat_inv,
     quat_log,
     quat_mul,
     quat_to_matrix,
-    sample_rotations,
 )
 from .rotations import matrix_to_euler
 from .search import CODES_PER_STEP
@@ -353,16 +351,10 @@ def ease_edges(
         angles continue theirs continuously.
     """
     n = len(matrices)
-    times = ease_times(n, window=frames)
-    moved = np.flatnonzero(times != np.arange(n))
+    moved, eased = ease_edge_rotations(n, window=frames, matrices_at=lambda rows: matrices[rows])
     if not len(moved):
         return matrices, angles
     matrices, angles = matrices.copy(), angles.copy()
-    below = np.floor(times[moved]).astype(np.int64)  # the frames the eased ones lie between
-    near = np.unique(np.concatenate([below, np.minimum(below + 1, n - 1)]))
-    q = np.zeros((n, *matrices.shape[1:-2], 4))
-    q[near] = quat_from_matrix(matrices[near])
-    eased = quat_to_matrix(sample_rotations(q, times[moved]))
     matrices[moved] = eased
     fresh = _angles(eased, groups)
     kept = np.setdiff1d(np.arange(n), moved)

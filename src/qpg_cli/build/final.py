@@ -352,22 +352,19 @@ def _write_motion(
             "keys", shape=(len(tables.train_codes), len(names), 7), dtype=np.float16
         )
         groups = skeleton.joints_by_order(names)
-        for index in train:
-            first = FRAMES_PER_CODE * int(tables.db_start[index])
-            rows = FRAMES_PER_CODE * int(tables.n_codes[index])
-            if not rows or not len(names):
+        for index in train if len(names) else ():
+            code0, n_codes = int(tables.db_start[index]), int(tables.n_codes[index])
+            if not n_codes:
                 continue
-            angles = work[first : first + rows][:, columns].reshape(rows, len(names), 3)
+            first, rows = FRAMES_PER_CODE * code0, FRAMES_PER_CODE * n_codes
             starts = np.arange(0, rows, FRAMES_PER_CODE)
-            found = pose_keys(
-                euler_quaternions(angles, groups),
-                frames=starts,
-                first=np.zeros_like(starts),
-                last=np.full_like(starts, rows - 1),
-                fps=FEATURE_FPS,
-            )
-            code0 = int(tables.db_start[index])
-            keys[code0 : code0 + len(starts)] = found.astype(np.float16)
+            # a key reads its frame and the two beside it: only those are converted
+            near = np.unique(np.clip(starts[:, None] + np.arange(-1, 2), 0, rows - 1))
+            quaternions = np.zeros((rows, len(names), 4))
+            angles = work[first + near][:, columns].reshape(len(near), len(names), 3)
+            quaternions[near] = euler_quaternions(angles, groups)
+            found = pose_keys(quaternions, frames=starts, first=0, last=rows - 1, fps=FEATURE_FPS)
+            keys[code0 : code0 + n_codes] = found.astype(np.float16)
         del work
 
 
