@@ -112,7 +112,8 @@ def onset_alignment(speed: np.ndarray, fps: float, onsets: np.ndarray, *, sigma=
 
 
 def reconstructed(db_path: Path, bvh: Path) -> BvhMotion:
-    """The ceiling: the take's own motion through the database's VQ-VAE, decoded the same way."""
+    """The ceiling: the take's own motion through the database's VQ-VAE and its decoder
+    (``--decode vqvae``): what the codes alone give back."""
     with open_database(db_path) as db:
         # the encoder is the torch module (the numpy model that match loads only decodes)
         encoder = load_module(db.h5["models/vqvae"], GestureVQVAE)

@@ -144,17 +144,16 @@ def test_a_skeleton_without_fingers_is_scored_on_its_wrists_and_its_own_channels
     write_bvh(pred / f"{STEM}.bvh", _without_fingers(full))
     shutil.copy2(plan.output("full", STEM), ref / "other.bvh")  # a second take, other layout
     write_bvh(pred / "other.bvh", full)
-    scored = ev.score_folders(ref, [pred], params=FAST).systems["pred"]
-    same = ev.score_folders(ref, [ref], params=FAST).systems["ref"]
-    # the take without fingers is scored on its wrists alone: the hands differ from the ref's
-    assert same["hand_hellinger"] == 0.0 < scored["hand_hellinger"]
-    # channels pooled by name across the two layouts: the finger channels the full take moves
-    # still count, and those both takes have, once
     twice = tmp_path / "twice"
     twice.mkdir()
     for stem in (STEM, "other"):
         write_bvh(twice / f"{stem}.bvh", full)
-    unstripped = ev.score_folders(ref, [twice], params=FAST).systems["twice"]
+    systems = ev.score_folders(ref, [pred, ref, twice], params=FAST).systems  # one extractor
+    scored, same, unstripped = systems["pred"], systems["ref"], systems["twice"]
+    # the take without fingers is scored on its wrists alone: the hands differ from the ref's
+    assert same["hand_hellinger"] == 0.0 < scored["hand_hellinger"]
+    # channels pooled by name across the two layouts: the finger channels the full take moves
+    # still count, and those both takes have, once
     assert scored["moving_channels"] == unstripped["moving_channels"] > 60
     assert scored["transitions"] is None  # no trace beside the files
 

@@ -156,12 +156,16 @@ def _joint_rotations(
     return out
 
 
-def local_rotations(motion: BvhMotion, *, compat_euler: bool = False) -> np.ndarray:
+def local_rotations(
+    motion: BvhMotion, *, compat_euler: bool = False, joints: Sequence[int] | None = None
+) -> np.ndarray:
     """Local rotation matrices of every joint, from each joint's declared channel order.
 
     Parameters
     ----------
     motion : BvhMotion
+    joints : sequence of int, optional
+        Only these joints (indices into the skeleton), in this order; J is then their count.
     compat_euler : bool
         Read each joint's three rotation columns, in file order, as ``"ZXY"`` angles, as the
         reference implementation does (not the true rotations unless the file declares ZXY).
@@ -172,7 +176,9 @@ def local_rotations(motion: BvhMotion, *, compat_euler: bool = False) -> np.ndar
     np.ndarray, shape (T, J, 3, 3), float64
         Identity for a joint without rotation channels.
     """
-    return _joint_rotations(motion, range(len(motion.skeleton.joints)), compat_euler=compat_euler)
+    if joints is None:
+        joints = range(len(motion.skeleton.joints))
+    return _joint_rotations(motion, joints, compat_euler=compat_euler)
 
 
 def resample_plan(

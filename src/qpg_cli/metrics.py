@@ -481,7 +481,7 @@ def moving_channels(moments: Sequence[ArrayLike], *, threshold: float = 0.01) ->
     """
     if not moments:
         raise ValueError("no take given")
-    n, mean, m2 = (np.asarray(v, dtype=np.float64) for v in np.asarray(moments[0]))
+    n, mean, m2 = np.asarray(moments[0], dtype=np.float64)
     for other in moments[1:]:
         n_b, mean_b, m2_b = np.asarray(other, dtype=np.float64)
         total = n + n_b

@@ -122,7 +122,7 @@ class Motion:
     positions: np.ndarray  # (T, 15, 3) at params.fps
     skeleton: Skeleton
     bone_turn: float = 0.0  # largest bone direction change when put on the reference bones
-    hand_speed: np.ndarray | None = None  # (T − 1, H) deg/s at params.fps; None: no hand joint
+    hand_speed: np.ndarray | None = None  # (T − 1, H) deg/s at params.fps (the wrists and below)
     channels: np.ndarray | None = None  # (3, C) channel_moments of every rotation channel
     channel_names: tuple[str, ...] = ()  # "joint.channel" of each of them
     boundaries: np.ndarray | None = None  # frames at params.fps where the output switched
@@ -131,31 +131,26 @@ class Motion:
 def hand_joints(skeleton: Skeleton) -> list[int]:
     """Indices of the wrists (:data:`~qpg_cli.features.HAND_JOINTS`) and every joint below them,
     in file order (parents first)."""
-    inside: set[int] = set()
+    inside: list[int] = []  # parents come before their children in file order
     for j, (joint, parent) in enumerate(zip(skeleton.joints, skeleton.parents, strict=True)):
         if joint.name in HAND_JOINTS or int(parent) in inside:
-            inside.add(j)
-    return sorted(inside)
+            inside.append(j)
+    return inside
 
 
 def _whole_skeleton(motion: BvhMotion, *, fps: float) -> dict:
     """The hands' rotation speeds at ``fps`` and the moments of every rotation channel."""
     skeleton = motion.skeleton
-    rotation = [
-        (j.name, ch) for j in skeleton.joints for ch in j.channels if ch.endswith("rotation")
-    ]
-    columns = [c for j in skeleton.joints for c in skeleton.rotation_columns(j.name)]
+    channels = [(j.name, ch) for j in skeleton.joints for ch in j.channels]  # value columns
+    columns = [k for k, (_, ch) in enumerate(channels) if ch.endswith("rotation")]
     values = np.asarray(motion.values, dtype=np.float64)[:, columns]
-    hands = hand_joints(skeleton)
-    speed = None
-    if hands:
-        rot = local_rotations(motion)[:, hands]
-        rot = resample_rotations(rot, src_fps=motion_fps(motion), dst_fps=fps)
-        speed = rotation_speed(rot, fps=fps) if len(rot) >= 2 else None
+    # the wrists are among the scored joints, so every take scored has them
+    rot = local_rotations(motion, joints=hand_joints(skeleton))
+    rot = resample_rotations(rot, src_fps=motion_fps(motion), dst_fps=fps)
     return {
-        "hand_speed": speed,
+        "hand_speed": rotation_speed(rot, fps=fps),
         "channels": channel_moments(values),
-        "channel_names": tuple(f"{name}.{ch}" for name, ch in rotation),
+        "channel_names": tuple("{}.{}".format(*channels[k]) for k in columns),
     }
 
 

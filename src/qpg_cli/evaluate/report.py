@@ -18,7 +18,15 @@ from ..atomic import atomic_path, atomic_text, check_writable
 from ..outputs import check_outputs
 from .params import ScoreParams
 from .plan import EvalPlan, read_plan
-from .scoring import PAPER_RESULTS, ScoreResult, score_folders, system_names
+from .scoring import (
+    MOVING_CHANNEL_STD,
+    PAPER_RESULTS,
+    TRANSITION_PERCENTILE,
+    TRANSITION_RADIUS,
+    ScoreResult,
+    score_folders,
+    system_names,
+)
 from .systems import run_plan
 from .table import layout, number
 
@@ -138,10 +146,12 @@ def format_markdown(result: ScoreResult) -> list[str]:
         "",
         "Hands Hellinger: distance of the histograms of the rotation speeds (deg/s) of the wrists "
         "and every joint below them. Moving channels: rotation channels whose standard deviation "
-        "over the takes exceeds 0.01°, against the reference's count. Switches: where the output "
-        "changed source (from each take's trace); the jerk there is the 99th percentile of the "
-        "15 joints' jerk within 2 frames of a switch (cm/s³), against the 99th percentile of the "
-        f"reference's jerk everywhere ({number(result.reference['jerk_p99'], 0)} cm/s³).",
+        f"over the takes exceeds {MOVING_CHANNEL_STD:g}°, against the reference's count. "
+        "Switches: where the output changed source (from each take's trace); the jerk there is "
+        f"the {TRANSITION_PERCENTILE:g}th percentile of the 15 joints' jerk within "
+        f"{TRANSITION_RADIUS} frames of a switch (cm/s³), against the same percentile of the "
+        "reference's jerk everywhere, its takes cut to the system's lengths (uncut: "
+        f"{number(result.reference['jerk_p99'], 0)} cm/s³).",
         "",
         "## The paper's numbers (BEAT, for comparison)",
         "",

@@ -138,13 +138,16 @@ def _histogram(positions: list[np.ndarray], params: ScoreParams) -> tuple[np.nda
     )
 
 
-def _hand_histogram(motion: Sequence[Motion], lengths: Sequence[int]) -> np.ndarray | None:
-    """The pooled rotation-speed histogram of the takes' hands, each cut to its length; None
-    when a take has no hand joint."""
-    if any(m.hand_speed is None for m in motion):
-        return None
+def _hand_histogram(motion: Sequence[Motion], lengths: Sequence[int]) -> np.ndarray:
+    """The pooled rotation-speed histogram of the takes' hands, each cut to its length."""
     speeds = [m.hand_speed[: max(0, n - 1)] for m, n in zip(motion, lengths, strict=True)]
     return rotation_speed_histogram(speeds, bin_width=HAND_BIN_WIDTH, max_speed=HAND_MAX_SPEED)
+
+
+def _hellinger(histogram: np.ndarray, reference: np.ndarray) -> float:
+    """:func:`~qpg_cli.metrics.hellinger_distance`, and 0 for a histogram equal to the
+    reference's (so that the reference scored against itself, or two empty ones, give 0)."""
+    return 0.0 if np.array_equal(histogram, reference) else hellinger_distance(histogram, reference)
 
 
 def _moving_count(motion: Sequence[Motion]) -> int:
@@ -347,8 +350,10 @@ def score_folders(
         ``jerk`` and ``acceleration`` (mean and std over takes, cm/s³ and cm/s²), the trimmed
         frames, and on the whole skeleton ``hand_hellinger`` (a file without fingers is scored
         on its wrists), ``moving_channels`` (the reference's count is in ``reference``) and
-        ``transitions`` (``switches``, ``jerk``: the 99th percentile of jerk within 2 frames of
-        them, ``ratio`` to the reference's ``jerk_p99``; None without traces).
+        ``transitions`` (``switches``, ``jerk``: the :data:`TRANSITION_PERCENTILE` of jerk
+        within :data:`TRANSITION_RADIUS` frames of them, ``ratio`` to the same percentile of
+        the reference's jerk with its takes cut to the system's lengths (``reference``'s
+        ``jerk_p99``: uncut); None without traces).
 
     Raises
     ------
@@ -428,20 +433,14 @@ def score_folders(
         pos = [motion[s].positions[:n] for s, n in zip(stems, lengths, strict=True)]
         clips = _clips(pos, ex, params)
         hist, overflow = _histogram(pos, params)
-        same_hist = np.array_equal(hist, ref.hist)
         jerks = np.array([jerk_and_acceleration(p, fps=params.fps) for p in pos])
         takes = [motion[s] for s in stems]
-        hand_hist = _hand_histogram(takes, lengths)
-        hands = None
-        if hand_hist is not None and ref.hand_hist is not None:
-            same = np.array_equal(hand_hist, ref.hand_hist)
-            hands = 0.0 if same else hellinger_distance(hand_hist, ref.hand_hist)
         results[name] = {
             "folder": str(folder),
             "takes": len(stems),
             "frames": int(sum(lengths)),
             "clips": len(clips),
-            "hellinger": 0.0 if same_hist else hellinger_distance(hist, ref.hist),
+            "hellinger": _hellinger(hist, ref.hist),
             "fgd_feature": _fd(ex.embed(clips), ref.features),
             "fgd_raw": _fd(clips, ref.clips),
             "speed_overflow": overflow,
@@ -451,7 +450,7 @@ def score_folders(
             "l1_diversity": l1_diversity(pos),
             "jerk": {"mean": float(jerks[:, 0].mean()), "std": float(jerks[:, 0].std())},
             "acceleration": {"mean": float(jerks[:, 1].mean()), "std": float(jerks[:, 1].std())},
-            "hand_hellinger": hands,
+            "hand_hellinger": _hellinger(_hand_histogram(takes, lengths), ref.hand_hist),
             "moving_channels": _moving_count(takes),
             "transitions": _transitions(takes, pos, params, ref.jerk),
             "frames_dropped": int(
