@@ -60,7 +60,8 @@ demo: install out/demo.bvh
 SPLIT ?= test
 PRESET ?= cpu
 SPLIT_RULE ?= beat
-SYSTEMS ?= gt,full,full-vqvae,full-hybrid,no-phase,no-text,no-audio,random,reconstructed
+# SYSTEMS=a,b,... runs those; unset, every system qpg eval-plan knows (constants.SYSTEMS)
+SYSTEMS ?=
 EVAL_SEED ?= 0
 SCORE_OPTS ?=
 comma := ,
@@ -71,12 +72,12 @@ EVAL_DIR ?= out/$(EVAL_NAME)
 eval: install
 	@test -n "$(CORPUS)" || { echo "error: make eval needs CORPUS=path/to/beat (e.g. make eval CORPUS=beat SPEAKERS=2)" >&2; exit 2; }
 	@test -f $(EVAL_DB) || $(QPG) build-db $(CORPUS) $(if $(SPEAKERS),--speakers $(SPEAKERS)) --split $(SPLIT_RULE) --preset $(PRESET) --resume -o $(EVAL_DB)
-	$(QPG) eval-plan $(EVAL_DB) $(CORPUS) --split $(SPLIT) --systems $(SYSTEMS) --seed $(EVAL_SEED) -d $(EVAL_DIR)
+	$(QPG) eval-plan $(EVAL_DB) $(CORPUS) --split $(SPLIT) $(if $(SYSTEMS),--systems $(SYSTEMS)) --seed $(EVAL_SEED) -d $(EVAL_DIR)
 	$(MAKE) --no-print-directory -f $(EVAL_DIR)/eval.mk QPG=$(abspath $(QPG)) SCORE_OPTS='$(SCORE_OPTS)'
 	@cat $(EVAL_DIR)/results.txt
 
 demo-eval: install $(DEMO_DB)
-	$(QPG) eval-plan $(DEMO_DB) $(DEMO_CORPUS) --split $(SPLIT) --systems $(SYSTEMS) --seed $(EVAL_SEED) -d out/demo
+	$(QPG) eval-plan $(DEMO_DB) $(DEMO_CORPUS) --split $(SPLIT) $(if $(SYSTEMS),--systems $(SYSTEMS)) --seed $(EVAL_SEED) -d out/demo
 	$(MAKE) --no-print-directory -f out/demo/eval.mk QPG=$(abspath $(QPG)) SCORE_OPTS='$(SCORE_OPTS)'
 	@cat out/demo/results.txt
 

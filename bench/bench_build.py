@@ -23,8 +23,9 @@ Writes a demo corpus (2 speakers × ``--takes`` takes of ``--seconds``) to a tem
    windows cut from that corpus, the way ``build_database`` trains: one torch thread,
    flush-to-zero on. A few steps are timed after one warm-up epoch and extrapolated to an epoch
    of ``--hours`` of motion in 60-s takes (windows as the build cuts them: stride and mirroring of
-   the preset), and to the preset's whole training (its epoch counts; validation passes, encoding
-   and phase inference not included).
+   the preset), and to the preset's whole training (the epochs the build trains on that many
+   windows: the preset's, fewer beyond its training budget; validation passes, encoding and
+   phase inference not included).
 
 ``--quick`` uses 2 takes per speaker of 30 s, one run, fewer steps, presets tiny and cpu (about a
 minute).
@@ -66,6 +67,7 @@ import torch
 
 from qpg_cli.audio import SAMPLE_RATE, load_audio
 from qpg_cli.build import PRESETS, Preset
+from qpg_cli.build.presets import budget_epochs
 from qpg_cli.bvh import read_bvh
 from qpg_cli.constants import FRAMES_PER_CODE
 from qpg_cli.demo_corpus import write_demo_corpus
@@ -282,6 +284,9 @@ def bench_training(
             n_pae = pae_windows_per_hour(cfg, hours)
             epoch_vq = max(n_vq // cfg.vq_batch, 1) * t_vq
             epoch_pae = max(n_pae // cfg.pae_batch, 1) * t_pae
+            # the epochs the build trains on that many windows (the preset's training budget)
+            vq_epochs = budget_epochs(cfg.vq_epochs, n_vq, cfg.vq_max_windows)
+            pae_epochs = budget_epochs(cfg.pae_epochs, n_pae, cfg.pae_max_windows)
             rows = (
                 (
                     "vq-vae",
@@ -291,7 +296,7 @@ def bench_training(
                     t_vq,
                     n_vq,
                     epoch_vq,
-                    cfg.vq_epochs,
+                    vq_epochs,
                 ),
                 (
                     "pae",
@@ -301,7 +306,7 @@ def bench_training(
                     t_pae,
                     n_pae,
                     epoch_pae,
-                    cfg.pae_epochs,
+                    pae_epochs,
                 ),
             )
             for model, width, batch, steps, t, n, epoch, epochs in rows:
@@ -309,12 +314,15 @@ def bench_training(
                     f"{name:>6} {model:>6} {width:5d} {batch:5d} {steps:5d} {t:7.3f} {n:9d} "
                     f"{fmt_duration(epoch):>8} {epochs:6d} {fmt_duration(epoch * epochs):>9}"
                 )
-            total = epoch_vq * cfg.vq_epochs + epoch_pae * cfg.pae_epochs
+            total = epoch_vq * vq_epochs + epoch_pae * pae_epochs
             print(f"{name:>6} {'total':>6} {'':>47} {fmt_duration(total):>9}")
     finally:
         torch.set_num_threads(threads)
         torch.set_flush_denormal(False)
-    print("  width: VQ-VAE channels, PAE window (frames); training = epoch x the preset's epochs")
+    print(
+        "  width: VQ-VAE channels, PAE window (frames); training = epoch x the epochs the build "
+        "trains (the preset's, fewer beyond its training budget)"
+    )
 
 
 # ----------------------------------------------------------------------------------------------

@@ -221,7 +221,7 @@ def test_training_budget_cuts_epochs_of_a_large_corpus_and_epochs_asked_for_are_
     build_database(small_corpus, out=tmp_path / "cut.h5", preset="tiny", progress=False)
     vq, phase, stored = epochs_trained(tmp_path / "cut.h5")
     assert (vq, phase) == (1, 1) and stored["vq_max_windows"] == 1
-    build_database(small_corpus, out=tmp_path / "asked.h5", preset="tiny", epochs=4)
+    build_database(small_corpus, out=tmp_path / "asked.h5", preset="tiny", epochs=4, progress=False)
     vq, phase, stored = epochs_trained(tmp_path / "asked.h5")
     assert (vq, phase) == (4, 2) and stored["vq_max_windows"] is None
 

@@ -87,8 +87,14 @@ class _Planned:
     ``plan(batches)`` (called by :func:`~qpg_cli.models.training.fit_epochs` at each epoch's
     start) starts the thread when ``ahead`` is on; a request for the plan's next batch takes it
     from the queue, any other request is computed on the spot. Either way the values are the
-    same: preparing a batch is a pure function of its indices.
+    same: preparing a batch is a pure function of its indices. A subclass lists its windows in
+    ``index``, one row each.
     """
+
+    index: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.index)
 
     def __init__(
         self, reader: FeatureReader, *, mean: np.ndarray, std: np.ndarray, ahead: bool, pin: bool
@@ -213,9 +219,6 @@ class VQWindows(_Planned):
         self.shape = (len(self.index), length, reader.width)
         self.ndim = 3
 
-    def __len__(self) -> int:
-        return len(self.index)
-
     def _make(self, rows: np.ndarray) -> torch.Tensor:
         picked = self.index[rows]
         tensor, out = self._output((len(picked), self.length, self.reader.width))
@@ -263,9 +266,6 @@ class PhaseWindows(_Planned):
             centres = np.arange(0, reader.lengths[take], stride, dtype=np.int64)
             rows.append(np.stack([np.full_like(centres, take), centres], 1))
         self.index = np.concatenate(rows) if rows else np.zeros((0, 2), dtype=np.int64)
-
-    def __len__(self) -> int:
-        return len(self.index)
 
     def _make(self, rows: np.ndarray) -> torch.Tensor:
         picked = self.index[rows]

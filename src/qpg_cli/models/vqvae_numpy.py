@@ -22,7 +22,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-__all__ = ["DECODER_CONFIG_KEYS", "NumpyDecoder", "decoder_shapes"]
+__all__ = ["DECODER_CONFIG_KEYS", "NumpyDecoder", "check_codes", "decoder_shapes"]
 
 #: Configuration keys of a stored GestureVQVAE; those of the encoder and the training alone
 #: (``mu``) are read for nothing here, but a key outside this set is a graph this version does
