@@ -25,7 +25,7 @@ from click.testing import CliRunner
 
 from qpg_cli.cli import main
 from qpg_cli.database import open_database
-from qpg_cli.database.reader import _TOKENIZER_ENTRIES
+from qpg_cli.database.schema import _TOKENIZER_ENTRIES
 from qpg_cli.errors import DatabaseError
 from qpg_cli.models.vqvae import GestureVQVAE
 from qpg_cli.models.weights import load_module
