@@ -213,7 +213,8 @@ class GestureDatabase:
     @cached_property
     def audio_index(self) -> dict[str, np.ndarray] | None:
         """The stored symbol index of the candidates' audio windows, as its arrays (see
-        ``search.SymbolIndex.from_arrays``); None in files written before it was stored."""
+        ``search.SymbolIndex.from_arrays``); None where the file has none (``build-db`` stores
+        none for windows of a small alphabet, which the search compares without an index)."""
         if "audio/index" not in self._h5:
             return None
         return {

@@ -67,7 +67,8 @@ class Table:
         Check the values of a sample of 8-row blocks only: the table is too large to read at open
         (the phase table of a full-BEAT database is 1 GB, and ``qpg match`` reads 16 rows a step).
     optional : bool
-        Files written before the table existed lack it.
+        The file may lack the table (``build-db`` writes ``/audio/index`` only for windows the
+        search indexes).
     hand_over : bool
         The reader reads the table whole, so the array read to check it is handed over instead
         of read a second time.

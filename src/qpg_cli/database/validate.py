@@ -173,7 +173,7 @@ class _Validator:
                 f"version {SCHEMA_VERSION}",
                 hint="rebuild it with this version's qpg build-db",
             )
-        config = attrs.get("config", "{}")  # every build writes it; a file without was read
+        config = attrs.get("config", "{}")  # every build writes it; without it, no key is set
         if isinstance(config, bytes):
             try:
                 config = config.decode("utf-8")
