@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -90,3 +91,16 @@ class ServerProcess:
             raise
         finally:
             self._reader.join(timeout=5)
+
+
+def partial_upload(url: str, *, body: bytes, length: int) -> socket.socket:
+    """A connection to ``url`` that has posted a multipart form's start to ``/v1/match``: the
+    headers, with ``Content-Length: length``, and ``body`` (less, say); the caller goes on."""
+    host, port = url.rsplit("/", 1)[1].rsplit(":", 1)
+    sock = socket.create_connection((host, int(port)), timeout=60)
+    sock.sendall(
+        b"POST /v1/match HTTP/1.1\r\nHost: %s\r\n"
+        b"Content-Type: multipart/form-data; boundary=b\r\nContent-Length: %d\r\n\r\n%s"
+        % (host.encode(), length, body)
+    )
+    return sock

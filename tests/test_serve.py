@@ -9,7 +9,9 @@ from __future__ import annotations
 import base64
 import json
 import re
+import shutil
 import signal
+import socket
 import subprocess
 import threading
 import time
@@ -20,7 +22,7 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from serve_helpers import QPG, ServerProcess
+from serve_helpers import QPG, ServerProcess, partial_upload
 
 pytestmark = pytest.mark.slow
 
@@ -349,6 +351,52 @@ def test_uploads_are_removed_and_nothing_else_is_written(server, take, tmp_dir):
     assert [p.name for p in tmp_dir.iterdir()] == [folders[0].name]
 
 
+def test_a_removed_upload_folder_is_made_anew(server, take, tmp_dir):
+    """A periodic temp cleaner that removes the worker's folder costs no request a 500."""
+    (old,) = _upload_folders(tmp_dir)
+    shutil.rmtree(old)
+    r = httpx.post(f"{server.url}/v1/match", files=_files(take), timeout=TIMEOUT)
+    assert r.status_code == 200, r.text
+    assert r.content.startswith(b"HIERARCHY")
+    (new,) = _upload_folders(tmp_dir)  # a new name: the old one may be someone else's by now
+    assert new.name.startswith("qpg-serve-") and new != old and not any(new.iterdir())
+    assert any(f"the upload folder {old} was removed" in line for line in server.lines)
+
+
+def _new_lines(server: ServerProcess, start: int, wanted: str, count: int) -> list[str]:
+    """The server's log lines after ``start``, once ``count`` of them hold ``wanted`` (or a
+    traceback's last line, ``ClientDisconnect``), or after 60 s."""
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        lines = server.lines[start:]
+        if sum(wanted in line or "ClientDisconnect" in line for line in lines) >= count:
+            break
+        time.sleep(0.05)
+    return server.lines[start:]
+
+
+def test_a_client_leaving_mid_upload_is_one_line_in_the_log(server):
+    start = len(server.lines)
+    head = b'--b\r\nContent-Disposition: form-data; name="speech"; filename="a.wav"\r\n\r\nRIFF'
+    # gone after part of the body
+    partial_upload(server.url, body=head, length=100_000).close()
+    # a whole form, but the Content-Length promised more; then the client stops sending
+    with partial_upload(server.url, body=head + b"\r\n--b--\r\n", length=100_000) as sock:
+        sock.shutdown(socket.SHUT_WR)
+        sock.settimeout(60)
+        sock.recv(1000)  # the server closes the connection
+    lines = _new_lines(server, start, "the client left during the upload", 2)
+    left = [line for line in lines if "the client left during the upload" in line]
+    assert len(left) == 2, "\n".join(lines)
+    assert "of 100000 bytes received" in left[0]
+    assert not any("Traceback" in line or "Exception in ASGI" in line for line in lines), lines
+    # and the server goes on, their places in the queue (of none) given back
+    state = httpx.get(f"{server.url}/readyz").json()
+    assert state["running"] == 0 and state["queued"] == 0
+    r = httpx.post(f"{server.url}/v1/match", files={"speech": ("x.wav", b"no")}, timeout=TIMEOUT)
+    assert r.status_code == 400 and "cannot be decoded as audio" in r.json()["error"]
+
+
 def test_binds_to_loopback_by_default_and_says_so(server):
     assert any("http://127.0.0.1:" in line for line in server.lines)
     assert any("loopback" in line for line in server.lines)
@@ -386,6 +434,65 @@ def test_sigterm_lets_the_request_in_flight_finish_then_exits_0(demo_db, take, t
     assert proc.lines[-1] == "qpg serve: stopped"
 
 
+def test_sigterm_with_a_stalled_upload_exits_0_after_the_shutdown_timeout(demo_db, tmp_path):
+    proc = ServerProcess(
+        ["--db", str(demo_db), "--shutdown-timeout", "2"], env={"TMPDIR": str(tmp_path)}
+    )
+    head = b'--b\r\nContent-Disposition: form-data; name="speech"; filename="a.wav"\r\n\r\nRIFF'
+    with partial_upload(proc.url, body=head, length=100_000) as sock:  # and then nothing more
+        deadline = time.monotonic() + 60
+        while httpx.get(f"{proc.url}/readyz").json()["queued"] == 0:
+            assert time.monotonic() < deadline, "the upload was never admitted"
+            time.sleep(0.02)
+        proc.proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=120) == 0, proc.log()  # not once the client leaves: never
+        sock.settimeout(60)
+        answer = b""
+        while chunk := sock.recv(4096):  # up to the server's close
+            answer += chunk
+    assert answer.startswith(b"HTTP/1.1 503 "), answer
+    assert b"the server stopped before this request was done" in answer
+    assert not any("Traceback" in line for line in proc.lines), proc.log()
+    closed = [line for line in proc.lines if "when the shutdown timeout ended" in line]
+    assert len(closed) == 1, proc.log()
+    assert proc.lines[-1] == "qpg serve: stopped"
+    assert list(tmp_path.iterdir()) == []  # the upload went with the worker
+
+
+def test_bad_port_or_limits_are_one_line_before_the_database_is_looked_for(tmp_path):
+    from click.testing import CliRunner
+
+    from qpg_cli.cli import main
+
+    cases = {
+        ("--port", "99999"): "error: port 99999 is outside 0 to 65535",
+        ("--port", "-1"): "error: port -1 is outside 0 to 65535",
+        ("--max-seconds", "nan"): "error: max_seconds nan is not a finite number above 0",
+        ("--max-upload-mb", "nan"): "error: max_upload_mb nan is not a finite number above 0",
+        ("--max-upload-mb", "inf"): "error: max_upload_mb inf is not a finite number above 0",
+        ("--shutdown-timeout", "nan"): "error: shutdown_timeout nan is not a finite number",
+        ("--shutdown-timeout", "-1"): "error: shutdown_timeout -1 is not a finite number",
+    }
+    for option, start in cases.items():
+        r = CliRunner().invoke(main, ["serve", "--db", str(tmp_path / "none.h5"), *option])
+        assert r.exit_code == 2, (option, r.output)
+        assert r.stderr.startswith(start), (option, r.stderr)
+        assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_settings_in_the_environment_are_checked_too(monkeypatch, tmp_path):
+    """The workers' settings (``QPG_SERVE_SETTINGS``) pass the same checks as the options."""
+    from qpg_cli.errors import InputError
+    from qpg_cli.serve import SETTINGS_ENV, app_from_environment
+
+    good = {"db": str(tmp_path / "x.h5"), "max_seconds": 45.0, "max_upload_mb": 3.0}
+    for bad in ({"max_seconds": float("nan")}, {"max_upload_mb": float("inf")}, {"queue": -1}):
+        settings = {**good, "queue": 0, "warm_up": False, **bad}
+        monkeypatch.setenv(SETTINGS_ENV, json.dumps(settings))  # NaN, Infinity: as json writes
+        with pytest.raises(InputError, match=f"^{next(iter(bad))} "):
+            app_from_environment()
+
+
 def test_replicas_and_workers_give_identical_bvh(server, demo_db, take):
     """The load-balancing example: a second server with two workers on another port answers
     every request with the same bytes as the first (no state between requests)."""
@@ -417,5 +524,6 @@ def test_replicas_and_workers_give_identical_bvh(server, demo_db, take):
 def test_serve_help_names_the_options():
     r = subprocess.run([QPG, "serve", "--help"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0
-    for option in ("--db", "--host", "--port", "--workers", "--max-seconds", "--max-upload-mb"):
+    options = ("--db", "--host", "--port", "--workers", "--max-seconds", "--max-upload-mb")
+    for option in (*options, "--shutdown-timeout"):
         assert option in r.stdout

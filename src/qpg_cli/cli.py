@@ -695,6 +695,14 @@ def eval_summary(results: tuple[Path, ...], system: str, baseline: str, out: Pat
 @click.option(
     "--queue", default=8, show_default=True, help="Requests waiting per worker (503 beyond)."
 )
+@click.option(
+    "--shutdown-timeout",
+    default=30.0,
+    show_default=True,
+    metavar="SECONDS",
+    help="On SIGTERM or Ctrl-C, how long the requests in flight get to finish; those still "
+    "open then (a client stalled mid-upload, say) get 503 and are closed.",
+)
 def serve(
     db: Path | None,
     host: str,
@@ -703,12 +711,13 @@ def serve(
     max_seconds: float,
     max_upload_mb: float,
     queue: int,
+    shutdown_timeout: float,
 ) -> None:
     """Serve gestures over HTTP, with a page to try and watch them at http://HOST:PORT/.
 
     POST /v1/match takes the form fields speech, transcript and the options of qpg match
     (seed, fps, no_audio, no_text, no_phase) and returns the BVH; see /docs. SIGTERM or Ctrl-C
-    lets the requests in flight finish, then exits 0.
+    lets the requests in flight finish (for at most --shutdown-timeout seconds), then exits 0.
     """
     from .serve import serve as run_server
 
@@ -720,6 +729,7 @@ def serve(
         max_seconds=max_seconds,
         max_upload_mb=max_upload_mb,
         queue=queue,
+        shutdown_timeout=shutdown_timeout,
         echo=lambda line: click.echo(line, err=True),
         log_level="debug" if log.level <= logging.DEBUG else "info",
     )

@@ -20,7 +20,8 @@ file (its name as uploaded, not the temporary one); too large a body or too long
 gets 413.
 
 On SIGTERM or SIGINT the server stops accepting connections, lets the requests it holds (running
-and queued) finish, and exits with status 0.
+and queued) finish, and exits with status 0. It waits ``--shutdown-timeout`` seconds at most:
+the requests still open then (a client stalled mid-upload, say) get 503 and are closed.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from collections.abc import AsyncIterator, Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from importlib import resources
+from numbers import Integral, Real
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +64,7 @@ try:  # the ``serve`` extra; FastAPI reads the handlers' annotations, so these a
     from fastapi.responses import JSONResponse, Response
     from fastapi_offline import FastAPIOffline
     from starlette.exceptions import HTTPException
+    from starlette.requests import ClientDisconnect
 except ImportError as exc:  # pragma: no cover - only without the extra
     raise QpgError(
         f"qpg serve needs FastAPI and uvicorn ({exc})",
@@ -119,9 +122,44 @@ class ServeSettings:
     queue: int = 8
     warm_up: bool = True
 
+    def __post_init__(self) -> None:
+        # every way of making the settings (the CLI, create_app, the workers' environment) passes
+        # here: NaN would turn the length limit off, and inf or NaN make every upload a 500
+        check_positive(self.max_seconds, "max_seconds", example=300)
+        check_positive(self.max_upload_mb, "max_upload_mb", example=50)
+        if isinstance(self.queue, bool) or not isinstance(self.queue, Integral) or self.queue < 0:
+            raise InputError(
+                f"queue {self.queue!r} is not a whole number of 0 or more",
+                hint="give --queue the requests that may wait per worker, e.g. 8",
+            )
+
     @property
     def max_bytes(self) -> int:
         return int(self.max_upload_mb * 1024 * 1024)
+
+
+def check_positive(value: object, name: str, *, example: float, zero: bool = False) -> float:
+    """``value`` as a float, or an :class:`InputError` unless it is a finite number above 0.
+
+    Parameters
+    ----------
+    value : object
+        The setting as given.
+    name : str
+        Its keyword (``max_seconds``); the hint names the option (``--max-seconds``).
+    example : float
+        A value to suggest.
+    zero : bool
+        Accept 0 too.
+    """
+    number = isinstance(value, Real) and not isinstance(value, bool)
+    if number and math.isfinite(value) and (value > 0 or (zero and value == 0)):  # type: ignore
+        return float(value)  # type: ignore[arg-type]
+    shown = f"{value:g}" if number else repr(value)
+    raise InputError(
+        f"{name} {shown} is not a finite number {'of 0 or more' if zero else 'above 0'}",
+        hint=f"give --{name.replace('_', '-')} a number such as {example:g}",
+    )
 
 
 class HttpError(Exception):
@@ -380,7 +418,8 @@ async def receive_form(request: Request, folder: Path, *, max_bytes: int) -> Upl
     ------
     HttpError
         413 when the body is over ``max_bytes`` (by its Content-Length, or while it streams);
-        400 when it is not a complete multipart form.
+        400 when it is not a complete multipart form, or the client left before sending it all
+        (said in one line of the log: there is no one to answer).
     """
     from python_multipart.exceptions import MultipartParseError
     from python_multipart.multipart import MultipartParser, parse_options_header
@@ -401,9 +440,9 @@ async def receive_form(request: Request, folder: Path, *, max_bytes: int) -> Upl
     if length.isdigit() and int(length) > max_bytes:
         raise too_large
     reader = _FormReader(folder)
+    received = 0
     try:
         parser = MultipartParser(params[b"boundary"], reader.callbacks())
-        received = 0
         async for chunk in request.stream():
             received += len(chunk)
             if received > max_bytes:
@@ -414,11 +453,27 @@ async def receive_form(request: Request, folder: Path, *, max_bytes: int) -> Upl
         parser.finalize()
     except MultipartParseError as exc:
         raise _bad(f"the multipart form cannot be parsed ({exc})") from None
+    except ClientDisconnect:
+        # the client left (or its Content-Length promised more than it sent): no one to answer,
+        # and nothing wrong with the server, so one line in the log, not a traceback
+        log.warning(
+            "%s: the client left during the upload (%d of %s bytes received); request dropped",
+            _client_name(request),
+            received,
+            length or "unknown",
+        )
+        raise HttpError(400, "error: the client disconnected during the upload") from None
     finally:
         reader.close()
     if not reader.ended:
         raise _bad("the multipart form ends early (no closing boundary)", "send the whole form")
     return reader.form
+
+
+def _client_name(request: Request) -> str:
+    """``host:port`` of the request's client, for the log."""
+    client = request.client
+    return f"{client.host}:{client.port}" if client else "a client"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -558,7 +613,14 @@ class MatchWorker:
     @contextlib.contextmanager
     def request_folder(self) -> Iterator[Path]:
         """A fresh private folder inside the worker's, removed on leaving whatever happens."""
-        folder = Path(tempfile.mkdtemp(dir=self._folder))
+        try:
+            folder = Path(tempfile.mkdtemp(dir=self._folder))
+        except FileNotFoundError:
+            # a periodic temp cleaner removed the worker's folder: make a new one, under a new
+            # name (the old name, in a shared /tmp, may be someone else's folder by now)
+            old, self._folder = self._folder, Path(tempfile.mkdtemp(prefix="qpg-serve-"))
+            log.warning("the upload folder %s was removed; uploads now go to %s", old, self._folder)
+            folder = Path(tempfile.mkdtemp(dir=self._folder))
         try:
             yield folder
         finally:
@@ -878,6 +940,22 @@ def create_app(
                 result = await worker.run(
                     lambda: worker.match(folder, form, options, trace=trace, view=view)
                 )
+        except asyncio.CancelledError:
+            # uvicorn cancels what is still open when the server's --shutdown-timeout has passed
+            # (a client stalled mid-upload, a long queue): a 503 and one line in the log, not a
+            # traceback; the cancellation ends here, so it is undone for the rest of the task
+            task = asyncio.current_task()
+            if task is not None:
+                task.uncancel()
+            log.warning(
+                "%s: the request was still open when the shutdown timeout ended; closed",
+                _client_name(request),
+            )
+            raise HttpError(
+                503,
+                "error: the server stopped before this request was done (send it again)",
+                {"Retry-After": "1"},
+            ) from None
         finally:
             worker.leave()
         stem = Path(shown).stem or "speech"
@@ -934,6 +1012,7 @@ def serve(
     max_seconds: float = 300.0,
     max_upload_mb: float = 50.0,
     queue: int = 8,
+    shutdown_timeout: float = 30.0,
     echo: Callable[[str], None] = print,
     log_level: str = "info",
 ) -> None:
@@ -951,6 +1030,10 @@ def serve(
         Worker processes, each with its own database handle, models and queue.
     max_seconds, max_upload_mb, queue
         See :func:`create_app`.
+    shutdown_timeout : float
+        Seconds the requests held at SIGTERM or SIGINT (uploading, queued or matching) get to
+        finish; those still open then get 503 and are closed, and the server exits once a match
+        already running has ended (it cannot be interrupted).
     echo : callable
         Where the start-up lines go.
     """
@@ -958,11 +1041,16 @@ def serve(
 
     from .database import locate_database, open_database
 
-    if workers < 1 or queue < 0 or max_seconds <= 0 or max_upload_mb <= 0:
+    if isinstance(port, bool) or not isinstance(port, Integral) or not 0 <= port <= 65535:
         raise InputError(
-            "--workers must be at least 1, --queue at least 0, --max-seconds and "
-            "--max-upload-mb positive"
+            f"port {port!r} is outside 0 to 65535",
+            hint="give --port a whole number from 1 to 65535, or 0 for any free one",
         )
+    if isinstance(workers, bool) or not isinstance(workers, Integral) or workers < 1:
+        raise InputError(f"workers {workers!r} is not a whole number of 1 or more")
+    check_positive(shutdown_timeout, "shutdown_timeout", example=30, zero=True)
+    limits = {"max_seconds": max_seconds, "max_upload_mb": max_upload_mb, "queue": queue}
+    ServeSettings(db="", **limits)  # checks them, before the database is looked for
     path = locate_database(db).resolve()
     open_database(path).close()  # a bad file is one line now, not a worker's traceback
     sock = _listen(host, port)
@@ -974,16 +1062,16 @@ def serve(
     )
     if where == "this machine only":
         echo("qpg serve: listening on the loopback address; --host 0.0.0.0 serves other machines")
-    settings = ServeSettings(
-        db=str(path), max_seconds=max_seconds, max_upload_mb=max_upload_mb, queue=queue
-    )
+    settings = ServeSettings(db=str(path), **limits)
     os.environ[SETTINGS_ENV] = json.dumps(asdict(settings))
     config = uvicorn.Config(
         "qpg_cli.serve:app_from_environment",
         factory=True,
         workers=workers,
         log_level=log_level,
-        timeout_graceful_shutdown=None,  # requests in flight always finish
+        # after SIGTERM the requests in flight get this long, then uvicorn cancels those still
+        # open (503, in match()): unbounded, a client stalled mid-upload keeps the server up
+        timeout_graceful_shutdown=float(shutdown_timeout),
         timeout_worker_healthcheck=120,  # a worker loading torch and the models answers late
     )
     # uvicorn re-raises the signal it stopped on once it is done; with these handlers that
