@@ -46,10 +46,10 @@ import numpy as np
 from rapidfuzz.distance import Levenshtein
 from rapidfuzz.process import cdist
 
-from .blas import one_blas_thread
-from .constants import ENGINES
-from .inertialize import pose_difference
-from .tokens.windows import windows_pack, windows_to_strings
+from ..blas import one_blas_thread
+from ..constants import ENGINES
+from ..inertialize import pose_difference
+from ..tokens.windows import windows_pack, windows_to_strings
 
 CODES_PER_STEP = 4
 FREQ_WEIGHT_DEN = 20  # frequency weight 0.05 = 1 / 20
