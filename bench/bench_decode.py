@@ -24,10 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from qpg_cli.constants import DECODE_MODES, FEATURE_FPS, FRAMES_PER_CODE
+from qpg_cli.constants import CODES_PER_STEP, DECODE_MODES, FEATURE_FPS, FRAMES_PER_CODE
 from qpg_cli.database import motion_storage, open_database
 from qpg_cli.decode import decode_motion, load_vqvae
-from qpg_cli.search import CODES_PER_STEP
 
 
 def _load() -> str:

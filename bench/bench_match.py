@@ -52,10 +52,9 @@ from pathlib import Path
 
 import numpy as np
 
-from qpg_cli.constants import CODE_SECONDS
+from qpg_cli.constants import CODE_SECONDS, CODES_PER_STEP
 from qpg_cli.database import ScatteredRows
 from qpg_cli.search import (
-    CODES_PER_STEP,
     Query,
     SearchTables,
     SymbolIndex,

@@ -10,8 +10,8 @@ from rapidfuzz.distance import Levenshtein
 from rapidfuzz.process import cdist
 
 from qpg_cli import search
+from qpg_cli.constants import CODES_PER_STEP
 from qpg_cli.search import (
-    CODES_PER_STEP,
     Query,
     SearchTables,
     SymbolIndex,
@@ -210,13 +210,13 @@ def test_bulk_blocks_do_not_change_the_result(
     tables = make_tables(rng, vocab=vocab)
     query = make_query(rng, tables, 41, vocab=vocab)
     ref = search_codes(tables, query, engine="reference")
-    monkeypatch.setattr(search, "QUERY_CHUNK", query_chunk)
-    monkeypatch.setattr(search, "TEXT_ROWS", text_rows)
-    monkeypatch.setattr(search, "TEXT_BLOCK", text_block)
-    monkeypatch.setattr(search, "TEXT_WORKERS", workers)
-    monkeypatch.setattr(search, "_available_cores", lambda: 4)
-    monkeypatch.setattr(search, "DENSE_SHARE", dense_share)
-    monkeypatch.setattr(search, "AUDIO_GROUP", audio_group)
+    monkeypatch.setattr(search.steps, "QUERY_CHUNK", query_chunk)
+    monkeypatch.setattr(search.text_blocks, "TEXT_ROWS", text_rows)
+    monkeypatch.setattr(search.text_minima, "TEXT_BLOCK", text_block)
+    monkeypatch.setattr(search.text_minima, "TEXT_WORKERS", workers)
+    monkeypatch.setattr(search.text_minima, "_available_cores", lambda: 4)
+    monkeypatch.setattr(search.audio_minima, "DENSE_SHARE", dense_share)
+    monkeypatch.setattr(search.audio_minima, "AUDIO_GROUP", audio_group)
     fast = search_codes(tables, query)
     assert np.array_equal(fast.codes, ref.codes)
     assert [s.position for s in fast.steps] == [s.position for s in ref.steps]
@@ -248,10 +248,10 @@ def test_text_minima_are_the_exact_integer_maxima_on_any_thread_count(rng, monke
     exact = queries.astype(np.int64) @ tables.text_vectors.astype(np.int64).T
     per_candidate = exact[:, tables.sorted_rows]
     truth = np.maximum.reduceat(per_candidate, tables.seg_start, axis=1)
-    monkeypatch.setattr(search, "TEXT_ROWS", 128)  # 8 blocks
-    monkeypatch.setattr(search, "TEXT_BLOCK", 50)
-    monkeypatch.setattr(search, "TEXT_WORKERS", workers)
-    monkeypatch.setattr(search, "_available_cores", lambda: 4)
+    monkeypatch.setattr(search.text_blocks, "TEXT_ROWS", 128)  # 8 blocks
+    monkeypatch.setattr(search.text_minima, "TEXT_BLOCK", 50)
+    monkeypatch.setattr(search.text_minima, "TEXT_WORKERS", workers)
+    monkeypatch.setattr(search.text_minima, "_available_cores", lambda: 4)
     found = search.text_minima_bulk(tables, queries)
     assert np.array_equal(found.minimum, text_distance(truth))
     for row, i in [(0, 0), (7, 5), (29, len(tables.present) - 1)]:

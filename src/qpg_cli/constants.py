@@ -28,6 +28,8 @@ CODE_SECONDS = FRAMES_PER_CODE / FEATURE_FPS
 #: starts at token (q * TOKENS_PER_CODE_NUM) // TOKENS_PER_CODE_DEN.
 TOKENS_PER_CODE_NUM = 40
 TOKENS_PER_CODE_DEN = 3
+#: Gesture codes one search step emits (0.533 s).
+CODES_PER_STEP = 4
 
 # Choices ----------------------------------------------------------------------------------------
 

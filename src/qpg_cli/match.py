@@ -30,8 +30,10 @@ from .audio import load_audio
 from .bvh import write_bvh
 from .constants import (
     CODE_SECONDS,
+    CODES_PER_STEP,
     DECODE_MODES,
     DEFAULT_DECODE,
+    ENGINES,
     FEATURE_FPS,
     FPS_RANGE,
     FRAMES_PER_CODE,
@@ -44,8 +46,6 @@ from .errors import DatabaseError, InputError, QpgError, check_range, check_seed
 from .outputs import check_outputs
 from .playback import playback_switches, played_joints
 from .search import (
-    CODES_PER_STEP,
-    ENGINES,
     Query,
     SearchResult,
     SearchTables,

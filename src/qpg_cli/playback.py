@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .bvh import BvhMotion
-from .constants import FEATURE_FPS, FRAMES_PER_CODE
+from .constants import CODES_PER_STEP, FEATURE_FPS, FRAMES_PER_CODE
 from .database import GestureDatabase
 from .errors import DatabaseError
 from .features import UPPER_BODY_JOINTS, resample_rotations
@@ -39,7 +39,6 @@ from .inertialize import (
     quat_to_matrix,
 )
 from .rotations import matrix_to_euler
-from .search import CODES_PER_STEP
 
 #: Half-life (s) of the decay of a transition's offset (pose, velocity and acceleration), and
 #: how far (frames at 60 fps) a transition may move from its step boundary to where the two

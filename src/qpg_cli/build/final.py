@@ -20,7 +20,7 @@ import numpy as np
 from .. import __version__
 from ..atomic import atomic_path
 from ..bvh import BvhMotion, Skeleton, format_hierarchy, read_bvh
-from ..constants import FRAMES_PER_CODE
+from ..constants import CODES_PER_STEP, FRAMES_PER_CODE
 from ..corpus import Take
 from ..database import SCHEMA_VERSION, open_database
 from ..features import (
@@ -35,7 +35,7 @@ from ..features import (
 from ..inertialize import continuous_euler, euler_quaternions, pose_keys
 from ..inspect import bvh_summary
 from ..rotations import EULER_ORDERS, euler_to_matrix, matrix_to_euler
-from ..search import CODES_PER_STEP, SymbolIndex, candidate_windows
+from ..search import SymbolIndex, candidate_windows
 from ..tokens.windows import windows_pack
 from .scratch import Layers, Scratch
 

@@ -26,11 +26,17 @@ import numpy as np
 from ..atomic import atomic_path, atomic_text, check_writable
 from ..audio import load_audio
 from ..bvh import read_bvh, write_bvh
-from ..constants import CODE_SECONDS, DEFAULT_DECODE, FEATURE_FPS, FRAMES_PER_CODE, SAMPLE_RATE
+from ..constants import (
+    CODE_SECONDS,
+    CODES_PER_STEP,
+    DEFAULT_DECODE,
+    FEATURE_FPS,
+    FRAMES_PER_CODE,
+    SAMPLE_RATE,
+)
 from ..database import GestureDatabase, open_database
 from ..errors import DatabaseError, InputError
 from ..outputs import check_outputs
-from ..search import CODES_PER_STEP
 from ..transcript import Transcript, read_transcript, words_within, write_textgrid
 from .motion import crop_rows
 from .plan import EvalPlan, PlanTake, read_plan, take_prerequisites, write_plan
