@@ -69,11 +69,10 @@ from qpg_cli.audio import SAMPLE_RATE, load_audio
 from qpg_cli.build import PRESETS, Preset
 from qpg_cli.build.presets import budget_epochs
 from qpg_cli.bvh import read_bvh
-from qpg_cli.constants import FRAMES_PER_CODE
+from qpg_cli.constants import FEATURE_FPS, FRAMES_PER_CODE
 from qpg_cli.demo_corpus import write_demo_corpus
 from qpg_cli.demo_corpus.plan import demo_takes
 from qpg_cli.features import (
-    FEATURE_FPS,
     hand_speed,
     mirror_features,
     motion_features,

@@ -52,7 +52,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qpg_cli.constants import CODE_SECONDS, CODES_PER_STEP
+from qpg_cli.constants import CODE_SECONDS, CODES_PER_STEP, EMBEDDING_DIM
 from qpg_cli.database import ScatteredRows
 from qpg_cli.search import (
     Query,
@@ -64,7 +64,6 @@ from qpg_cli.search import (
     text_minima_bulk,
     to_text_grid,
 )
-from qpg_cli.text import EMBEDDING_DIM
 from qpg_cli.tokens.windows import ENTRIES, GROUPS, audio_windows, code_token, windows_pack
 
 CODEBOOK = 512
@@ -605,10 +604,9 @@ def run_match_worker(db: Path, wav: Path, transcript: Path, out: Path, *, import
     from qpg_cli import match as qmatch
     from qpg_cli.audio import SAMPLE_RATE, load_audio
     from qpg_cli.bvh import write_bvh
-    from qpg_cli.constants import DEFAULT_DECODE, FRAMES_PER_CODE
+    from qpg_cli.constants import DEFAULT_DECODE, FEATURE_FPS, FRAMES_PER_CODE
     from qpg_cli.database import open_database
     from qpg_cli.decode import decode_motion
-    from qpg_cli.features import FEATURE_FPS
     from qpg_cli.text import SentenceEmbedder, code_contexts, embed_unique
     from qpg_cli.tokens.frames import frame_features
     from qpg_cli.transcript import read_transcript

@@ -9,11 +9,9 @@ import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
 from qpg_cli.bvh import BvhMotion, Joint, Skeleton, read_bvh, write_bvh
+from qpg_cli.constants import FEATURE_DIM, FEATURE_FPS, UPPER_BODY_JOINTS
 from qpg_cli.errors import BvhError
 from qpg_cli.features import (
-    FEATURE_DIM,
-    FEATURE_FPS,
-    UPPER_BODY_JOINTS,
     features_to_motion,
     fps_round,
     joint_positions,

@@ -8,8 +8,8 @@ import socket
 import numpy as np
 import pytest
 
+from qpg_cli.constants import EMBEDDING_DIM
 from qpg_cli.text import (
-    EMBEDDING_DIM,
     MODEL_NAME,
     SentenceEmbedder,
     code_contexts,

@@ -30,6 +30,28 @@ TOKENS_PER_CODE_NUM = 40
 TOKENS_PER_CODE_DEN = 3
 #: Gesture codes one search step emits (0.533 s).
 CODES_PER_STEP = 4
+#: The 15 upper-body joints of the gesture features, in feature order (qpg_cli.features).
+UPPER_BODY_JOINTS: tuple[str, ...] = (
+    "Spine",
+    "Spine1",
+    "Spine2",
+    "Spine3",
+    "Neck",
+    "Neck1",
+    "Head",
+    "RightShoulder",
+    "RightArm",
+    "RightForeArm",
+    "RightHand",
+    "LeftShoulder",
+    "LeftArm",
+    "LeftForeArm",
+    "LeftHand",
+)
+#: Values per feature frame: 15 joints × 9 matrix entries.
+FEATURE_DIM = 9 * len(UPPER_BODY_JOINTS)
+#: Size of a text-context embedding (the sentence model's hidden size, qpg_cli.text).
+EMBEDDING_DIM = 384
 
 # Choices ----------------------------------------------------------------------------------------
 

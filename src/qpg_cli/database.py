@@ -26,11 +26,9 @@ import numpy as np
 
 from . import __version__
 from .bvh import BvhMotion, Skeleton, parse_hierarchy
-from .constants import FRAMES_PER_CODE, SPLITS
+from .constants import EMBEDDING_DIM, FEATURE_DIM, FRAMES_PER_CODE, SPLITS
 from .errors import BvhError, DatabaseError, InputError
-from .features import FEATURE_DIM
 from .rotations import EULER_ORDERS
-from .text import EMBEDDING_DIM
 from .tokens.windows import window_offsets, windows_pack
 
 SCHEMA_VERSION = 5

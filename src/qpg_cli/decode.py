@@ -22,10 +22,10 @@ import numpy as np
 
 from .blas import one_blas_thread
 from .bvh import BvhMotion
-from .constants import DECODE_MODES, FRAMES_PER_CODE
+from .constants import DECODE_MODES, FEATURE_FPS, FRAMES_PER_CODE
 from .database import GestureDatabase
 from .errors import DatabaseError
-from .features import FEATURE_FPS, UPPER_BODY_JOINTS, features_to_motion, resample_rotations
+from .features import UPPER_BODY_JOINTS, features_to_motion, resample_rotations
 from .inertialize import (
     continuous_euler,
     ease_edge_rotations,

@@ -23,7 +23,7 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 
 from .bvh import BvhMotion, Skeleton
-from .constants import FEATURE_FPS
+from .constants import FEATURE_DIM, FEATURE_FPS, UPPER_BODY_JOINTS
 from .errors import BvhError
 from .kinematics import forward_kinematics
 from .rotations import (
@@ -33,27 +33,6 @@ from .rotations import (
     matrix_to_euler,
     rotation_project,
 )
-
-#: The 15 upper-body joints of the gesture features, in feature order.
-UPPER_BODY_JOINTS: tuple[str, ...] = (
-    "Spine",
-    "Spine1",
-    "Spine2",
-    "Spine3",
-    "Neck",
-    "Neck1",
-    "Head",
-    "RightShoulder",
-    "RightArm",
-    "RightForeArm",
-    "RightHand",
-    "LeftShoulder",
-    "LeftArm",
-    "LeftForeArm",
-    "LeftHand",
-)
-#: Values per feature frame: 15 joints × 9 matrix entries.
-FEATURE_DIM = 9 * len(UPPER_BODY_JOINTS)
 
 # The reference's reading of a joint's three rotation columns (file order), see the module doc.
 _COMPAT_ORDER = "ZXY"

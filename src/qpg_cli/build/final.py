@@ -20,11 +20,10 @@ import numpy as np
 from .. import __version__
 from ..atomic import atomic_path
 from ..bvh import BvhMotion, Skeleton, format_hierarchy, read_bvh
-from ..constants import CODES_PER_STEP, FRAMES_PER_CODE
+from ..constants import CODES_PER_STEP, FEATURE_FPS, FRAMES_PER_CODE
 from ..corpus import Take
 from ..database import SCHEMA_VERSION, open_database
 from ..features import (
-    FEATURE_FPS,
     UPPER_BODY_JOINTS,
     local_rotations,
     motion_fps,

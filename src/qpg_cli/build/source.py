@@ -21,10 +21,9 @@ import h5py
 import numpy as np
 
 from ..bvh import Skeleton
-from ..constants import FEATURE_FPS, FRAMES_PER_CODE
+from ..constants import FEATURE_DIM, FEATURE_FPS, FRAMES_PER_CODE
 from ..database import GestureDatabase, open_database
 from ..errors import InputError
-from ..features import FEATURE_DIM
 from .presets import Preset
 
 __all__ = ["MODEL_OBJECTS", "ModelSource"]

@@ -42,7 +42,7 @@ from tqdm import tqdm
 
 from ..audio import load_audio
 from ..bvh import read_bvh
-from ..constants import FEATURE_FPS, FRAMES_PER_CODE, SAMPLE_RATE, SPLITS
+from ..constants import EMBEDDING_DIM, FEATURE_FPS, FRAMES_PER_CODE, SAMPLE_RATE, SPLITS
 from ..corpus import Take, length_mismatch
 from ..errors import CorpusError
 from ..features import hand_speed, motion_features, normalization_stats
@@ -50,7 +50,7 @@ from ..models import pae, vqvae
 from ..models.weights import load_module, save_module
 from ..rotations import rotation_angle, rotation_project
 from ..search import to_text_grid
-from ..text import EMBEDDING_DIM, MODEL_NAME, SentenceEmbedder, code_contexts, unique_contexts
+from ..text import MODEL_NAME, SentenceEmbedder, code_contexts, unique_contexts
 from ..tokens import AudioTokenizer, tokenizer_from_arrays
 from ..tokens.frames import frame_features
 from ..tokens.kmeans import KMeansAudioTokenizer
