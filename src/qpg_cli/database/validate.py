@@ -12,10 +12,9 @@ import numpy as np
 
 from .. import __version__
 from ..bvh import Skeleton, parse_hierarchy
+from ..constants import EMBEDDING_DIM, FEATURE_DIM
 from ..errors import BvhError, DatabaseError
-from ..features import FEATURE_DIM
 from ..rotations import EULER_ORDERS
-from ..text import EMBEDDING_DIM
 from ..tokens.windows import window_offsets
 from .schema import (
     _REBUILD,
