@@ -49,7 +49,7 @@ from typing import Any
 
 import numpy as np
 
-from .constants import (
+from ..constants import (
     DECODE_MODES,
     DEFAULT_DECODE,
     DEFAULT_ENGINE,
@@ -57,7 +57,7 @@ from .constants import (
     FEATURE_FPS,
     FPS_RANGE,
 )
-from .errors import MAX_SEED, InputError, QpgError, check_range, check_seed
+from ..errors import MAX_SEED, InputError, QpgError, check_range, check_seed
 
 try:  # the ``serve`` extra; FastAPI reads the handlers' annotations, so these are module names
     from fastapi import FastAPI, Request
@@ -495,9 +495,9 @@ def skeleton_view(bvh: Path, *, fps: float, words: list[tuple[float, float, str]
         gesture features' 15 joints), ``positions`` (base64), ``units`` ("mm"), ``words``
         (``[start, end, word]``, seconds).
     """
-    from .bvh import read_bvh
-    from .features import UPPER_BODY_JOINTS, local_rotations
-    from .kinematics import forward_kinematics
+    from ..bvh import read_bvh
+    from ..features import UPPER_BODY_JOINTS, local_rotations
+    from ..kinematics import forward_kinematics
 
     motion = read_bvh(bvh)
     skel = motion.skeleton
@@ -527,9 +527,9 @@ def _view_words(transcript: Path | None, speech: Path) -> list[tuple[float, floa
     """The transcript's timed words for the page (plain text is aligned here, for display)."""
     if transcript is None:
         return []
-    from .align import align_transcript
-    from .audio import SAMPLE_RATE, load_audio
-    from .transcript import read_transcript
+    from ..align import align_transcript
+    from ..audio import SAMPLE_RATE, load_audio
+    from ..transcript import read_transcript
 
     words = read_transcript(transcript)
     if not words.timed:
@@ -565,8 +565,8 @@ class MatchWorker:
     # life ------------------------------------------------------------------------------------
     def start(self) -> None:
         """Open the database, load tables and models (by a warm-up match), make the folder."""
-        from .database import database_summary
-        from .match import Matcher
+        from ..database import database_summary
+        from ..match import Matcher
 
         t0 = time.perf_counter()
         self._folder = Path(tempfile.mkdtemp(prefix="qpg-serve-"))
@@ -592,7 +592,7 @@ class MatchWorker:
         """Match 2 s of a synthetic voice with a timed word: every table, model and kernel loads."""
         import soundfile as sf
 
-        from .audio import SAMPLE_RATE
+        from ..audio import SAMPLE_RATE
 
         with self.request_folder() as folder:
             t = np.arange(2 * SAMPLE_RATE) / SAMPLE_RATE
@@ -803,9 +803,9 @@ def create_app(
     -------
     FastAPI
     """
-    from . import __version__
-    from .audio import audio_info
-    from .errors import AudioError
+    from .. import __version__
+    from ..audio import audio_info
+    from ..errors import AudioError
 
     settings = ServeSettings(
         db=str(db),
@@ -1039,7 +1039,7 @@ def serve(
     """
     import uvicorn
 
-    from .database import locate_database, open_database
+    from ..database import locate_database, open_database
 
     if isinstance(port, bool) or not isinstance(port, Integral) or not 0 <= port <= 65535:
         raise InputError(
