@@ -211,6 +211,65 @@ def test_match_to_standard_output_writes_the_same_bvh(demo_db, short_take, tmp_p
     assert err[0].startswith("error: standard output:") and "No space left" in err[0]
 
 
+def _one_error_line(res: subprocess.CompletedProcess) -> str:
+    err = res.stderr.decode() if isinstance(res.stderr, bytes) else res.stderr
+    lines = err.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1, err
+    assert lines[0].startswith("error: ") and "Traceback" not in err
+    return lines[0]
+
+
+def test_match_refuses_a_standard_output_that_the_shell_opened_on_an_input(
+    demo_db, short_take, tmp_path, recording
+):
+    wav, grid = (tmp_path / "in.wav", tmp_path / "in.tsv")
+    wav.write_bytes(short_take[0].read_bytes())
+    grid.write_bytes(short_take[1].read_bytes())
+    speech = wav.read_bytes()
+    # 1<> in.wav (read-write, not truncated) and >> in.wav: the BVH would go into the recording
+    for mode in ("r+b", "ab"):
+        with open(wav, mode) as stdout:
+            res = subprocess.run(
+                [*QPG, "match", wav, grid, "--db", demo_db, "-o", "-"],
+                stdout=stdout,
+                stderr=subprocess.PIPE,
+            )
+        line = _one_error_line(res)
+        assert line.startswith("error: standard output: the -o output is also the SPEECH input")
+        assert wav.read_bytes() == speech
+    # the transcript and the database likewise, refused before the database is opened
+    sl = recording.parent
+    for name, what in (("in.TextGrid", "TRANSCRIPT input"), ("db.h5", "--db input")):
+        before = snapshot(sl)
+        with open(sl / name, "ab") as stdout:
+            res = subprocess.run(
+                [*QPG, "match", recording, sl / "in.TextGrid", "--db", sl / "db.h5", "-o", "-"],
+                stdout=stdout,
+                stderr=subprocess.PIPE,
+            )
+        assert what in _one_error_line(res)
+        assert snapshot(sl) == before
+    # a --trace that is the file standard output goes to: one would overwrite the other
+    with open(tmp_path / "t.json", "wb") as stdout:
+        res = subprocess.run(
+            [*QPG, "match", wav, "--db", demo_db, "-o", "-", "--trace", tmp_path / "t.json"],
+            stdout=stdout,
+            stderr=subprocess.PIPE,
+        )
+    assert "the --trace output is also the -o output, standard output" in _one_error_line(res)
+    # standard output on a new file (or a pipe, above) is what -o - is for
+    with open(tmp_path / "new.bvh", "wb") as stdout:
+        res = subprocess.run(
+            [*QPG, "match", wav, grid, "--db", demo_db, "-o", "-"],
+            stdout=stdout,
+            stderr=subprocess.PIPE,
+        )
+    assert res.returncode == 0, res.stderr
+    run("match", wav, grid, "--db", demo_db, "-o", tmp_path / "file.bvh")
+    assert (tmp_path / "new.bvh").read_bytes() == (tmp_path / "file.bvh").read_bytes()
+    assert wav.read_bytes() == speech
+
+
 def _limited(limit: int):
     def preexec() -> None:  # Python ignores SIGXFSZ, so a write past the limit raises EFBIG
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))

@@ -316,8 +316,9 @@ def match(
 
     to_stdout = str(out) == STDOUT
     check_outputs(  # -o - is standard output, the only output that may be "-"
-        {"-o": None if to_stdout else out, "--trace": trace, "--render": render_to},
+        {"-o": out, "--trace": trace, "--render": render_to},
         {"SPEECH": speech, "TRANSCRIPT": transcript, "--db": locate_database(db)},
+        stdout="-o",  # refused when the shell opened an input there (>> in.wav)
     )
     if render_to is not None:
         check_writable(render_to)

@@ -6,13 +6,16 @@ reading, its transcript, the database, the BVH just written under another option
 node such as ``/dev/full``. Each writing command therefore calls :func:`check_outputs` before any
 work. Names are compared after resolving links and ``..`` (:func:`os.path.realpath`) and, for
 files that exist, by their (device, inode) pair, so that neither a symbolic link, a hard link nor
-another spelling of the same path hides that two names are one file.
+another spelling of the same path hides that two names are one file. Standard output, where a
+command writes there (``-o -``), is compared by its (device, inode) when it is a regular file: the
+shell opened it (``>> in.wav``, ``1<> in.wav``), and qpg would write into that file itself.
 """
 
 from __future__ import annotations
 
 import os
 import stat
+import sys
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,18 +54,32 @@ def special_kind(path: PathLike) -> str | None:
     return next((kind for test, kind in _KINDS if test(mode)), "not a regular file")
 
 
+def _stdout_ident() -> tuple[int, int] | None:
+    """(st_dev, st_ino) of standard output when it is a regular file; None for a pipe, a
+    terminal, a device or a stream that has no descriptor."""
+    try:
+        st = os.fstat(sys.stdout.fileno())
+    except (AttributeError, OSError, ValueError):  # None, a StringIO, a closed stream
+        return None
+    return (st.st_dev, st.st_ino) if stat.S_ISREG(st.st_mode) else None
+
+
 @dataclass(frozen=True)
 class _File:
     label: str | None
     path: Path
-    real: str
+    real: str | None  # None: standard output, which has no name
     ident: tuple[int, int] | None  # (st_dev, st_ino) of an existing file
 
     def same(self, other: _File) -> bool:
-        return self.real == other.real or (self.ident is not None and self.ident == other.ident)
+        if self.real is not None and self.real == other.real:
+            return True
+        return self.ident is not None and self.ident == other.ident
 
     def describe(self, role: str, other: _File) -> str:
         """``the --db input`` / ``another output``, with its own spelling where it differs."""
+        if self.real is None:
+            return f"the {self.label} output, standard output"
         if self.label:
             name = f"the {self.label} {role}"
         else:
@@ -74,7 +91,7 @@ class _File:
         return f"the {self.label} output is" if self.label else "is"
 
 
-def _files(paths: PathSet) -> list[_File]:
+def _files(paths: PathSet, *, stdout: str | None = None) -> list[_File]:
     if isinstance(paths, Mapping):
         pairs = list(paths.items())
     else:
@@ -82,6 +99,9 @@ def _files(paths: PathSet) -> list[_File]:
     files = []
     for label, p in pairs:
         if p is None:
+            continue
+        if stdout is not None and label == stdout and str(p) == STDOUT:
+            files.append(_File(label, Path(STDOUT), None, _stdout_ident()))
             continue
         try:
             st = os.stat(p)
@@ -92,7 +112,9 @@ def _files(paths: PathSet) -> list[_File]:
     return files
 
 
-def check_outputs(outputs: PathSet, inputs: PathSet = ()) -> list[Path]:
+def check_outputs(
+    outputs: PathSet, inputs: PathSet = (), *, stdout: str | None = None
+) -> list[Path]:
     """Refuse, before any work, outputs that would destroy an input, each other or a special file.
 
     Parameters
@@ -102,6 +124,9 @@ def check_outputs(outputs: PathSet, inputs: PathSet = ()) -> list[Path]:
         ``"-o"`` or ``"--trace"``, name the option in the messages.
     inputs : mapping of label to path, or iterable of paths or (label, path) pairs
         Every file the command reads. An input that does not exist is compared by name only.
+    stdout : str, optional
+        The label of the output that may be ``-``, standard output (``"-o"``): refused only
+        when standard output is a regular file that is an input or another output.
 
     Returns
     -------
@@ -112,12 +137,24 @@ def check_outputs(outputs: PathSet, inputs: PathSet = ()) -> list[Path]:
     ------
     OutputError
         For an output that is one of the inputs, that is another of the outputs, or that exists
-        and is not a regular file (a folder, a device, a FIFO, a socket), and for ``-``: a
-        command that can write to standard output leaves that output out of the check.
+        and is not a regular file (a folder, a device, a FIFO, a socket), and for ``-`` where
+        ``stdout`` does not name its option.
     """
     sources = _files(inputs)
     checked: list[_File] = []
-    for out in _files(outputs):
+    for out in _files(outputs, stdout=stdout):
+        if out.real is None:  # standard output: the file the shell opened, if it is one
+            for source in sources:
+                if out.same(source):
+                    raise OutputError(
+                        f"the {out.label} output is also {source.describe('input', out)}: "
+                        "writing it would destroy that input",
+                        path="standard output",
+                        hint=f"send standard output to a new file or a pipe, or give {out.label} "
+                        "a file name",
+                    )
+            checked.append(out)
+            continue
         if str(out.path) == STDOUT:
             raise OutputError(
                 f"{out.subject()} '-', but standard output cannot take it here",
