@@ -8,6 +8,7 @@ survives. A killed writer's temporary file is removed by the next write of the s
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import resource
@@ -270,6 +271,53 @@ def test_match_refuses_a_standard_output_that_the_shell_opened_on_an_input(
     assert wav.read_bytes() == speech
 
 
+_LONG = "x" * 300 + ".bvh"
+
+
+@pytest.mark.parametrize(
+    ("args", "output"),
+    [
+        (["-o", f"{{sl}}/{_LONG}"], f"{{sl}}/{_LONG}"),
+        (["-o", f"{{sl}}/{'d' * 300}/out.bvh"], f"{{sl}}/{'d' * 300}/out.bvh"),
+        (["-o", "/proc/x.bvh"], "/proc/x.bvh"),
+        (["-o", "/sys/x.bvh"], "/sys/x.bvh"),
+        (["-o", "{sl}/out.bvh", "--trace", "/proc/x.json"], "/proc/x.json"),
+        (["-o", "{sl}/in.TextGrid/out.bvh"], "{sl}/in.TextGrid/out.bvh"),
+    ],
+)
+def test_match_refuses_names_no_file_can_take_in_one_line(recording, args, output):
+    if not all(Path(a).parent.is_dir() for a in args if a.startswith(("/proc", "/sys"))):
+        pytest.skip("no /proc or /sys here")
+    sl = recording.parent
+    before = snapshot(sl)
+    argv = [a.format(sl=sl) for a in args]
+    res = run("match", recording, "--db", sl / "db.h5", *argv)
+    line = refused(res, f"error: {output.format(sl=sl)}: ")
+    assert "db.h5" not in line  # before any work: the database was not even opened
+    assert snapshot(sl) == before
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["render", "{d}/m.bvh", "--sheet", "/proc/x.png"],
+        ["build-db", "{d}", "-o", "/proc/x.h5"],
+        ["demo-corpus", "/proc/demo"],
+        ["eval-summary", "{d}/results.json", "-o", "/sys/x.json"],
+        ["build-db", "{d}", "-o", f"{{d}}/{_LONG}"],
+    ],
+)
+def test_the_other_writing_commands_refuse_them_too(tmp_path, argv):
+    if not (Path("/proc").is_dir() and Path("/sys").is_dir()):
+        pytest.skip("no /proc or /sys here")
+    (tmp_path / "m.bvh").write_text("not parsed before the outputs are checked\n")
+    (tmp_path / "results.json").write_text("{}")
+    before = snapshot(tmp_path)
+    res = run(*[a.format(d=tmp_path) for a in argv])
+    assert "cannot be written" in refused(res)
+    assert snapshot(tmp_path) == before
+
+
 def _limited(limit: int):
     def preexec() -> None:  # Python ignores SIGXFSZ, so a write past the limit raises EFBIG
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
@@ -366,6 +414,94 @@ def test_demo_corpus_write_failure_and_a_fifo_among_its_files(tmp_path):
     res = run("demo-corpus", root, "--speakers", "1", "--takes", "2", "--seconds", "3")
     refused(res, "1_alba_0_1_1.wav", "FIFO")
     assert [p.name for p in (root / "1").iterdir()] == ["1_alba_0_1_1.wav"]
+
+
+# ----------------------------------------------------------------------------------------------
+# all outputs or none, and no folder left by a failed run
+
+
+def test_a_group_of_outputs_is_renamed_into_place_all_or_none(tmp_path):
+    from qpg_cli.atomic import atomic_outputs
+
+    old = tmp_path / "old.bvh"
+    old.write_text("the previous BVH\n")
+    new = tmp_path / "new" / "sub" / "t.json"
+    for first in (old, tmp_path / "first.bvh"):
+        with pytest.raises(OutputError, match="No space left") as err, atomic_outputs() as outputs:
+            with outputs.path(first) as tmp:
+                write_bvh(tmp, read_bvh(_tiny_bvh(tmp_path / "src.bvh")))
+            with outputs.text(new) as fh:
+                fh.write("{")
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # a full disk
+        assert str(err.value).startswith(f"{new}: could not be written")
+        # no output, the old file unchanged, no temporary, and the folders it made are gone
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["old.bvh", "src.bvh"]
+        assert old.read_text() == "the previous BVH\n"
+    with atomic_outputs() as outputs:
+        with outputs.path(old) as tmp:
+            tmp.write_text("new BVH\n")
+        with outputs.text(new) as fh:
+            fh.write("{}")
+    assert old.read_text() == "new BVH\n" and new.read_text() == "{}"
+    # where a write cannot even start (/proc takes no files): one line, nothing left
+    if Path("/proc").is_dir():
+        with (
+            pytest.raises(OutputError, match="cannot be written") as err,
+            atomic_outputs() as group,
+        ):
+            with group.path(tmp_path / "a.bvh") as tmp:
+                tmp.write_text("a")
+            with group.text("/proc/x.json") as fh:
+                fh.write("{}")
+        assert str(err.value).startswith("/proc/x.json: ") and "\n" not in str(err.value)
+        assert not (tmp_path / "a.bvh").exists()
+
+
+def test_a_match_whose_trace_fails_leaves_no_bvh(demo_db, short_take, tmp_path, monkeypatch):
+    from qpg_cli import match as match_module
+    from qpg_cli.match import Matcher
+
+    wav, grid = short_take
+    old = tmp_path / "old.bvh"
+    old.write_text("the previous BVH\n")
+
+    def full_disk(*args, **kwargs):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    with Matcher(demo_db) as matcher:
+        written = matcher.match(wav, grid, out=tmp_path / "new" / "out.bvh").out.read_bytes()
+        monkeypatch.setattr(match_module, "_trace", full_disk)  # the trace write fails
+        for out in (old, tmp_path / "fresh" / "out.bvh"):
+            trace = tmp_path / "traces" / "t.json"
+            with pytest.raises(OutputError, match="No space left") as err:
+                matcher.match(wav, grid, out=out, trace=trace)
+            assert str(err.value).startswith(f"{trace}: could not be written")
+        assert old.read_text() == "the previous BVH\n"  # unchanged
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["new", "old.bvh"]
+    assert (tmp_path / "new" / "out.bvh").read_bytes() == written  # made its folder when written
+
+
+def test_refused_runs_leave_no_empty_folder(demo_corpus, demo_db, tmp_path):
+    gt, pred, bad, empty = (tmp_path / n for n in ("gt", "pred", "bad", "empty"))
+    for folder in (gt, pred, bad, empty):
+        folder.mkdir()
+    (take,) = sorted(demo_corpus.glob("*/*_0_1_1.bvh"))
+    (gt / "a.bvh").write_bytes(take.read_bytes())
+    (pred / "b.bvh").write_bytes(take.read_bytes())  # no a.bvh: a missing prediction
+    (bad / "a.bvh").write_text("not a BVH\n")
+    (tmp_path / "in.wav").write_bytes(b"RIFF")  # never read: the speaker is refused first
+    before = snapshot(tmp_path)
+    for argv, words in (
+        (["score", empty, pred, "-o", tmp_path / "res" / "1"], "holds no .bvh"),
+        (["score", gt, pred, "-o", tmp_path / "res" / "2"], "lacks 1 of the reference"),
+        (["score", gt, bad, "-o", tmp_path / "res" / "3"], "not a BVH"),
+        (["match-many", tmp_path / "in.wav", "-d", tmp_path / "out", "--speaker", "99"], "99"),
+        (["build-db", empty, "-o", tmp_path / "db" / "x.h5"], "empty"),
+        (["render", tmp_path / "in.wav", "--sheet", tmp_path / "r" / "x.png"], "in.wav"),
+    ):
+        extra = ["--db", demo_db] if argv[0] == "match-many" else []
+        refused(run(*argv, *extra), words)
+        assert snapshot(tmp_path) == before, argv
 
 
 # ----------------------------------------------------------------------------------------------
@@ -513,3 +649,14 @@ def _tiny_bvh(path: Path) -> Path:
         "0 0 0\n1 1 1\n"
     )
     return path
+
+
+def test_a_long_output_name_gets_a_temporary_the_file_system_takes(tmp_path):
+    out = tmp_path / ("y" * 240 + ".bvh")  # a valid name: its temporary must fit NAME_MAX too
+    with atomic_path(out) as tmp:
+        assert len(tmp.name) <= 255 and tmp.parent == tmp_path
+        stale = tmp.with_name(tmp.name.replace(f"qpg-{os.getpid()}-", "qpg-999999999-"))
+        stale.write_text("left by a killed writer")
+        tmp.write_text("done")
+    assert out.read_text() == "done"
+    assert remove_stale_temporaries(out) == [stale]  # its temporaries are still recognised

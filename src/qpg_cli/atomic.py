@@ -8,6 +8,11 @@ process writes it. A process killed before its rename (``kill -9``, a lost machi
 file behind; the next write of the same output removes the ones whose writer is no longer
 running (:func:`remove_stale_temporaries`). A failed write (full disk, file size limit) becomes
 one :class:`~qpg_cli.errors.OutputError` naming the output and the cause.
+
+The outputs of one run (a BVH and its trace) are renamed into place together, or none of them
+(:func:`atomic_outputs`). A missing output folder is made only when its first file is written,
+and removed again when that write fails: :func:`check_writable` checks before any work that it
+could be made, and makes nothing.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import os
 import re
 import resource
 import socket
+import stat
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -29,12 +35,58 @@ from .outputs import special_kind
 log = logging.getLogger("qpg")
 
 
-def check_writable(path: str | os.PathLike[str]) -> Path:
-    """Fail early, before any work, if ``path`` cannot be created.
+def _missing_folders(path: Path) -> tuple[Path, list[str]]:
+    """The nearest existing folder above ``path``, and the names of the folders below it that a
+    write of ``path`` would have to create (outermost first)."""
+    missing: list[str] = []
+    folder = path.parent
+    while True:
+        try:
+            st = os.stat(folder)
+        except FileNotFoundError:
+            if folder.parent == folder:
+                raise OutputError("its folder cannot be found", path=path) from None
+            missing.insert(0, folder.name)
+            folder = folder.parent
+            continue
+        except NotADirectoryError:  # a file where a folder should be, further up
+            st = None
+        except OSError as exc:  # a path too long (ENAMETOOLONG), a loop of links, ...
+            hint = "choose a shorter name" if exc.errno == errno.ENAMETOOLONG else None
+            raise OutputError(f"cannot be written: {exc.strerror}", path=path, hint=hint) from None
+        if st is None or not stat.S_ISDIR(st.st_mode):
+            raise OutputError(
+                "cannot be written: a file stands where its folder should be",
+                path=path,
+                hint="choose another name",
+            )
+        return folder, missing
 
-    Creates missing parent folders. Raises :class:`OutputError` naming the path otherwise.
-    """
-    path = Path(path)
+
+def _check_names(path: Path, folder: Path, missing: list[str]) -> None:
+    """Refuse a name (of the file, or of a folder to create) longer than the file system takes."""
+    try:
+        limit = os.pathconf(folder, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        limit = 255
+    for name in [*missing, path.name]:
+        size = len(os.fsencode(name))
+        if size > limit:
+            what = "its name" if name == path.name else f"the name of its folder {name[:20]}..."
+            raise OutputError(
+                f"cannot be written: {what} is {size} bytes long, the file system takes at "
+                f"most {limit}",
+                path=path,
+                hint="choose a shorter name",
+            )
+
+
+def _check_target(path: Path) -> tuple[Path, list[str]]:
+    """Refuse a ``path`` that is a folder, a special file or a read-only file, whose name is too
+    long or whose folder cannot exist; return its nearest existing folder and the names of the
+    folders a write of it makes."""
+    folder, missing = _missing_folders(path)
+    _check_names(path, folder, missing)
     if path.is_dir():
         raise OutputError("is a folder, expected a file name", path=path)
     kind = special_kind(path)
@@ -45,15 +97,37 @@ def check_writable(path: str | os.PathLike[str]) -> Path:
             path=path,
             hint="give the name of a regular file",
         )
-    parent = path.parent if str(path.parent) else Path(".")
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise OutputError(f"cannot create its folder: {exc.strerror}", path=path) from None
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise OutputError("its folder is not writable", path=path, hint="choose another -o")
     if path.exists() and not os.access(path, os.W_OK):
         raise OutputError("exists and is not writable", path=path, hint="choose another -o")
+    return folder, missing
+
+
+def check_writable(path: str | os.PathLike[str]) -> Path:
+    """Fail early, before any work, if ``path`` cannot be written.
+
+    Nothing is created: the folders that ``path`` needs are made when it is written
+    (:func:`atomic_path`). Here the nearest existing folder above it must take a new entry,
+    which is tried (an empty file or folder, removed at once): permissions alone do not say
+    that ``/proc`` or ``/sys`` refuse new files. Raises :class:`OutputError` naming the path.
+    """
+    path = Path(path)
+    folder, missing = _check_target(path)
+    if not os.access(folder, os.W_OK | os.X_OK):
+        what = "its folder is not writable" if not missing else f"{folder} is not writable"
+        raise OutputError(what, path=path, hint="choose another -o")
+    try:  # what the write does first: a file in its folder, or the first folder it makes
+        if missing:
+            os.rmdir(tempfile.mkdtemp(prefix=".qpg-probe-", dir=folder))
+        else:
+            fd, probe = tempfile.mkstemp(prefix=_temporary_prefix(path), suffix=".tmp", dir=folder)
+            os.close(fd)
+            os.unlink(probe)
+    except OSError as exc:
+        raise OutputError(
+            f"cannot be written: {folder} takes no new files ({exc.strerror})",
+            path=path,
+            hint="write it elsewhere",
+        ) from None
     return path
 
 
@@ -69,8 +143,23 @@ def _host() -> str:
     return re.sub(r"[^A-Za-z0-9]+", "_", socket.gethostname()) or "host"
 
 
+#: Bytes a temporary's name may take: a file system's usual NAME_MAX.
+_NAME_MAX = 255
+
+
+def _temporary_stem(path: Path) -> str:
+    """``path``'s name as its temporaries spell it: cut (the same way for every writer) where
+    the whole temporary name would be longer than a file system takes."""
+    # ".<stem>.qpg-<pid, at most 10 digits>-<host>-<8 random>.tmp"
+    room = _NAME_MAX - len(f"..qpg-{'0' * 10}-{_host()}-{'x' * 8}.tmp")
+    stem = path.name
+    while len(os.fsencode(stem)) > room:
+        stem = stem[:-1]
+    return stem
+
+
 def _temporary_prefix(path: Path) -> str:
-    return f".{path.name}.qpg-{os.getpid()}-{_host()}-"
+    return f".{_temporary_stem(path)}.qpg-{os.getpid()}-{_host()}-"
 
 
 def _alive(pid: int) -> bool:
@@ -105,7 +194,7 @@ def remove_stale_temporaries(path: str | os.PathLike[str]) -> list[Path]:
     path = Path(path)
     folder = path.parent if str(path.parent) else Path(".")
     pattern = re.compile(
-        rf"\.{re.escape(path.name)}\.qpg-(\d+)-{re.escape(_host())}-[A-Za-z0-9_]+\.tmp"
+        rf"\.{re.escape(_temporary_stem(path))}\.qpg-(\d+)-{re.escape(_host())}-[A-Za-z0-9_]+\.tmp"
     )
     removed = []
     try:
@@ -183,43 +272,161 @@ def _write_failed(path: Path, code: int) -> OutputError:
     )
 
 
+def make_folders(path: str | os.PathLike[str]) -> list[Path]:
+    """Make the missing folders above ``path``, which must be a name a file can take.
+
+    For a writer that needs its folder before the output itself (a build's scratch files);
+    :func:`atomic_path` makes them itself.
+
+    Returns
+    -------
+    list of Path
+        The folders made, outermost first.
+    """
+    path = Path(path)
+    folder, missing = _check_target(path)
+    made = []
+    for name in missing:
+        folder = folder / name
+        try:
+            os.mkdir(folder)
+        except FileExistsError:  # made meanwhile (or a ".." in the name)
+            continue
+        except OSError as exc:
+            raise OutputError(f"cannot create its folder: {exc.strerror}", path=path) from None
+        made.append(folder)
+    return made
+
+
+#: The temporaries of :class:`OutputGroup` outputs being written: :func:`atomic_path` writes
+#: one of them directly (its group renames it), so that a writer that writes atomically itself
+#: (:func:`~qpg_cli.bvh.write_bvh`) can write into a group.
+_STAGED: set[Path] = set()
+
+
+class OutputGroup:
+    """The outputs of one run, each written under a temporary name; see :func:`atomic_outputs`."""
+
+    def __init__(self) -> None:
+        self._written: list[tuple[Path, Path]] = []  # (output, its finished temporary)
+        self._made: list[Path] = []  # the folders this group created, outermost first
+
+    @contextlib.contextmanager
+    def path(self, path: str | os.PathLike[str]) -> Iterator[Path]:
+        """Yield a temporary path next to ``path``, renamed to it when the whole group succeeds.
+
+        The folders ``path`` needs are made first. A write that fails for lack of space or a file
+        size limit raises :class:`OutputError` naming ``path``; the temporary is removed.
+        """
+        path = Path(path)
+        self._made += make_folders(path)
+        remove_stale_temporaries(path)
+        try:
+            fd, name = tempfile.mkstemp(
+                prefix=_temporary_prefix(path), suffix=".tmp", dir=path.parent
+            )
+        except OSError as exc:  # /proc, /sys, a folder made read-only since the check
+            raise OutputError(
+                f"cannot be written: {exc.strerror}", path=path, hint="write it elsewhere"
+            ) from None
+        os.close(fd)
+        tmp = Path(name)
+        _STAGED.add(tmp)
+        try:
+            os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; outputs follow the umask
+            yield tmp
+        except BaseException as exc:
+            code = None
+            if isinstance(exc, Exception) and not isinstance(exc, QpgError):
+                code = _write_errno(exc, tmp)
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+            if code is not None:
+                raise _write_failed(path, code) from None
+            raise
+        finally:
+            _STAGED.discard(tmp)
+        self._written.append((path, tmp))
+
+    @contextlib.contextmanager
+    def text(self, path: str | os.PathLike[str], *, newline: str | None = "\n") -> Iterator:
+        """Open a text file of the group for writing (see :meth:`path`)."""
+        with self.path(path) as tmp, open(tmp, "w", encoding="utf-8", newline=newline) as fh:
+            yield fh
+
+    def _commit(self) -> None:
+        for path, _ in self._written:  # before any rename: all of them or none
+            kind = special_kind(path)
+            if kind is not None:  # it appeared while we wrote: never rename over it
+                raise OutputError(
+                    f"became {kind} while it was written; it was left as it is", path=path
+                )
+        renamed: list[Path] = []  # the outputs that did not exist before
+        for path, tmp in self._written:
+            new = not os.path.lexists(path)
+            try:
+                os.replace(tmp, path)
+            except OSError as exc:
+                for done in renamed:  # the group's new files go again (replaced ones cannot)
+                    with contextlib.suppress(OSError):
+                        done.unlink()
+                raise OutputError(
+                    f"could not be renamed into place: {exc.strerror}", path=path
+                ) from None
+            if new:
+                renamed.append(path)
+
+    def _discard(self) -> None:
+        for _, tmp in self._written:
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+        for folder in reversed(self._made):
+            with contextlib.suppress(OSError):  # not empty: someone else writes there too
+                folder.rmdir()
+
+
+@contextlib.contextmanager
+def atomic_outputs() -> Iterator[OutputGroup]:
+    """Write several outputs (a BVH and its trace) all or none.
+
+    Each output is written to a temporary (:meth:`OutputGroup.path`, :meth:`OutputGroup.text`)
+    and all are renamed into place when the block succeeds. If anything fails, including an
+    output that became a folder or a device meanwhile (checked for all before the first rename),
+    every temporary and every folder the group made is removed, and files that existed are
+    unchanged.
+
+    Examples
+    --------
+    >>> with atomic_outputs() as outputs:  # doctest: +SKIP
+    ...     with outputs.path("out.bvh") as tmp:
+    ...         write_bvh(tmp, motion)
+    ...     with outputs.text("out.trace.json") as fh:
+    ...         json.dump(trace, fh)
+    """
+    group = OutputGroup()
+    try:
+        yield group
+        group._commit()
+    except BaseException:
+        group._discard()
+        raise
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary path next to ``path``; rename it to ``path`` if the block succeeds.
 
-    The temporary file is removed if the block raises (including KeyboardInterrupt). Stale
-    temporaries of ``path`` (from killed writers) are removed first. A write that fails for
-    lack of space or a file size limit raises :class:`OutputError`; so does ``path`` being a
-    folder, a device, a FIFO or a socket (checked again just before the rename).
+    The temporary file is removed if the block raises (including KeyboardInterrupt), and so are
+    the folders it made. Stale temporaries of ``path`` (from killed writers) are removed first.
+    A write that fails for lack of space or a file size limit raises :class:`OutputError`; so
+    does ``path`` being a folder, a device, a FIFO or a socket (checked again just before the
+    rename). A ``path`` that is a temporary of :func:`atomic_outputs` is written directly.
     """
-    path = check_writable(path)
-    remove_stale_temporaries(path)
-    fd, tmp = tempfile.mkstemp(prefix=_temporary_prefix(path), suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
-    try:
-        os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes 0600; outputs follow the umask
-        yield tmp_path
-        kind = special_kind(path)
-        if kind is not None:  # it appeared while we wrote: never rename over it
-            raise OutputError(
-                f"became {kind} while it was written; it was left as it is", path=path
-            )
-        try:
-            os.replace(tmp_path, path)
-        except OSError as exc:
-            raise OutputError(
-                f"could not be renamed into place: {exc.strerror}", path=path
-            ) from None
-    except BaseException as exc:
-        code = None
-        if isinstance(exc, Exception) and not isinstance(exc, QpgError):
-            code = _write_errno(exc, tmp_path)
-        with contextlib.suppress(FileNotFoundError):
-            tmp_path.unlink()
-        if code is not None:
-            raise _write_failed(path, code) from None
-        raise
+    if Path(path) in _STAGED:  # its group renames it, and says what failed
+        yield Path(path)
+        return
+    with atomic_outputs() as group, group.path(path) as tmp:
+        yield tmp
 
 
 @contextlib.contextmanager

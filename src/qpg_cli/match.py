@@ -25,7 +25,7 @@ import numpy as np
 
 from . import __version__
 from .align import align_transcript
-from .atomic import atomic_text, check_writable
+from .atomic import atomic_outputs, check_writable
 from .audio import load_audio
 from .bvh import write_bvh
 from .constants import (
@@ -450,8 +450,6 @@ class Matcher:
             mode=decode,
             positions=np.array([step.position for step in result.steps], dtype=np.int64),
         )
-        write_bvh(out, motion)
-        seconds["decode"] = time.perf_counter() - t1
         report = MatchReport(
             out=Path(out),
             duration=duration,
@@ -463,17 +461,21 @@ class Matcher:
             seconds=seconds,
             warnings=warnings,
         )
-        if trace is not None:
-            flags = {"audio": use_audio, "text": words is not None, "phase": use_phase}
-            switches = None
-            if decode != "vqvae":
-                switches = _switch_times(database, result, duration=duration, decode=decode)
-            with atomic_text(trace) as fh:
-                trace_json = _trace(
-                    report, database, seed, flags, engine, speaker, decode, switches
-                )
-                json.dump(trace_json, fh, indent=1)
-                fh.write("\n")
+        with atomic_outputs() as outputs:  # the BVH and the trace, or neither (a failed trace)
+            with outputs.path(out) as tmp:
+                write_bvh(tmp, motion)
+            seconds["decode"] = time.perf_counter() - t1
+            if trace is not None:
+                flags = {"audio": use_audio, "text": words is not None, "phase": use_phase}
+                switches = None
+                if decode != "vqvae":
+                    switches = _switch_times(database, result, duration=duration, decode=decode)
+                with outputs.text(trace) as fh:
+                    trace_json = _trace(
+                        report, database, seed, flags, engine, speaker, decode, switches
+                    )
+                    json.dump(trace_json, fh, indent=1)
+                    fh.write("\n")
         seconds["total"] = time.perf_counter() - t0
         log.info("seconds: %s", ", ".join(f"{k} {v:.3f}" for k, v in seconds.items()))
         return report
@@ -559,7 +561,8 @@ def match_many(
     speech : paths
         The recordings; no two may have the same stem (they would write the same output).
     out_dir : path
-        Where ``<stem>.bvh`` (and ``<stem>.trace.json`` with ``traces``) go; made if missing.
+        Where ``<stem>.bvh`` (and ``<stem>.trace.json`` with ``traces``) go; made with the first
+        of them if missing.
     db, seed, use_audio, use_text, use_phase, engine, fps, warn, speaker, decode
         As for :func:`match_speech`.
     traces : bool
@@ -599,7 +602,7 @@ def match_many(
     outputs = [out_dir / f"{stem}{ext}" for stem in stems for ext in suffixes]
     # before any work: no output may be a recording, a transcript or the database
     check_outputs(outputs, [*recordings, *transcripts.values(), locate_database(db)])
-    for output in outputs:  # every output checked (and out_dir made) before any work
+    for output in outputs:  # every output checked before any work (out_dir made by the first)
         check_writable(output)
     results: list[RecordingResult] = []
     failures: list[RecordingFailure] = []

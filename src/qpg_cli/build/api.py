@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from ..atomic import check_writable
+from ..atomic import check_writable, make_folders
 from ..constants import (
     AUDIO_TOKENS,
     DEFAULT_DEVICE,
@@ -135,7 +135,7 @@ def build_database(
             )
     hyper_parameters = _hyper_parameters(preset, epochs=epochs, audio_tokens=audio_tokens)
     device = _resolve_device(device)
-    if not Path(corpus).is_dir():  # before check_writable, which creates the output's folder
+    if not Path(corpus).is_dir():  # before the output's checks: the corpus error comes first
         raise CorpusError("is not a folder", path=corpus, hint="give the corpus root folder")
     out_path = check_writable(out if out is not None else default_output(corpus))
     corpus = Path(corpus)
@@ -280,6 +280,7 @@ def _build(
         deferred_interrupt() as stop,
     ):
         # the device too: a resumed training must continue on the kind it started on
+        make_folders(out_path)  # the scratch files and the lock go beside the database
         scratch = Scratch(out_path, {**config, "device": device}, resume=resume)  # or refuses
         try:
             run_stages(
