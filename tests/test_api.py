@@ -1,4 +1,5 @@
-"""The public API re-exported by ``qpg_cli``: every name resolves, and importing it stays cheap."""
+"""The public API re-exported by ``qpg_cli``: every name resolves, importing it stays cheap, and
+its misuses (a closed Matcher, one path for many) get a clear answer."""
 
 from __future__ import annotations
 
@@ -65,3 +66,41 @@ def test_importing_qpg_cli_loads_no_numpy_torch_or_h5py(code):
     check = f"{code}; import sys; print(' '.join(m for m in {HEAVY!r} if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "", f"{code} imports {out.stdout.strip()}"
+
+
+@pytest.fixture(scope="module")
+def clip(demo_corpus: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Three seconds of the demo test take, alone in a folder (no transcript beside it)."""
+    import soundfile as sf
+
+    from qpg_cli.audio import load_audio
+
+    (wav,) = sorted(demo_corpus.glob("*/*_0_1_1.wav"))
+    out = tmp_path_factory.mktemp("clip") / "clip.wav"
+    sf.write(out, load_audio(wav)[: 16000 * 3], 16000)
+    return out
+
+
+def test_a_closed_matcher_says_so(demo_db, clip, tmp_path):
+    from qpg_cli import DatabaseError, Matcher, QpgError
+
+    matcher = Matcher(demo_db)
+    matcher.close()
+    with pytest.raises(DatabaseError, match="this Matcher is closed") as err:
+        matcher.match(clip, out=tmp_path / "out.bvh")
+    assert isinstance(err.value, QpgError) and "make a new Matcher" in str(err.value)
+    with Matcher(demo_db) as matcher:
+        pass
+    with pytest.raises(DatabaseError, match="this Matcher is closed"):
+        matcher.match(clip, out=tmp_path / "out.bvh")  # after its with block
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_match_many_takes_one_path_as_a_list_of_one(demo_db, clip, tmp_path):
+    from qpg_cli import match_many
+
+    for one in (str(clip), clip):  # a str, and an os.PathLike: that recording, not characters
+        report = match_many(one, out_dir=tmp_path / type(one).__name__, db=demo_db)
+        assert report.failures == ()
+        assert [r.speech for r in report.results] == [clip]
+        assert report.results[0].report.out == tmp_path / type(one).__name__ / "clip.bvh"

@@ -351,10 +351,12 @@ class Matcher:
         self._tokenizer: AudioTokenizer | None = None
         self._embedder: SentenceEmbedder | None = None
         self._model = None  # the VQ-VAE decoder (numpy), loaded at the first decode
+        self._closed = False
 
     def close(self) -> None:
-        """Close the database file."""
+        """Close the database file; :meth:`match` is refused from then on."""
         self.database.close()
+        self._closed = True
 
     def __enter__(self) -> Matcher:
         return self
@@ -379,7 +381,20 @@ class Matcher:
         speaker: int | None = None,
         decode: str = DEFAULT_DECODE,
     ) -> MatchReport:
-        """Generate gestures for one recording; the arguments are those of :func:`match_speech`."""
+        """Generate gestures for one recording; the arguments are those of :func:`match_speech`.
+
+        Raises
+        ------
+        DatabaseError
+            After :meth:`close` (or the end of the ``with`` block), which closed the database.
+        """
+        if self._closed:  # else h5py's KeyError from deep inside, after the audio was read
+            raise DatabaseError(
+                "this Matcher is closed: close(), or the end of its with block, closed its "
+                "database",
+                path=self.database.path,
+                hint="call match inside the with block, or make a new Matcher",
+            )
         warn = warn or (lambda msg: log.warning(msg))
         _check_options(engine, fps, seed, decode)
         if speaker is not None:  # before any work: an unknown speaker lists the known ones
@@ -533,7 +548,7 @@ class MatchManyReport:
 
 
 def match_many(
-    speech: Iterable[str | os.PathLike[str]],
+    speech: str | os.PathLike[str] | Iterable[str | os.PathLike[str]],
     *,
     out_dir: str | os.PathLike[str],
     db: str | os.PathLike[str] | None = None,
@@ -558,8 +573,9 @@ def match_many(
 
     Parameters
     ----------
-    speech : paths
-        The recordings; no two may have the same stem (they would write the same output).
+    speech : path or paths
+        The recordings (one path: that recording alone); no two may have the same stem (they
+        would write the same output).
     out_dir : path
         Where ``<stem>.bvh`` (and ``<stem>.trace.json`` with ``traces``) go; made with the first
         of them if missing.
@@ -586,6 +602,8 @@ def match_many(
         be written, a database that cannot be opened, and a speaker it does not hold.
     """
     _check_options(engine, fps, seed, decode)
+    if isinstance(speech, str | os.PathLike):  # one path, not its characters
+        speech = [speech]
     recordings = [Path(p) for p in speech]
     out_dir = Path(out_dir)
     stems: dict[str, Path] = {}
