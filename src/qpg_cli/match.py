@@ -25,7 +25,7 @@ import numpy as np
 
 from . import __version__
 from .align import align_transcript
-from .atomic import atomic_text, check_writable
+from .atomic import atomic_outputs, check_writable
 from .audio import load_audio
 from .bvh import write_bvh
 from .constants import (
@@ -351,10 +351,12 @@ class Matcher:
         self._tokenizer: AudioTokenizer | None = None
         self._embedder: SentenceEmbedder | None = None
         self._model = None  # the VQ-VAE decoder (numpy), loaded at the first decode
+        self._closed = False
 
     def close(self) -> None:
-        """Close the database file."""
+        """Close the database file; :meth:`match` is refused from then on."""
         self.database.close()
+        self._closed = True
 
     def __enter__(self) -> Matcher:
         return self
@@ -379,7 +381,20 @@ class Matcher:
         speaker: int | None = None,
         decode: str = DEFAULT_DECODE,
     ) -> MatchReport:
-        """Generate gestures for one recording; the arguments are those of :func:`match_speech`."""
+        """Generate gestures for one recording; the arguments are those of :func:`match_speech`.
+
+        Raises
+        ------
+        DatabaseError
+            After :meth:`close` (or the end of the ``with`` block), which closed the database.
+        """
+        if self._closed:  # else h5py's KeyError from deep inside, after the audio was read
+            raise DatabaseError(
+                "this Matcher is closed: close(), or the end of its with block, closed its "
+                "database",
+                path=self.database.path,
+                hint="call match inside the with block, or make a new Matcher",
+            )
         warn = warn or (lambda msg: log.warning(msg))
         _check_options(engine, fps, seed, decode)
         if speaker is not None:  # before any work: an unknown speaker lists the known ones
@@ -450,8 +465,6 @@ class Matcher:
             mode=decode,
             positions=np.array([step.position for step in result.steps], dtype=np.int64),
         )
-        write_bvh(out, motion)
-        seconds["decode"] = time.perf_counter() - t1
         report = MatchReport(
             out=Path(out),
             duration=duration,
@@ -463,17 +476,21 @@ class Matcher:
             seconds=seconds,
             warnings=warnings,
         )
-        if trace is not None:
-            flags = {"audio": use_audio, "text": words is not None, "phase": use_phase}
-            switches = None
-            if decode != "vqvae":
-                switches = _switch_times(database, result, duration=duration, decode=decode)
-            with atomic_text(trace) as fh:
-                trace_json = _trace(
-                    report, database, seed, flags, engine, speaker, decode, switches
-                )
-                json.dump(trace_json, fh, indent=1)
-                fh.write("\n")
+        with atomic_outputs() as outputs:  # the BVH and the trace, or neither (a failed trace)
+            with outputs.path(out) as tmp:
+                write_bvh(tmp, motion)
+            seconds["decode"] = time.perf_counter() - t1
+            if trace is not None:
+                flags = {"audio": use_audio, "text": words is not None, "phase": use_phase}
+                switches = None
+                if decode != "vqvae":
+                    switches = _switch_times(database, result, duration=duration, decode=decode)
+                with outputs.text(trace) as fh:
+                    trace_json = _trace(
+                        report, database, seed, flags, engine, speaker, decode, switches
+                    )
+                    json.dump(trace_json, fh, indent=1)
+                    fh.write("\n")
         seconds["total"] = time.perf_counter() - t0
         log.info("seconds: %s", ", ".join(f"{k} {v:.3f}" for k, v in seconds.items()))
         return report
@@ -531,7 +548,7 @@ class MatchManyReport:
 
 
 def match_many(
-    speech: Iterable[str | os.PathLike[str]],
+    speech: str | os.PathLike[str] | Iterable[str | os.PathLike[str]],
     *,
     out_dir: str | os.PathLike[str],
     db: str | os.PathLike[str] | None = None,
@@ -556,10 +573,12 @@ def match_many(
 
     Parameters
     ----------
-    speech : paths
-        The recordings; no two may have the same stem (they would write the same output).
+    speech : path or paths
+        The recordings (one path: that recording alone); no two may have the same stem (they
+        would write the same output).
     out_dir : path
-        Where ``<stem>.bvh`` (and ``<stem>.trace.json`` with ``traces``) go; made if missing.
+        Where ``<stem>.bvh`` (and ``<stem>.trace.json`` with ``traces``) go; made with the first
+        of them if missing.
     db, seed, use_audio, use_text, use_phase, engine, fps, warn, speaker, decode
         As for :func:`match_speech`.
     traces : bool
@@ -583,6 +602,8 @@ def match_many(
         be written, a database that cannot be opened, and a speaker it does not hold.
     """
     _check_options(engine, fps, seed, decode)
+    if isinstance(speech, str | os.PathLike):  # one path, not its characters
+        speech = [speech]
     recordings = [Path(p) for p in speech]
     out_dir = Path(out_dir)
     stems: dict[str, Path] = {}
@@ -599,7 +620,7 @@ def match_many(
     outputs = [out_dir / f"{stem}{ext}" for stem in stems for ext in suffixes]
     # before any work: no output may be a recording, a transcript or the database
     check_outputs(outputs, [*recordings, *transcripts.values(), locate_database(db)])
-    for output in outputs:  # every output checked (and out_dir made) before any work
+    for output in outputs:  # every output checked before any work (out_dir made by the first)
         check_writable(output)
     results: list[RecordingResult] = []
     failures: list[RecordingFailure] = []
