@@ -106,6 +106,38 @@ def test_nothing_found_errors(tmp_path):
     assert len(warnings) == 1
 
 
+def test_a_take_whose_wav_or_bvh_is_a_folder_says_so(tmp_path):
+    _touch(tmp_path, "2_scott_0_1_1.bvh", "2_scott_0_1_1.wav")
+    _touch(tmp_path, "2_scott_0_2_2.bvh")
+    (tmp_path / "2_scott_0_2_2.wav").mkdir()  # it said "no audio (.wav) file"
+    _touch(tmp_path / "2_scott_0_3_3.bvh", "inside.txt")  # a folder with files in it
+    _touch(tmp_path, "2_scott_0_3_3.wav")
+    _touch(tmp_path, "2_scott_0_4_4.wav")
+    (tmp_path / "2_scott_0_4_4.TextGrid").mkdir()
+    (tmp_path / "2_scott_0_5_5.wav").mkdir()
+    warnings: list[str] = []
+    takes = discover_takes(tmp_path, warn=warnings.append)
+    assert [t.stem for t in takes] == ["2_scott_0_1_1"]  # the complete take is still used
+    assert warnings == [
+        f"take 2_scott_0_2_2 skipped: {tmp_path / '2_scott_0_2_2.wav'} is a folder, not an "
+        "audio (.wav) file",
+        f"take 2_scott_0_3_3 skipped: {tmp_path / '2_scott_0_3_3.bvh'} is a folder, not a BVH file",
+        "take 2_scott_0_4_4 skipped: no BVH file",
+        f"take 2_scott_0_5_5 skipped: no BVH file and {tmp_path / '2_scott_0_5_5.wav'} is a "
+        "folder, not an audio (.wav) file",
+    ]
+    # a complete take whose transcript is a folder is used without one, and says so
+    _touch(tmp_path, "2_scott_0_4_4.bvh")
+    warnings.clear()
+    takes = discover_takes(tmp_path, warn=warnings.append)
+    assert [t.stem for t in takes] == ["2_scott_0_1_1", "2_scott_0_4_4"]
+    assert takes[1].transcript is None
+    assert (
+        f"take 2_scott_0_4_4: {tmp_path / '2_scott_0_4_4.TextGrid'} is a folder, not a "
+        "transcript; the take is used without one"
+    ) in warnings
+
+
 def test_duplicate_files_warn_once(tmp_path):
     _touch(tmp_path / "a", "2_scott_0_1_1.bvh", "2_scott_0_1_1.wav")
     _touch(tmp_path / "b", "2_scott_0_1_1.bvh")

@@ -113,6 +113,21 @@ def test_folder_report(tmp_path, rng):
     assert "  lengths: 2 of 3 takes have audio and BVH within 1 s" in lines
 
 
+def test_folder_report_says_when_a_takes_wav_or_bvh_is_a_folder(tmp_path, rng):
+    _bvh(tmp_path / "2_scott_0_1_1.bvh", 30, rng)
+    (tmp_path / "2_scott_0_1_1.wav").mkdir()  # it said "missing audio: 1 take (2_scott_0_1_1)"
+    (tmp_path / "2_scott_0_2_2.bvh").mkdir()
+    _wav(tmp_path / "2_scott_0_2_2.wav", 1.0, rng)
+    lines = inspect_paths([tmp_path])
+    assert lines[0].startswith(f"{tmp_path}: corpus folder, 2 takes (0 with BVH and audio")
+    assert (
+        f"  missing audio: 1 take (2_scott_0_1_1: {tmp_path / '2_scott_0_1_1.wav'} is a folder)"
+    ) in lines
+    assert (
+        f"  missing BVH: 1 take (2_scott_0_2_2: {tmp_path / '2_scott_0_2_2.bvh'} is a folder)"
+    ) in lines
+
+
 def test_folder_with_unreadable_take_still_reports(tmp_path, rng):
     _wav(tmp_path / "2_scott_0_1_1.wav", 1.0, rng)
     (tmp_path / "2_scott_0_1_1.bvh").write_text("HIERARCHY\nROOT Hips\n{\n")

@@ -5,7 +5,9 @@ A take is the set of files sharing one stem, ``{speaker}_{name}_{type}_{start}_{
 folder per speaker (``<root>/<id>/<stem>.*``, v0.2.x) and flat folders (v0.1 as QPGesture used
 it); the walk is recursive, so the v0.2.0 split into ``beat_rawdata_english`` and
 ``beat_annotations_english`` also works. Nothing is decoded here: only names are looked at (and
-the first bytes of candidate transcripts, see :func:`scan_takes`).
+the first bytes of candidate transcripts, see :func:`scan_takes`). A name that is not a regular
+file (a folder ``X.wav``, a FIFO, a device) is never opened: the take goes without it, and the
+report of the take says what the name is (:attr:`Take.not_files`).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from pathlib import Path
 
 from .constants import DEFAULT_SPLIT_RULE, FEATURE_FPS, SPLITS
 from .errors import CorpusError
+from .outputs import special_kind
 from .transcript import sniff_transcript
 
 Warn = Callable[[str], None]
@@ -36,6 +39,7 @@ LENGTH_TOLERANCE_S = 1.0
 
 _NAME = re.compile(r"^(\d+)_([A-Za-z]+)_(\d+)_(\d+)_(\d+)$")
 _TRANSCRIPT_EXTS = (".tsv", ".json", ".txt")  # in order of preference after .TextGrid
+_SUFFIXES = {"bvh": (".bvh",), "audio": (".wav",), "transcript": (".textgrid", *_TRANSCRIPT_EXTS)}
 
 
 @dataclass(frozen=True)
@@ -79,6 +83,9 @@ class Take:
         Seconds of the take a split uses, when it uses only part of it (the official BEAT rule
         halves some takes of 1-hour speakers); ``(30.0, inf)`` means from 30 s to the end.
         None means the whole take.
+    not_files : tuple of (Path, str)
+        Names of the take that are not regular files, with what each is, e.g.
+        ``(Path("c/2_scott_0_1_1.wav"), "a folder")``: not used (see :meth:`why_missing`).
     """
 
     stem: str
@@ -87,11 +94,21 @@ class Take:
     wav: Path | None
     transcript: Path | None
     span: tuple[float, float] | None = None
+    not_files: tuple[tuple[Path, str], ...] = ()
 
     @property
     def complete(self) -> bool:
         """True when both the BVH and the audio are there."""
         return self.bvh is not None and self.wav is not None
+
+    def why_missing(self, what: str) -> str | None:
+        """Why the take has no ``what`` (``"bvh"``, ``"audio"`` or ``"transcript"``) although a
+        name of that kind is there, e.g. ``"c/2_scott_0_1_1.wav is a folder"``; else None."""
+        exts = _SUFFIXES[what]
+        for path, kind in self.not_files:
+            if path.suffix.lower() in exts:
+                return f"{path} is {kind}"
+        return None
 
     @property
     def label(self) -> str:
@@ -132,8 +149,11 @@ def _sort_key(take: Take) -> tuple:
     return (0, n.speaker, n.type, n.start, take.stem)
 
 
-def _walk_files(root: Path) -> list[Path]:
-    """All non-hidden files below ``root`` in a fixed order (symlinked folders followed once)."""
+def _walk_files(root: Path, *, folder_suffixes: Iterable[str] = ()) -> list[Path]:
+    """All non-hidden files below ``root`` in a fixed order (symlinked folders followed once),
+    with the folders whose names end in one of ``folder_suffixes`` (lower case, e.g. ``.wav``)
+    among them, so that a folder named like a take's file can be reported."""
+    suffixes = tuple(folder_suffixes)
     files: list[Path] = []
     seen: set[str] = set()
     for folder, dirs, names in os.walk(root, followlinks=True):
@@ -143,7 +163,8 @@ def _walk_files(root: Path) -> list[Path]:
             continue
         seen.add(real)
         dirs[:] = sorted(d for d in dirs if not d.startswith("."))
-        files.extend(Path(folder) / n for n in sorted(names) if not n.startswith("."))
+        named = [d for d in dirs if d.lower().endswith(suffixes)] if suffixes else []
+        files.extend(Path(folder) / n for n in sorted(names + named) if not n.startswith("."))
     return files
 
 
@@ -174,11 +195,13 @@ def scan_takes(
 ) -> list[Take]:
     """Group the files below ``root`` into takes, complete or not (see :func:`discover_takes`).
 
-    A stem becomes a take when it has a ``.bvh`` or a ``.wav`` file (extensions compared without
-    case; stems from :attr:`Path.stem`). The transcript is the ``.TextGrid`` of the same stem, else
-    a ``.tsv``, ``.json`` or ``.txt`` whose content is a transcript (BEAT's facial ``.json`` and
-    semantic ``.txt`` files share the stem and are recognised and ignored). When a stem has two
-    files of one kind in different folders, the first in path order is used and ``warn`` is told.
+    A stem becomes a take when it has a ``.bvh`` or a ``.wav`` name (extensions compared without
+    case; stems from :attr:`Path.stem`); names that are not regular files (a folder, a FIFO, a
+    device) are not used but kept in :attr:`Take.not_files`. The transcript is the
+    ``.TextGrid`` of the same stem, else a ``.tsv``, ``.json`` or ``.txt`` whose content is a
+    transcript (BEAT's facial ``.json`` and semantic ``.txt`` files share the stem and are
+    recognised and ignored). When a stem has two files of one kind in different folders, the
+    first in path order is used and ``warn`` is told.
 
     Returns
     -------
@@ -193,11 +216,19 @@ def scan_takes(
     type_set = None if types is None else {int(t) for t in types}
     filtered = speaker_set is not None or type_set is not None
 
+    exts = tuple(ext for group in _SUFFIXES.values() for ext in group)
     groups: dict[str, dict[str, list[Path]]] = {}
-    for f in _walk_files(root):
+    not_files: dict[str, list[tuple[Path, str]]] = {}
+    for f in _walk_files(root, folder_suffixes=exts):
         ext = f.suffix.lower()
-        if ext in (".bvh", ".wav", ".textgrid", *_TRANSCRIPT_EXTS):
-            groups.setdefault(f.stem, {}).setdefault(ext, []).append(f)
+        if ext not in exts:
+            continue
+        groups.setdefault(f.stem, {}).setdefault(ext, [])
+        kind = special_kind(f)
+        if kind is None:
+            groups[f.stem][ext].append(f)
+        else:  # a folder, a FIFO (which would block the open), a device: never opened
+            not_files.setdefault(f.stem, []).append((f, kind))
 
     takes = []
     for stem, by_ext in groups.items():
@@ -225,9 +256,25 @@ def scan_takes(
                 if candidates:
                     transcript = pick(ext, by_ext={ext: candidates})
                     break
-        takes.append(Take(stem, name, pick(".bvh"), pick(".wav"), transcript))
+        refused = tuple(not_files.get(stem, ()))
+        takes.append(Take(stem, name, pick(".bvh"), pick(".wav"), transcript, not_files=refused))
     takes.sort(key=_sort_key)
     return takes
+
+
+def _missing_files(take: Take) -> str:
+    """What keeps a take from being complete, e.g. ``"no BVH file"``, ``"no BVH and audio (.wav)
+    file"`` or ``"c/2_scott_0_1_1.wav is a folder, not an audio (.wav) file"``."""
+    plain, named = [], []
+    for what, kind, path in (("BVH", "bvh", take.bvh), ("audio (.wav)", "audio", take.wav)):
+        if path is None:
+            why = take.why_missing(kind)
+            if why is None:
+                plain.append(what)
+            else:
+                named.append(f"{why}, not {'an' if what[0] in 'aeiou' else 'a'} {what} file")
+    parts = ([f"no {' and '.join(plain)} file"] if plain else []) + named
+    return " and ".join(parts)
 
 
 def _describe_filters(speakers: Iterable[int] | None, types: Iterable[int] | None) -> str:
@@ -280,11 +327,11 @@ def discover_takes(
     for take in takes:
         if take.complete:
             complete.append(take)
+            why = take.why_missing("transcript") if take.transcript is None else None
+            if warn is not None and why is not None:
+                warn(f"take {take.stem}: {why}, not a transcript; the take is used without one")
         elif warn is not None:
-            missing = " and ".join(
-                kind for kind, p in (("BVH", take.bvh), ("audio (.wav)", take.wav)) if p is None
-            )
-            warn(f"take {take.stem} skipped: no {missing} file")
+            warn(f"take {take.stem} skipped: {_missing_files(take)}")
     if not complete:
         filters = _describe_filters(speakers, types)
         if takes:

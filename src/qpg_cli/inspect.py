@@ -265,13 +265,18 @@ def _inspect_folder(root: Path, out: _Report) -> None:
     extra = f"; {_plural(halves, 'take')} split in halves between test and val" if halves else ""
     out.add(f"  split (beat rule, complete takes): {counts}{extra}")
 
-    for what, missing in (
-        ("BVH", [t.stem for t in takes if t.bvh is None]),
-        ("audio", [t.stem for t in takes if t.wav is None]),
-        ("transcript", [t.stem for t in takes if t.transcript is None]),
+    for what, kind, missing in (
+        ("BVH", "bvh", [t for t in takes if t.bvh is None]),
+        ("audio", "audio", [t for t in takes if t.wav is None]),
+        ("transcript", "transcript", [t for t in takes if t.transcript is None]),
     ):
         if missing:
-            out.add(f"  missing {what}: {_plural(len(missing), 'take')} ({_listed(missing)})")
+            # a take whose X.wav is a folder (or a FIFO, ...) says so: it is not simply absent
+            names = [
+                t.stem if (why := t.why_missing(kind)) is None else f"{t.stem}: {why}"
+                for t in missing
+            ]
+            out.add(f"  missing {what}: {_plural(len(missing), 'take')} ({_listed(names)})")
 
     agree = 0
     for t in complete:
