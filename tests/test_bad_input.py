@@ -192,16 +192,28 @@ def test_gentle_json_with_non_numeric_times_warns(tmp_path):
     assert result.exit_code == 0, result.output
     assert (
         f"warning: {gentle}: 2 word(s) have no numeric start and end, so they are timed from "
-        "their neighbours or dropped (first: words[1] ('big'): start None, end None)"
+        "their neighbours (first: words[1] ('big'): start None, end None)"
     ) in result.stderr
     assert "words: 4, span: 0.100-1.400 s" in result.stdout
 
 
-def test_gentle_json_with_boolean_times_is_one_line(tmp_path):
+@pytest.mark.parametrize("start", ["abc", True], ids=["text", "boolean"])
+def test_gentle_json_with_a_start_that_is_no_number_warns_and_keeps_the_word(start, tmp_path):
+    # the README's table: a warning naming the file (and the word), not a refusal of the file
     gentle = tmp_path / "words.json"
-    word = {"word": "hello", "case": "success", "start": True, "end": 1.0}
-    gentle.write_text(json.dumps({"transcript": "hello", "words": [word]}))
-    assert_one_error_line(invoke("inspect", gentle), "cannot parse start/end True, 1.0")
+    words = [
+        {"word": "hello", "case": "success", "start": 0.1, "end": 0.5},
+        {"word": "big", "case": "success", "start": start, "end": 0.9},
+        {"word": "world", "case": "success", "start": 1.0, "end": 1.4},
+    ]
+    gentle.write_text(json.dumps({"transcript": "hello big world", "words": words}))
+    result = invoke("inspect", gentle)
+    assert result.exit_code == 0, result.output
+    assert (
+        f"warning: {gentle}: 1 word(s) have no numeric start and end, so they are timed from "
+        f"their neighbours (first: words[1] ('big'): start {start!r}, end 0.9)"
+    ) in result.stderr
+    assert "words: 3, span: 0.100-1.400 s" in result.stdout  # "big" kept, between its neighbours
 
 
 # --- seeds, frame rates and other numeric options -------------------------------------------------

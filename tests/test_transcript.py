@@ -207,11 +207,44 @@ def test_gentle_unaligned_runs(tmp_path):
     ]
 
 
+def test_gentle_words_whose_times_are_no_numbers_are_placed_with_a_warning(tmp_path):
+    ok = "success"
+    words = [
+        {"word": "early", "case": ok, "start": "abc", "end": 0.1},  # before every timed word
+        {"word": "one", "case": ok, "start": 1.0, "end": 2.0},
+        {"word": "two", "case": ok, "start": "abc", "end": 2.4},  # it refused the file
+        {"word": "three", "case": ok, "start": 2.5, "end": True},
+        {"word": "four", "case": ok, "start": 3.0, "end": 3.5},
+    ]
+    path = tmp_path / "g.json"
+    path.write_text(json.dumps({"transcript": "x", "words": words}))
+    warnings: list[str] = []
+    tr = read_transcript(path, warn=warnings.append)
+    # placed as gentle's unaligned words are: the gap between the timed neighbours, shared
+    assert list(tr.words) == [
+        Word(1.0, 2.0, "one"),
+        Word(2.0, 2.5, "two"),
+        Word(2.5, 3.0, "three"),
+        Word(3.0, 3.5, "four"),
+    ]
+    assert warnings == [
+        f"{path}: 3 word(s) have no numeric start and end, so they are timed from their "
+        "neighbours, except 1 before the first or after the last timed word, which is left out "
+        "(first: words[0] ('early'): start 'abc', end 0.1)"
+    ]
+    # with no timed word to place it by, the word is left out, and the warning says so
+    path.write_text(json.dumps({"transcript": "x", "words": words[2:3]}))
+    warnings.clear()
+    assert read_transcript(path, warn=warnings.append).words == ()
+    assert warnings == [
+        f"{path}: 1 word(s) have no numeric start and end, so they are left out: no timed word "
+        "lies both before and after them (first: words[0] ('two'): start 'abc', end 2.4)"
+    ]
+
+
 def test_gentle_errors(tmp_path):
     with pytest.raises(TranscriptError, match="ends before it starts"):
         _gentle(tmp_path, [{"word": "a", "case": "success", "start": 2.0, "end": 1.0}])
-    with pytest.raises(TranscriptError, match="cannot parse"):
-        _gentle(tmp_path, [{"word": "a", "case": "success", "start": "x", "end": 1.0}])
     facial = tmp_path / "2_scott_0_1_1.json"
     facial.write_text(json.dumps({"names": ["browDownLeft"], "frames": [{"weights": [0.1]}]}))
     with pytest.raises(TranscriptError, match="facial"):

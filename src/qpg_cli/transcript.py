@@ -394,7 +394,7 @@ def _parse_gentle(text: str, path: Path, warn: Warn) -> list[Word]:
         )
     # (text, start, end) with None times for the words gentle could not align.
     entries: list[tuple[str, float | None, float | None]] = []
-    untimed: list[str] = []  # words whose times are missing or not numbers
+    damaged: dict[int, str] = {}  # entry index: a word whose times are missing or not numbers
     for i, item in enumerate(data["words"]):
         if not isinstance(item, dict):
             raise TranscriptError(f"words[{i}] is not an object", path=path)
@@ -407,28 +407,20 @@ def _parse_gentle(text: str, path: Path, warn: Warn) -> list[Word]:
         if not isinstance(label, str) or not label.strip() or label == "<unk>":
             continue
         start, end = item.get("start"), item.get("end")
-        aligned = case in (None, "success") and start is not None and end is not None
-        if aligned:
-            if not (_is_time(start) and _is_time(end)):
-                raise TranscriptError(
-                    f"words[{i}] ({label!r}): cannot parse start/end {start!r}, {end!r}", path=path
-                )
+        if case in (None, "success") and _is_time(start) and _is_time(end):
             _check_span(float(start), float(end), f"words[{i}] ({label!r})", path)
             entries.append((" ".join(label.split()), float(start), float(end)))
-        else:
-            # gentle gives an unaligned word no times at all; a success without both, or times
-            # that are no numbers, are a damaged file: say so, rather than fill them in silently
-            if case in (None, "success") or any(
-                v is not None and not _is_time(v) for v in (start, end)
-            ):
-                untimed.append(f"words[{i}] ({label!r}): start {start!r}, end {end!r}")
-            entries.append((" ".join(label.split()), None, None))
-    if untimed:
-        warn(
-            f"{path}: {len(untimed)} word(s) have no numeric start and end, so they are timed "
-            f"from their neighbours or dropped (first: {untimed[0]})"
-        )
+            continue
+        # gentle gives an unaligned word no times at all; a success without both, or times that
+        # are no numbers ("abc", true), are a damaged file: say so, and place the word as gentle's
+        # unaligned ones, rather than refuse the file or fill the times in silently
+        if case in (None, "success") or any(
+            v is not None and not _is_time(v) for v in (start, end)
+        ):
+            damaged[len(entries)] = f"words[{i}] ({label!r}): start {start!r}, end {end!r}"
+        entries.append((" ".join(label.split()), None, None))
     words: list[Word] = []
+    left_out: list[int] = []  # unaligned words before the first or after the last aligned one
     i = 0
     while i < len(entries):
         label, start, end = entries[i]
@@ -450,7 +442,23 @@ def _parse_gentle(text: str, path: Path, warn: Warn) -> list[Word]:
                 s = gap_start + (k - i) * step
                 e = gap_end if k == j - 1 else gap_start + (k - i + 1) * step
                 words.append(Word(s, e, entries[k][0]))
+        else:
+            left_out.extend(range(i, j))
         i = j
+    if damaged:
+        dropped = sum(k in damaged for k in left_out)
+        fate = "so they are timed from their neighbours"
+        if dropped == len(damaged):
+            fate = "so they are left out: no timed word lies both before and after them"
+        elif dropped:
+            fate += (
+                f", except {dropped} before the first or after the last timed word, which "
+                f"{'is' if dropped == 1 else 'are'} left out"
+            )
+        warn(
+            f"{path}: {len(damaged)} word(s) have no numeric start and end, {fate} "
+            f"(first: {next(iter(damaged.values()))})"
+        )
     return words
 
 
@@ -521,7 +529,8 @@ def read_transcript(path: str | os.PathLike[str], *, warn: Warn | None = None) -
         line, an optional header line), gentle's JSON output, or plain text.
     warn : callable, optional
         Receives one line per doubtful but usable content: TextGrid intervals that overlap,
-        gentle words without numeric times. Default: a warning on the ``qpg`` logger.
+        gentle words without numeric times (``null``, ``"abc"``, ``true``). Default: a warning
+        on the ``qpg`` logger.
 
     Returns
     -------
@@ -534,7 +543,9 @@ def read_transcript(path: str | os.PathLike[str], *, warn: Warn | None = None) -
     not align (``not-found-in-audio``) takes the span from the previous aligned word's end to the
     next aligned word's start, as QPGesture's preprocessing does; a run of several such words
     shares that gap in equal parts, and unaligned words before the
-    first or after the last aligned word are dropped (as in the reference). The text is the
+    first or after the last aligned word are dropped (as in the reference). A word whose times
+    are missing or not numbers (``"start": "abc"``) is placed the same way, with a warning that
+    names the file, the first such word and how many were dropped. The text is the
     transcript's spelling (``word``), ``alignedWord`` only when that is missing. Entries marked
     ``not-found-in-transcript`` are not part of the text and are skipped.
 
