@@ -144,3 +144,14 @@ def test_non_finite_samples_are_an_error(tmp_path):
     with pytest.raises(AudioError) as exc:
         load_audio(path)
     assert "non-finite" in _one_line(exc, path) and "0.050 s" in str(exc.value)
+
+
+@pytest.mark.parametrize("special", ["folder", "device"])
+def test_a_folder_or_device_is_refused_unopened(special, tmp_path):
+    path = tmp_path if special == "folder" else "/dev/zero"
+    kind = "a folder" if special == "folder" else "a character device"
+    hint = "" if special == "folder" else " (give a regular file)"
+    for read in (audio_info, load_audio):
+        with pytest.raises(AudioError) as exc:
+            read(path)
+        assert str(exc.value) == f"{path}: is {kind}, expected an audio file{hint}"

@@ -3,13 +3,16 @@
 Covers issue 13's "bad input" cases: a huge one-word transcript (pocketsphinx used to segfault),
 deeply nested JSON, out-of-range seeds and frame rates (CLI and Python API alike), undecodable
 files named like audio in ``qpg inspect``, and the warnings for overlapping TextGrid intervals,
-gentle words without numeric times and takes whose audio and BVH lengths differ.
+gentle words without numeric times and takes whose audio and BVH lengths differ; and issue 23's
+input cases: FIFOs, devices and folders as inputs (refused unopened, or a bounded wait for a
+pipe's writer), gentle starts that are no numbers.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -123,10 +126,23 @@ def test_match_refuses_a_timed_transcript_with_far_more_words_than_the_speech(
     assert not out.exists()
 
 
-def test_a_transcript_that_never_ends_is_read_only_up_to_the_limit():
-    # a device (or a pipe) reports no size: the read itself is bounded
-    with pytest.raises(TranscriptError, match="too large for a transcript"):
+def test_a_transcript_that_never_ends_is_read_only_up_to_the_limit(tmp_path):
+    # a pipe reports no size: the read itself is bounded (a writer that never stops, `<(yes)`)
+    fifo = tmp_path / "words.txt"
+    os.mkfifo(fifo)
+    writer = subprocess.Popen(["sh", "-c", f"exec yes hello > '{fifo}'"], stderr=subprocess.DEVNULL)
+    try:
+        with pytest.raises(TranscriptError, match="too large for a transcript"):
+            read_transcript(fifo)
+    finally:
+        writer.kill()
+        writer.wait()
+    # a device is refused by its name, unopened (/dev/zero would never end, /dev/tty would wait)
+    with pytest.raises(TranscriptError) as refused:
         read_transcript(Path("/dev/zero"))
+    assert str(refused.value) == (
+        "/dev/zero: is a character device, expected a transcript file (give a regular file)"
+    )
 
 
 def test_deeply_nested_json_transcript_is_one_line(tmp_path):
@@ -214,6 +230,93 @@ def test_gentle_json_with_a_start_that_is_no_number_warns_and_keeps_the_word(sta
         f"their neighbours (first: words[1] ('big'): start {start!r}, end 0.9)"
     ) in result.stderr
     assert "words: 3, span: 0.100-1.400 s" in result.stdout  # "big" kept, between its neighbours
+
+
+# --- inputs that are not regular files ----------------------------------------------------------
+
+
+def _qpg_waiting(seconds: float) -> list[str]:
+    """The qpg command line, giving a FIFO input ``seconds`` for its writer (10 s by default)."""
+    setup = f"import qpg_cli.inputs; qpg_cli.inputs.PIPE_WAIT_S = {seconds}; "
+    return [sys.executable, "-c", setup + "from qpg_cli.cli import main; main()"]
+
+
+def _run(*args: object, timeout: float = 120) -> subprocess.CompletedProcess:
+    """qpg in a real process, which a regression that waits for ever cannot hang."""
+    return subprocess.run([*QPG, *args], capture_output=True, text=True, timeout=timeout)
+
+
+def _one_error_line(res: subprocess.CompletedProcess, expected: str) -> None:
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.splitlines() == [f"error: {expected}"], res.stderr
+
+
+@pytest.mark.parametrize("role", ["SPEECH", "TRANSCRIPT"])
+def test_match_gives_a_fifo_without_a_writer_a_bounded_wait(role, demo_db, clip, tmp_path):
+    # it used to wait for ever; a real process with a timeout, so a regression fails, not hangs
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    out = tmp_path / "out.bvh"
+    inputs = [fifo] if role == "SPEECH" else [clip, fifo]
+    command = [*_qpg_waiting(1), "match", *inputs, "--db", demo_db, "-o", out]
+    res = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    _one_error_line(
+        res,
+        f"{fifo}: is a FIFO (named pipe) and nothing was written to it in 1 s (start the program "
+        "that writes to it first, or give a regular file)",
+    )
+    assert not out.exists()
+
+
+def test_match_still_reads_speech_and_transcript_from_bash_process_substitution(
+    demo_db, clip, tmp_path
+):
+    words = tmp_path / "words.tsv"
+    words.write_text("0.2\t0.6\thello\n0.8\t1.3\tbig\n1.5\t2.0\tworld\n")
+    piped, direct = tmp_path / "piped.bvh", tmp_path / "direct.bvh"
+    qpg = " ".join(f"'{a}'" for a in QPG)
+    script = (
+        f"{qpg} match <(cat '{clip}') <(cat '{words}') --db '{demo_db}' -o '{piped}' && "
+        f"{qpg} match '{clip}' '{words}' --db '{demo_db}' -o '{direct}'"
+    )
+    res = subprocess.run(["bash", "-c", script], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    assert piped.read_bytes() == direct.read_bytes()  # the pipes gave the same speech and words
+
+
+def test_db_and_inspect_refuse_what_is_not_a_regular_file_unopened(tmp_path):
+    fifo = tmp_path / "fifo.h5"
+    os.mkfifo(fifo)
+    speech = tmp_path / "a.wav"
+    sf.write(speech, np.zeros(16000, dtype=np.float32), 16000)
+    hint = "give the file itself: a pipe can only be read once, from start to end"
+    for args in (["match", speech, "--db", fifo, "-o", tmp_path / "o.bvh"], ["info", fifo]):
+        # --db said "database file not found"
+        _one_error_line(
+            _run(*args), f"{fifo}: is a FIFO (named pipe), expected a database file ({hint})"
+        )
+    expected = "expected a BVH, audio or transcript file or a corpus folder"
+    _one_error_line(_run("inspect", fifo), f"{fifo}: is a FIFO (named pipe), {expected} ({hint})")
+    _one_error_line(
+        _run("inspect", "/dev/null"),
+        f"/dev/null: is a character device, {expected} (give a regular file)",
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.wav", "fifo.h5"]
+
+
+def test_a_corpus_with_a_fifo_among_its_files_is_scanned_without_opening_it(tmp_path, rng):
+    corpus = tmp_path / "corpus"
+    corpus.mkdir()
+    _speech(corpus / "2_scott_0_1_1.wav", 1.0, rng)
+    os.mkfifo(corpus / "2_scott_0_1_1.txt")  # a candidate transcript: its head used to be read
+    os.mkfifo(corpus / "2_scott_0_2_2.wav")
+    res = _run("inspect", corpus)
+    assert res.returncode == 0, res.stderr
+    assert (
+        f"  missing audio: 1 take (2_scott_0_2_2: {corpus / '2_scott_0_2_2.wav'} is a FIFO "
+        "(named pipe))"
+    ) in res.stdout.splitlines()
+    assert f"2_scott_0_1_1: {corpus / '2_scott_0_1_1.txt'} is a FIFO (named pipe)" in res.stdout
 
 
 # --- seeds, frame rates and other numeric options -------------------------------------------------

@@ -6,12 +6,14 @@ recognises the container from the file's first bytes. Resampling uses :mod:`soxr
 quality, which is what ``librosa.resample`` does by default (``res_type="soxr_hq"``); soxr is a
 dependency of librosa, so nothing extra is installed.
 
-Only one file is decoded per call, so a corpus can be streamed take by take.
+Only one file is decoded per call, so a corpus can be streamed take by take. The speech may come
+through a pipe (``<(sox in.flac -t wav -)``, see :mod:`qpg_cli.inputs`).
 """
 
 from __future__ import annotations
 
 import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +21,7 @@ import numpy as np
 
 from .constants import SAMPLE_RATE
 from .errors import AudioError
+from .inputs import check_input, open_input
 
 _FORMATS_HINT = "give a WAV, FLAC, OGG or MP3 file"
 
@@ -50,11 +53,10 @@ class AudioInfo:
     duration: float
 
 
-def _check_file(path: Path) -> None:
+def _check_file(path: Path, *, pipes: bool) -> None:
     if not path.exists():
         raise AudioError("does not exist", path=path, hint="check the audio file name")
-    if path.is_dir():
-        raise AudioError("is a folder, expected an audio file", path=path)
+    check_input(path, expected="an audio file", error=AudioError, pipes=pipes)
     if not os.access(path, os.R_OK):
         raise AudioError("cannot be read: permission denied", path=path)
 
@@ -81,12 +83,13 @@ def audio_info(path: str | os.PathLike[str]) -> AudioInfo:
     Raises
     ------
     AudioError
-        When the file is missing, unreadable or not audio.
+        When the file is missing, unreadable, not a regular file (a folder, a device, a pipe: the
+        callers read it again) or not audio.
     """
     import soundfile as sf
 
     path = Path(path)
-    _check_file(path)
+    _check_file(path, pipes=False)
     try:
         info = sf.info(str(path))
     except (sf.SoundFileError, RuntimeError) as exc:
@@ -138,6 +141,7 @@ def load_audio(path: str | os.PathLike[str], *, sr: int = SAMPLE_RATE) -> np.nda
     Parameters
     ----------
     path : str or PathLike
+        A regular file, or a pipe (a FIFO) that a program writes to (:mod:`qpg_cli.inputs`).
     sr : int
         Target sample rate in Hz (default 16000).
 
@@ -149,19 +153,28 @@ def load_audio(path: str | os.PathLike[str], *, sr: int = SAMPLE_RATE) -> np.nda
     Raises
     ------
     AudioError
-        When the file is missing, unreadable, not audio, holds no samples, or holds non-finite
-        samples (NaN or infinity in a float file).
+        When the file is missing, unreadable, a folder, a device or a socket, a FIFO nothing is
+        written to, not audio, holds no samples, or holds non-finite samples (NaN or infinity in
+        a float file).
     """
     import soundfile as sf
 
     if int(sr) != sr or sr <= 0:
         raise ValueError(f"sr must be a positive integer, got {sr!r}")
     path = Path(path)
-    _check_file(path)
-    try:
-        data, orig_sr = sf.read(str(path), dtype="float32", always_2d=True)
-    except (sf.SoundFileError, RuntimeError) as exc:
-        raise _open_error(path, exc) from None
+    _check_file(path, pipes=True)
+    with open_input(path, expected="an audio file", error=AudioError) as file:
+        st = os.fstat(file.fileno())
+        size = st.st_size if stat.S_ISREG(st.st_mode) else None  # a pipe's size is unknown
+        # a regular file is opened by its name, as it always was here (libsndfile may guess a
+        # headerless format from the extension); a pipe by the descriptor that has its writer
+        source = str(path) if size is not None else file.fileno()
+        try:
+            with sf.SoundFile(source, closefd=False) as sound:
+                frames, orig_sr = int(sound.frames), int(sound.samplerate)
+                data = sound.read(frames, dtype="float32", always_2d=True)
+        except (sf.SoundFileError, RuntimeError) as exc:
+            raise _open_error(path, exc) from None
     if data.shape[0] == 0:
         raise AudioError(
             "holds no audio samples (0 frames)", path=path, hint="re-export the recording"

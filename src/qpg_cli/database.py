@@ -29,6 +29,7 @@ from .bvh import BvhMotion, Skeleton, parse_hierarchy
 from .constants import FRAMES_PER_CODE, SPLITS
 from .errors import BvhError, DatabaseError, InputError
 from .features import FEATURE_DIM
+from .inputs import check_input
 from .rotations import EULER_ORDERS
 from .text import EMBEDDING_DIM
 from .tokens.windows import window_offsets, windows_pack
@@ -62,6 +63,7 @@ def locate_database(db: str | os.PathLike[str] | None = None) -> Path:
                 f"several databases in ./db/ ({names})", hint="choose one with --db or QPG_DB"
             )
         path = found[0]
+    check_input(path, expected="a database file", error=DatabaseError)  # a FIFO, a folder, ...
     if not path.is_file():
         raise DatabaseError("database file not found", path=path, hint="check --db or QPG_DB")
     return path
@@ -1082,6 +1084,7 @@ def open_database(
         For a missing, truncated or foreign file, or one of another schema version (both named).
     """
     path = Path(path)
+    check_input(path, expected="a database file", error=DatabaseError)  # never opened: no hang
     if not path.is_file():
         raise DatabaseError("database file not found", path=path)
     _check_file(path)

@@ -18,6 +18,7 @@ from .bvh import Skeleton, parse_hierarchy, read_bvh
 from .constants import DEFAULT_SPLIT_RULE, SPLITS
 from .corpus import LENGTH_TOLERANCE_S, scan_takes, split_takes
 from .errors import BvhError, InputError, QpgError
+from .inputs import check_input
 from .transcript import read_transcript
 
 Warn = Callable[[str], None]
@@ -332,8 +333,9 @@ def inspect_paths(
     Raises
     ------
     QpgError
-        An :class:`InputError` subclass for a missing path or a single file that cannot be read
-        (inside a folder, unreadable files are warnings instead).
+        An :class:`InputError` subclass for a missing path, one that is neither a regular file nor
+        a folder (a FIFO, a device, a socket: refused unopened), or a single file that cannot be
+        read (inside a folder, unreadable files are warnings instead).
     """
     out = _Report(warn)
     for p in paths:
@@ -343,6 +345,9 @@ def inspect_paths(
         elif not path.exists():
             raise InputError("does not exist", path=path, hint="check the path")
         else:
+            # before any open: a FIFO nothing writes to would block it for ever, and a pipe
+            # that has a writer could not be read twice (to recognise it, then to read it)
+            check_input(path, expected="a BVH, audio or transcript file or a corpus folder")
             kind = _kind(path)
             if kind == "bvh":
                 _inspect_bvh(path, out)

@@ -24,6 +24,7 @@ from pathlib import Path
 
 from .atomic import atomic_text
 from .errors import TranscriptError
+from .inputs import open_input
 
 FORMATS = ("textgrid-long", "textgrid-short", "tsv", "gentle-json", "plain")
 """Values of :attr:`Transcript.format`."""
@@ -113,16 +114,14 @@ class Transcript:
 def _read_text(path: Path) -> str:
     if not path.exists():
         raise TranscriptError("does not exist", path=path, hint="check the transcript file name")
-    if path.is_dir():
-        raise TranscriptError("is a folder, expected a transcript file", path=path)
-    try:
-        # Read at most one byte past the limit: the size a stat reports says nothing for a pipe
-        # (`<(...)`) or a device (/dev/zero would be read until memory runs out), and a file
-        # can grow between a stat and the read.
-        with open(path, "rb") as file:
+    # a folder, a device or a socket is refused unopened; a pipe (`<(...)`) gets a bounded wait
+    with open_input(path, expected="a transcript file", error=TranscriptError) as file:
+        try:
+            # Read at most one byte past the limit: the size a stat reports says nothing for a
+            # pipe, whose writer may never stop, and a file can grow between a stat and the read.
             raw = file.read(MAX_TRANSCRIPT_BYTES + 1)
-    except OSError as exc:
-        raise TranscriptError(f"cannot be read: {exc.strerror}", path=path) from None
+        except OSError as exc:
+            raise TranscriptError(f"cannot be read: {exc.strerror}", path=path) from None
     if len(raw) > MAX_TRANSCRIPT_BYTES:
         raise TranscriptError(
             f"is over {MAX_TRANSCRIPT_BYTES // 2**20} MiB, too large for a transcript",
@@ -552,11 +551,13 @@ def read_transcript(path: str | os.PathLike[str], *, warn: Warn | None = None) -
     Raises
     ------
     TranscriptError
-        When the file is missing or unreadable, a TextGrid has no ``words`` tier (the message
-        names the tiers found), a time cannot be parsed, is negative, or a word ends before it
-        starts, or the file is another BEAT annotation (facial JSON, semantic table); when a
-        word is longer than :data:`MAX_WORD_CHARS` or the file larger than
-        :data:`MAX_TRANSCRIPT_BYTES` (not a transcript), or JSON is nested too deeply.
+        When the file is missing or unreadable, a folder, a device or a socket, or a FIFO that
+        nothing is written to (:mod:`qpg_cli.inputs`), a TextGrid has no ``words`` tier (the
+        message names the tiers found), a TextGrid's or a table's time cannot be parsed, a time
+        is negative, or a word ends before it starts, or the file is another BEAT annotation
+        (facial JSON, semantic table); when a word is longer than :data:`MAX_WORD_CHARS` or the
+        file larger than :data:`MAX_TRANSCRIPT_BYTES` (not a transcript), or JSON is nested too
+        deeply.
     """
     if warn is None:
         warn = logging.getLogger("qpg").warning
