@@ -146,6 +146,38 @@ def test_non_finite_samples_are_an_error(tmp_path):
     assert "non-finite" in _one_line(exc, path) and "0.050 s" in str(exc.value)
 
 
+def _flac_declaring(path, frames: int) -> None:
+    """A tenth of a second of silence as FLAC (under 100 bytes) whose header declares ``frames``."""
+    sf.write(path, np.zeros(1600, dtype=np.float32), 16000, format="FLAC")
+    data = bytearray(path.read_bytes())
+    # STREAMINFO follows "fLaC" and its 4-byte block header; the total sample count is the low
+    # 36 bits of its bytes 10-17
+    fields = int.from_bytes(data[18:26], "big")
+    data[18:26] = ((fields >> 36 << 36) | frames).to_bytes(8, "big")
+    path.write_bytes(bytes(data))
+
+
+def test_a_header_declaring_more_samples_than_the_file_holds_is_refused(tmp_path):
+    flac = tmp_path / "damaged.flac"
+    _flac_declaring(flac, 10 * 60 * 16000)  # ten minutes in 99 bytes: it allocated them all
+    size = flac.stat().st_size
+    assert sf.info(flac).frames == 9_600_000
+    for read in (audio_info, load_audio):
+        with pytest.raises(AudioError) as exc:
+            read(flac)
+        assert str(exc.value) == (
+            f"{flac}: declares 9600000 samples per channel, more than its {size} bytes can hold "
+            "(a damaged header) (re-export the recording)"
+        )
+
+
+def test_a_header_declaring_more_than_max_audio_seconds_is_refused(tmp_path):
+    flac = tmp_path / "days.flac"
+    _flac_declaring(flac, 2**36 - 1)  # the most a FLAC header can declare: 49.7 days at 16 kHz
+    with pytest.raises(AudioError, match=r"declares 1193\.0 h of audio .* more than the 3 h"):
+        audio_info(flac)
+
+
 @pytest.mark.parametrize("special", ["folder", "device"])
 def test_a_folder_or_device_is_refused_unopened(special, tmp_path):
     path = tmp_path if special == "folder" else "/dev/zero"

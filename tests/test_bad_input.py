@@ -5,7 +5,7 @@ deeply nested JSON, out-of-range seeds and frame rates (CLI and Python API alike
 files named like audio in ``qpg inspect``, and the warnings for overlapping TextGrid intervals,
 gentle words without numeric times and takes whose audio and BVH lengths differ; and issue 23's
 input cases: FIFOs, devices and folders as inputs (refused unopened, or a bounded wait for a
-pipe's writer), gentle starts that are no numbers.
+pipe's writer), a sparse WAV that declares hours, gentle starts that are no numbers.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -317,6 +318,50 @@ def test_a_corpus_with_a_fifo_among_its_files_is_scanned_without_opening_it(tmp_
         "(named pipe))"
     ) in res.stdout.splitlines()
     assert f"2_scott_0_1_1: {corpus / '2_scott_0_1_1.txt'} is a FIFO (named pipe)" in res.stdout
+
+
+# --- audio headers that declare more than the file holds -----------------------------------------
+
+
+def _wav_header(data_bytes: int) -> bytes:
+    """A 44-byte PCM16 mono 16-kHz WAV header whose data chunk claims ``data_bytes``."""
+    fmt = struct.pack("<IHHIIHH", 16, 1, 1, 16000, 32000, 2, 16)
+    return (
+        b"RIFF"
+        + struct.pack("<I", 36 + data_bytes)
+        + b"WAVEfmt "
+        + fmt
+        + b"data"
+        + struct.pack("<I", data_bytes)
+    )
+
+
+def test_a_sparse_wav_that_declares_hours_is_refused_before_decoding(tmp_path):
+    wav = tmp_path / "huge.wav"
+    wav.write_bytes(_wav_header(2**31))
+    os.truncate(wav, 44 + 2**31)  # sparse: 2 GiB of "samples" that take no room on disk
+    expected = (
+        f"{wav}: declares 18.6 h of audio (1073741824 samples at 16000 Hz), more than the 3 h "
+        "qpg reads"
+    )
+    # decoding it used to allocate 4 GiB: a real process with less memory than that, so the old
+    # behaviour fails quickly instead of filling a shared machine's memory
+    script = (
+        "import resource, sys\n"
+        "resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30))\n"
+        "from qpg_cli.audio import load_audio\n"
+        "from qpg_cli.errors import AudioError\n"
+        "try:\n"
+        "    load_audio(sys.argv[1])\n"
+        "except AudioError as exc:\n"
+        "    sys.exit(f'error: {exc}')\n"
+    )
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    res = subprocess.run(
+        [sys.executable, "-c", script, wav], capture_output=True, text=True, timeout=300, env=env
+    )
+    assert res.returncode == 1 and res.stderr.startswith(f"error: {expected} ("), res.stderr
+    assert_one_error_line(invoke("inspect", wav), expected)  # the header alone says it
 
 
 # --- seeds, frame rates and other numeric options -------------------------------------------------

@@ -7,7 +7,8 @@ quality, which is what ``librosa.resample`` does by default (``res_type="soxr_hq
 dependency of librosa, so nothing extra is installed.
 
 Only one file is decoded per call, so a corpus can be streamed take by take. The speech may come
-through a pipe (``<(sox in.flac -t wav -)``, see :mod:`qpg_cli.inputs`).
+through a pipe (``<(sox in.flac -t wav -)``, see :mod:`qpg_cli.inputs`); the header's length is
+checked against :data:`MAX_AUDIO_SECONDS` and the file's size before any sample is allocated.
 """
 
 from __future__ import annotations
@@ -24,6 +25,16 @@ from .errors import AudioError
 from .inputs import check_input, open_input
 
 _FORMATS_HINT = "give a WAV, FLAC, OGG or MP3 file"
+
+MAX_AUDIO_SECONDS = 3 * 3600.0
+"""Longer audio is refused from its header, before it is decoded: three hours hold a whole lecture
+(BEAT's longest take lasts 10 minutes), and decoding allocates 4 bytes per sample and channel, so
+a damaged or sparse file that declares days would otherwise ask for many GiB."""
+
+MAX_FRAMES_PER_BYTE = 2**14
+"""A header that declares more samples per channel than this per byte of the file lies (a FLAC
+whose sample count was damaged): no codec packs samples that densely (FLAC's constant frames of
+digital silence, the densest, hold under 6000 per byte)."""
 
 
 @dataclass(frozen=True)
@@ -61,6 +72,28 @@ def _check_file(path: Path, *, pipes: bool) -> None:
         raise AudioError("cannot be read: permission denied", path=path)
 
 
+def _check_length(path: Path, *, frames: int, rate: int, size: int | None) -> None:
+    """Refuse a declared length qpg would not decode, before the samples are allocated.
+
+    ``size`` is the file's size in bytes (None for a pipe, whose size is unknown).
+    """
+    if rate > 0 and frames / rate > MAX_AUDIO_SECONDS:
+        raise AudioError(
+            f"declares {frames / rate / 3600:.1f} h of audio ({frames} samples at {rate} Hz), "
+            f"more than the {MAX_AUDIO_SECONDS / 3600:g} h qpg reads",
+            path=path,
+            hint="cut the recording into shorter parts; a file that is not that long has a "
+            "damaged header: re-export it",
+        )
+    if size is not None and frames > size * MAX_FRAMES_PER_BYTE:
+        raise AudioError(
+            f"declares {frames} samples per channel, more than its {size} bytes can hold "
+            "(a damaged header)",
+            path=path,
+            hint="re-export the recording",
+        )
+
+
 def _open_error(path: Path, exc: Exception) -> AudioError:
     # libsndfile says "Format not recognised" for text, images, truncated headers and so on.
     reason = str(exc).rsplit(":", 1)[-1].strip() or type(exc).__name__
@@ -84,7 +117,8 @@ def audio_info(path: str | os.PathLike[str]) -> AudioInfo:
     ------
     AudioError
         When the file is missing, unreadable, not a regular file (a folder, a device, a pipe: the
-        callers read it again) or not audio.
+        callers read it again) or not audio, and when its header declares more than
+        :data:`MAX_AUDIO_SECONDS` or more samples than its size can hold.
     """
     import soundfile as sf
 
@@ -96,6 +130,7 @@ def audio_info(path: str | os.PathLike[str]) -> AudioInfo:
         raise _open_error(path, exc) from None
     frames = int(info.frames)
     rate = int(info.samplerate)
+    _check_length(path, frames=frames, rate=rate, size=path.stat().st_size)
     return AudioInfo(
         format=str(info.format),
         subtype=str(info.subtype),
@@ -154,8 +189,9 @@ def load_audio(path: str | os.PathLike[str], *, sr: int = SAMPLE_RATE) -> np.nda
     ------
     AudioError
         When the file is missing, unreadable, a folder, a device or a socket, a FIFO nothing is
-        written to, not audio, holds no samples, or holds non-finite samples (NaN or infinity in
-        a float file).
+        written to, not audio, longer than :data:`MAX_AUDIO_SECONDS` or claiming more samples
+        than its size can hold (both from the header, before decoding), holds no samples, or
+        holds non-finite samples (NaN or infinity in a float file).
     """
     import soundfile as sf
 
@@ -172,6 +208,7 @@ def load_audio(path: str | os.PathLike[str], *, sr: int = SAMPLE_RATE) -> np.nda
         try:
             with sf.SoundFile(source, closefd=False) as sound:
                 frames, orig_sr = int(sound.frames), int(sound.samplerate)
+                _check_length(path, frames=frames, rate=orig_sr, size=size)
                 data = sound.read(frames, dtype="float32", always_2d=True)
         except (sf.SoundFileError, RuntimeError) as exc:
             raise _open_error(path, exc) from None
