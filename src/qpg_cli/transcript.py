@@ -24,6 +24,7 @@ from pathlib import Path
 
 from .atomic import atomic_text
 from .errors import TranscriptError
+from .inputs import open_input
 
 FORMATS = ("textgrid-long", "textgrid-short", "tsv", "gentle-json", "plain")
 """Values of :attr:`Transcript.format`."""
@@ -113,16 +114,14 @@ class Transcript:
 def _read_text(path: Path) -> str:
     if not path.exists():
         raise TranscriptError("does not exist", path=path, hint="check the transcript file name")
-    if path.is_dir():
-        raise TranscriptError("is a folder, expected a transcript file", path=path)
-    try:
-        # Read at most one byte past the limit: the size a stat reports says nothing for a pipe
-        # (`<(...)`) or a device (/dev/zero would be read until memory runs out), and a file
-        # can grow between a stat and the read.
-        with open(path, "rb") as file:
+    # a folder, a device or a socket is refused unopened; a pipe (`<(...)`) gets a bounded wait
+    with open_input(path, expected="a transcript file", error=TranscriptError) as file:
+        try:
+            # Read at most one byte past the limit: the size a stat reports says nothing for a
+            # pipe, whose writer may never stop, and a file can grow between a stat and the read.
             raw = file.read(MAX_TRANSCRIPT_BYTES + 1)
-    except OSError as exc:
-        raise TranscriptError(f"cannot be read: {exc.strerror}", path=path) from None
+        except OSError as exc:
+            raise TranscriptError(f"cannot be read: {exc.strerror}", path=path) from None
     if len(raw) > MAX_TRANSCRIPT_BYTES:
         raise TranscriptError(
             f"is over {MAX_TRANSCRIPT_BYTES // 2**20} MiB, too large for a transcript",
@@ -394,7 +393,7 @@ def _parse_gentle(text: str, path: Path, warn: Warn) -> list[Word]:
         )
     # (text, start, end) with None times for the words gentle could not align.
     entries: list[tuple[str, float | None, float | None]] = []
-    untimed: list[str] = []  # words whose times are missing or not numbers
+    damaged: dict[int, str] = {}  # entry index: a word whose times are missing or not numbers
     for i, item in enumerate(data["words"]):
         if not isinstance(item, dict):
             raise TranscriptError(f"words[{i}] is not an object", path=path)
@@ -407,28 +406,20 @@ def _parse_gentle(text: str, path: Path, warn: Warn) -> list[Word]:
         if not isinstance(label, str) or not label.strip() or label == "<unk>":
             continue
         start, end = item.get("start"), item.get("end")
-        aligned = case in (None, "success") and start is not None and end is not None
-        if aligned:
-            if not (_is_time(start) and _is_time(end)):
-                raise TranscriptError(
-                    f"words[{i}] ({label!r}): cannot parse start/end {start!r}, {end!r}", path=path
-                )
+        if case in (None, "success") and _is_time(start) and _is_time(end):
             _check_span(float(start), float(end), f"words[{i}] ({label!r})", path)
             entries.append((" ".join(label.split()), float(start), float(end)))
-        else:
-            # gentle gives an unaligned word no times at all; a success without both, or times
-            # that are no numbers, are a damaged file: say so, rather than fill them in silently
-            if case in (None, "success") or any(
-                v is not None and not _is_time(v) for v in (start, end)
-            ):
-                untimed.append(f"words[{i}] ({label!r}): start {start!r}, end {end!r}")
-            entries.append((" ".join(label.split()), None, None))
-    if untimed:
-        warn(
-            f"{path}: {len(untimed)} word(s) have no numeric start and end, so they are timed "
-            f"from their neighbours or dropped (first: {untimed[0]})"
-        )
+            continue
+        # gentle gives an unaligned word no times at all; a success without both, or times that
+        # are no numbers ("abc", true), are a damaged file: say so, and place the word as gentle's
+        # unaligned ones, rather than refuse the file or fill the times in silently
+        if case in (None, "success") or any(
+            v is not None and not _is_time(v) for v in (start, end)
+        ):
+            damaged[len(entries)] = f"words[{i}] ({label!r}): start {start!r}, end {end!r}"
+        entries.append((" ".join(label.split()), None, None))
     words: list[Word] = []
+    left_out: list[int] = []  # unaligned words before the first or after the last aligned one
     i = 0
     while i < len(entries):
         label, start, end = entries[i]
@@ -450,7 +441,23 @@ def _parse_gentle(text: str, path: Path, warn: Warn) -> list[Word]:
                 s = gap_start + (k - i) * step
                 e = gap_end if k == j - 1 else gap_start + (k - i + 1) * step
                 words.append(Word(s, e, entries[k][0]))
+        else:
+            left_out.extend(range(i, j))
         i = j
+    if damaged:
+        dropped = sum(k in damaged for k in left_out)
+        fate = "so they are timed from their neighbours"
+        if dropped == len(damaged):
+            fate = "so they are left out: no timed word lies both before and after them"
+        elif dropped:
+            fate += (
+                f", except {dropped} before the first or after the last timed word, which "
+                f"{'is' if dropped == 1 else 'are'} left out"
+            )
+        warn(
+            f"{path}: {len(damaged)} word(s) have no numeric start and end, {fate} "
+            f"(first: {next(iter(damaged.values()))})"
+        )
     return words
 
 
@@ -521,7 +528,8 @@ def read_transcript(path: str | os.PathLike[str], *, warn: Warn | None = None) -
         line, an optional header line), gentle's JSON output, or plain text.
     warn : callable, optional
         Receives one line per doubtful but usable content: TextGrid intervals that overlap,
-        gentle words without numeric times. Default: a warning on the ``qpg`` logger.
+        gentle words without numeric times (``null``, ``"abc"``, ``true``). Default: a warning
+        on the ``qpg`` logger.
 
     Returns
     -------
@@ -534,18 +542,22 @@ def read_transcript(path: str | os.PathLike[str], *, warn: Warn | None = None) -
     not align (``not-found-in-audio``) takes the span from the previous aligned word's end to the
     next aligned word's start, as QPGesture's preprocessing does; a run of several such words
     shares that gap in equal parts, and unaligned words before the
-    first or after the last aligned word are dropped (as in the reference). The text is the
+    first or after the last aligned word are dropped (as in the reference). A word whose times
+    are missing or not numbers (``"start": "abc"``) is placed the same way, with a warning that
+    names the file, the first such word and how many were dropped. The text is the
     transcript's spelling (``word``), ``alignedWord`` only when that is missing. Entries marked
     ``not-found-in-transcript`` are not part of the text and are skipped.
 
     Raises
     ------
     TranscriptError
-        When the file is missing or unreadable, a TextGrid has no ``words`` tier (the message
-        names the tiers found), a time cannot be parsed, is negative, or a word ends before it
-        starts, or the file is another BEAT annotation (facial JSON, semantic table); when a
-        word is longer than :data:`MAX_WORD_CHARS` or the file larger than
-        :data:`MAX_TRANSCRIPT_BYTES` (not a transcript), or JSON is nested too deeply.
+        When the file is missing or unreadable, a folder, a device or a socket, or a FIFO that
+        nothing is written to (:mod:`qpg_cli.inputs`), a TextGrid has no ``words`` tier (the
+        message names the tiers found), a TextGrid's or a table's time cannot be parsed, a time
+        is negative, or a word ends before it starts, or the file is another BEAT annotation
+        (facial JSON, semantic table); when a word is longer than :data:`MAX_WORD_CHARS` or the
+        file larger than :data:`MAX_TRANSCRIPT_BYTES` (not a transcript), or JSON is nested too
+        deeply.
     """
     if warn is None:
         warn = logging.getLogger("qpg").warning

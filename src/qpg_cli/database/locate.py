@@ -10,6 +10,7 @@ from pathlib import Path
 import h5py
 
 from ..errors import DatabaseError
+from ..inputs import check_input
 from .reader import GestureDatabase
 from .validate import _Validator
 
@@ -39,6 +40,7 @@ def locate_database(db: str | os.PathLike[str] | None = None) -> Path:
                 f"several databases in ./db/ ({names})", hint="choose one with --db or QPG_DB"
             )
         path = found[0]
+    check_input(path, expected="a database file", error=DatabaseError)  # a FIFO, a folder, ...
     if not path.is_file():
         raise DatabaseError("database file not found", path=path, hint="check --db or QPG_DB")
     return path
@@ -77,6 +79,7 @@ def open_database(
         For a missing, truncated or foreign file, or one of another schema version (both named).
     """
     path = Path(path)
+    check_input(path, expected="a database file", error=DatabaseError)  # never opened: no hang
     if not path.is_file():
         raise DatabaseError("database file not found", path=path)
     _check_file(path)
