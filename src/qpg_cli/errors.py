@@ -57,6 +57,14 @@ class TranscriptError(InputError):
     """A transcript cannot be parsed."""
 
 
+class SmplxModelError(InputError):
+    """The SMPL-X body model file (``--smplx-model``) is missing or cannot be used."""
+
+
+class Beat2Error(InputError):
+    """A BEAT2 (SMPL-X) motion npz is malformed or lacks what is needed."""
+
+
 class CorpusError(QpgError):
     """A corpus folder holds no usable takes, or its split cannot be made."""
 
