@@ -723,3 +723,52 @@ def serve(
         echo=lambda line: click.echo(line, err=True),
         log_level="debug" if log.level <= logging.DEBUG else "info",
     )
+
+
+@main.command()
+@click.argument("source", type=click.Path(path_type=Path))
+@click.option(
+    "-o",
+    "--out",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="Output: .bvh (from a BEAT2 npz) or .npz (from such a BVH).",
+)
+@click.option(
+    "--smplx-model",
+    type=click.Path(path_type=Path),
+    help="SMPL-X model file SMPLX_NEUTRAL_2020.npz (the bone lengths; needed from an npz).",
+)
+@click.option(
+    "--betas",
+    "betas_from",
+    type=click.Path(path_type=Path),
+    help="Use the body shape of this BEAT2 npz [npz -> BVH: the take's; BVH -> npz: zeros].",
+)
+@click.option(
+    "--neutral-shape", is_flag=True, help="Use the mean body shape, as the GENEA converter does."
+)
+def convert(
+    source: Path, out: Path, smplx_model: Path | None, betas_from: Path | None, neutral_shape: bool
+) -> None:
+    """Convert a BEAT2 motion npz (SMPL-X) to BVH, or such a BVH back to a BEAT2 npz.
+
+    The BVH has a zero-rotation root above the pelvis, centimetres and ZXY Euler angles at
+    30 fps (the GENEA Leaderboard converter's conventions); see docs/beat2.md.
+    """
+    from .atomic import check_writable
+    from .outputs import check_outputs
+    from .smplx.convert import convert_motion, output_kind
+
+    output_kind(out)
+    check_outputs(
+        {"-o": out}, {"SOURCE": source, "--smplx-model": smplx_model, "--betas": betas_from}
+    )
+    check_writable(out)
+    report = convert_motion(
+        source, out, smplx_model=smplx_model, betas_from=betas_from, neutral_shape=neutral_shape
+    )
+    click.echo(
+        f"wrote {report.out}: {report.frames} frames at {report.fps:g} fps "
+        f"({report.duration:.3f} s), {report.shape}"
+    )
