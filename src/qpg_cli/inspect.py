@@ -210,6 +210,8 @@ def _kind(path: Path) -> str:
         raise InputError(f"cannot be read: {exc.strerror}", path=path) from None
     if head.lstrip(b"\xef\xbb\xbf \t\r\n").upper().startswith(b"HIERARCHY"):
         return "bvh"
+    if head.startswith(b"PK\x03\x04"):  # a zip: an npz, read as BEAT2 motion
+        return "npz"
     try:
         audio_info(path)
     except QpgError:
@@ -230,6 +232,13 @@ def _kind(path: Path) -> str:
 
 
 def _inspect_folder(root: Path, out: _Report) -> None:
+    from .corpus_beat2 import is_beat2_root
+
+    if is_beat2_root(root):
+        from .inspect_beat2 import inspect_beat2_folder
+
+        inspect_beat2_folder(root, add=out.add, warning=out.warning)
+        return
     takes = scan_takes(root, warn=out.warning)
     complete = [t for t in takes if t.complete]
     with_text = sum(t.transcript is not None for t in takes)
@@ -341,6 +350,10 @@ def inspect_paths(
             kind = _kind(path)
             if kind == "bvh":
                 _inspect_bvh(path, out)
+            elif kind == "npz":
+                from .inspect_beat2 import inspect_beat2_file
+
+                inspect_beat2_file(path, add=out.add)
             elif kind == "audio":
                 _inspect_audio(path, out)
             else:

@@ -94,8 +94,9 @@ def _fail(path: Path, message: str, hint: str | None = None) -> Beat2Error:
     return Beat2Error(message, path=path, hint=hint)
 
 
-def _float_array(reader: NpzReader, key: str, shape: tuple[int | None, ...]) -> np.ndarray:
-    """Array ``key`` checked for a floating dtype, the shape (None: any size) and finite values."""
+def _check_float(reader: NpzReader, key: str, shape: tuple[int | None, ...]) -> tuple[int, ...]:
+    """The header of array ``key``, checked for a floating dtype and the shape (None: any
+    size)."""
     got, dtype = reader.header(key)
     want = "(" + ", ".join("T" if s is None else str(s) for s in shape) + ")"
     if len(got) != len(shape) or any(
@@ -104,6 +105,11 @@ def _float_array(reader: NpzReader, key: str, shape: tuple[int | None, ...]) -> 
         raise _fail(reader.path, f"{key} has shape {got}, expected {want}")
     if dtype.kind != "f":
         raise _fail(reader.path, f"{key} is {dtype}, expected floating point numbers")
+    return got
+
+
+def _finite(reader: NpzReader, key: str) -> np.ndarray:
+    """Array ``key``, checked for finite values."""
     a = reader.array(key)
     if not np.all(np.isfinite(a)):
         bad = np.argwhere(~np.isfinite(a))[0]
@@ -112,14 +118,65 @@ def _float_array(reader: NpzReader, key: str, shape: tuple[int | None, ...]) -> 
     return a
 
 
-def _string(reader: NpzReader, key: str) -> str | None:
+def _check_string(reader: NpzReader, key: str) -> bool:
+    """Whether the file has string ``key``; an error when it is not one string."""
     if key not in reader.keys:
-        return None
+        return False
     shape, dtype = reader.header(key)
     if dtype.kind not in "US" or shape != ():
         raise _fail(reader.path, f"{key} is {dtype} of shape {shape}, expected one string")
+    return True
+
+
+def _string(reader: NpzReader, key: str) -> str:
     value = reader.array(key)[()]
     return value.decode("utf-8", "replace") if isinstance(value, bytes) else str(value)
+
+
+def _check_layout(reader: NpzReader) -> int:
+    """Every check that needs no motion data (keys, shapes, dtypes, the frame rate); the number
+    of frames."""
+    path = reader.path
+    missing = [k for k in _REQUIRED if k not in reader.keys]
+    if missing:
+        found = ", ".join(sorted(reader.keys)) or "nothing"
+        raise _fail(
+            path, f"lacks {', '.join(missing)} (it holds {found}), so it is not a BEAT2 motion file"
+        )
+    shape, dtype = reader.header("mocap_frame_rate")
+    if shape not in ((), (1,)) or dtype.kind not in "iuf":
+        raise _fail(path, f"mocap_frame_rate is {dtype} of shape {shape}, expected one number")
+    rate = reader.array("mocap_frame_rate").reshape(-1)[0]
+    if not (np.isfinite(rate) and fps_round(float(rate)) == BEAT2_FPS):
+        raise _fail(
+            path,
+            f"is at {float(rate):g} fps; BEAT2 motion is {BEAT2_FPS} fps",
+            hint="resample it to 30 fps first",
+        )
+    frames = _check_float(reader, "poses", (None, POSE_SIZE))[0]
+    if frames == 0:
+        raise _fail(path, "has no motion frame (poses is empty)")
+    _check_float(reader, "trans", (frames, 3))
+    if _check_float(reader, "betas", (None,))[0] == 0:
+        raise _fail(path, "betas is empty, expected the body shape (300 numbers)")
+    if "expressions" in reader.keys:
+        _check_float(reader, "expressions", (frames, None))
+    for key in ("model", "gender"):
+        _check_string(reader, key)
+    return frames
+
+
+def beat2_frames(path: str | os.PathLike[str]) -> int:
+    """The number of frames of a BEAT2 motion file, from its headers: every check of
+    :func:`read_beat2_npz` but the finite values, without reading the motion (fast).
+
+    Raises
+    ------
+    Beat2Error
+        As :func:`read_beat2_npz`.
+    """
+    with NpzReader(path, error=Beat2Error, what=_WHAT) as reader:
+        return _check_layout(reader)
 
 
 def read_beat2_npz(path: str | os.PathLike[str]) -> Beat2Motion:
@@ -143,43 +200,19 @@ def read_beat2_npz(path: str | os.PathLike[str]) -> Beat2Motion:
     """
     path = Path(path)
     with NpzReader(path, error=Beat2Error, what=_WHAT) as reader:
-        missing = [k for k in _REQUIRED if k not in reader.keys]
-        if missing:
-            found = ", ".join(sorted(reader.keys)) or "nothing"
-            raise _fail(
-                path,
-                f"lacks {', '.join(missing)} (it holds {found}), so it is not a BEAT2 motion file",
-            )
-        shape, dtype = reader.header("mocap_frame_rate")
-        if shape not in ((), (1,)) or dtype.kind not in "iuf":
-            raise _fail(path, f"mocap_frame_rate is {dtype} of shape {shape}, expected one number")
-        rate = reader.array("mocap_frame_rate").reshape(-1)[0]
-        if not (np.isfinite(rate) and fps_round(float(rate)) == BEAT2_FPS):
-            raise _fail(
-                path,
-                f"is at {float(rate):g} fps; BEAT2 motion is {BEAT2_FPS} fps",
-                hint="resample it to 30 fps first",
-            )
-        poses = _float_array(reader, "poses", (None, POSE_SIZE))
-        frames = poses.shape[0]
-        if frames == 0:
-            raise _fail(path, "has no motion frame (poses is empty)")
-        trans = _float_array(reader, "trans", (frames, 3))
-        betas = _float_array(reader, "betas", (None,))
-        if betas.size == 0:
-            raise _fail(path, "betas is empty, expected the body shape (300 numbers)")
-        expressions = None
-        if "expressions" in reader.keys:
-            expressions = _float_array(reader, "expressions", (frames, None))
-        model = _string(reader, "model")
-        gender = _string(reader, "gender")
+        _check_layout(reader)
+        poses, trans, betas = (_finite(reader, k) for k in ("poses", "trans", "betas"))
+        has = reader.keys
+        expressions = _finite(reader, "expressions") if "expressions" in has else None
+        model = _string(reader, "model") if "model" in has else MODEL_NAME
+        gender = _string(reader, "gender") if "gender" in has else GENDER
     return Beat2Motion(
         poses=poses.astype(np.float32, copy=False),
         trans=trans.astype(np.float64, copy=False),
         betas=betas.astype(np.float32, copy=False),
         expressions=None if expressions is None else expressions.astype(np.float64, copy=False),
-        model=MODEL_NAME if model is None else model,
-        gender=GENDER if gender is None else gender,
+        model=model,
+        gender=gender,
     )
 
 
