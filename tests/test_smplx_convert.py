@@ -174,6 +174,7 @@ def test_a_rotated_root_is_folded_into_the_pelvis(model_path, rng):
     values[:, 3:6] = [25.0, -10.0, 40.0]  # root Z, X, Y
     turned = motion.with_values(values)
     out = bvh_to_beat2(turned)
+    assert out.betas.shape == (300,) and not out.betas.any()  # no --betas: the mean shape
     pelvis_world = joint_positions(turned, joints=("pelvis",), hip_centric=False)[:, 0] / 100
     np.testing.assert_allclose(out.trans + model.rest_joints()[0], pelvis_world, atol=1e-6)
     root = Rotation.from_euler("ZXY", [25.0, -10.0, 40.0], degrees=True).as_matrix()

@@ -33,7 +33,7 @@ from ..errors import BvhError, InputError, OutputError
 from ..features import joint_positions, local_rotations, motion_fps, resample_rotations
 from ..inertialize import continuous_euler, quat_exp, quat_from_matrix, quat_log, quat_to_matrix
 from ..rotations import matrix_to_euler
-from .beat2_npz import BEAT2_FPS, Beat2Motion, read_beat2_npz, write_beat2_npz
+from .beat2_npz import BEAT2_FPS, BETAS_SIZE, Beat2Motion, read_beat2_npz, write_beat2_npz
 from .joints import FACE_JOINTS, JOINT_NAMES, NUM_JOINTS, PARENTS, depth_first_order
 from .model import load_smplx_model
 from .npzfile import file_kind
@@ -182,7 +182,7 @@ def bvh_to_beat2(
     return Beat2Motion(
         poses=poses.astype(np.float32),
         trans=trans.astype(np.float64),
-        betas=np.zeros(0, np.float32) if betas is None else np.asarray(betas, np.float32),
+        betas=np.zeros(BETAS_SIZE, np.float32) if betas is None else np.asarray(betas, np.float32),
     )
 
 
