@@ -14,7 +14,7 @@ from click.testing import CliRunner
 from qpg_cli.cli import main
 from qpg_cli.corpus_beat2 import is_beat2_root, scan_beat2, split_counts
 from qpg_cli.errors import Beat2Error, CorpusError
-from qpg_cli.inspect import inspect_paths
+from qpg_cli.inspection import inspect_paths
 from qpg_cli.smplx.beat2_npz import beat2_frames
 from smplx_helpers import random_take, write_take
 

@@ -9,8 +9,9 @@ import pytest
 import soundfile as sf
 
 from qpg_cli.bvh import BvhMotion, Joint, Skeleton, read_bvh, write_bvh
+from qpg_cli.bvh_header import bvh_summary
 from qpg_cli.errors import InputError
-from qpg_cli.inspect import bvh_summary, channel_summary, inspect_paths
+from qpg_cli.inspection import channel_summary, inspect_paths
 
 _ROT = ("Xrotation", "Yrotation", "Zrotation")
 SKELETON = Skeleton(

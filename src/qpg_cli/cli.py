@@ -102,7 +102,7 @@ def main(ctx: click.Context, verbose: int, debug: bool) -> None:
 @click.argument("paths", nargs=-1, required=True, type=click.Path(path_type=Path))
 def inspect(paths: tuple[Path, ...]) -> None:
     """Report what is in BVH, audio and transcript files or corpus folders."""
-    from .inspect import inspect_paths
+    from .inspection import inspect_paths
 
     for line in inspect_paths(list(paths), warn=lambda m: log.warning(m)):
         click.echo(line)

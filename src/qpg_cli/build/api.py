@@ -19,6 +19,7 @@ from pathlib import Path
 import torch
 
 from ..atomic import check_writable, make_folders
+from ..bvh_header import bvh_summary
 from ..constants import (
     AUDIO_TOKENS,
     DEFAULT_DEVICE,
@@ -32,7 +33,6 @@ from ..constants import (
 )
 from ..corpus import Take, corpus_fingerprint, discover_takes, split_takes
 from ..errors import CorpusError, InputError, QpgError, check_seed
-from ..inspect import bvh_summary
 from ..models.training import deterministic_cuda, torch_threads
 from ..outputs import check_outputs
 from ..text import MODEL_NAME

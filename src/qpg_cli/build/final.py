@@ -20,6 +20,7 @@ import numpy as np
 from .. import __version__
 from ..atomic import atomic_path
 from ..bvh import BvhMotion, Skeleton, format_hierarchy, read_bvh
+from ..bvh_header import bvh_summary
 from ..constants import CODES_PER_STEP, FEATURE_FPS, FRAMES_PER_CODE
 from ..corpus import Take
 from ..database import SCHEMA_VERSION, open_database
@@ -32,7 +33,6 @@ from ..features import (
     resample_rotations,
 )
 from ..inertialize import continuous_euler, euler_quaternions, pose_keys
-from ..inspect import bvh_summary
 from ..rotations import EULER_ORDERS, euler_to_matrix, matrix_to_euler
 from ..search import SymbolIndex, candidate_windows
 from ..tokens.windows import windows_pack

@@ -1,8 +1,9 @@
 """``qpg inspect``: say what a BVH, audio or transcript file, or a corpus folder, holds.
 
 Everything is recognised by content. Single files are read fully (a BVH through
-:func:`qpg_cli.bvh.read_bvh`); a folder scan is kept fast by reading only BVH headers and counting
-motion lines (:func:`bvh_summary`) and audio headers (:func:`qpg_cli.audio.audio_info`).
+:func:`qpg_cli.bvh.read_bvh`); a folder scan is kept fast by reading only BVH headers and
+counting motion lines (:func:`qpg_cli.bvh_header.bvh_summary`) and audio headers
+(:func:`qpg_cli.audio.audio_info`).
 """
 
 from __future__ import annotations
@@ -10,16 +11,16 @@ from __future__ import annotations
 import os
 from collections import Counter
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
 from pathlib import Path
 
-from .audio import SAMPLE_RATE, audio_info
-from .bvh import Skeleton, parse_hierarchy, read_bvh
-from .constants import DEFAULT_SPLIT_RULE, SPLITS
-from .corpus import LENGTH_TOLERANCE_S, scan_takes, split_takes
-from .errors import BvhError, InputError, QpgError
-from .inputs import check_input
-from .transcript import read_transcript
+from ..audio import SAMPLE_RATE, audio_info
+from ..bvh import Skeleton, read_bvh
+from ..bvh_header import bvh_summary
+from ..constants import DEFAULT_SPLIT_RULE, SPLITS
+from ..corpus import LENGTH_TOLERANCE_S, scan_takes, split_takes
+from ..errors import InputError, QpgError
+from ..inputs import check_input
+from ..transcript import read_transcript
 
 Warn = Callable[[str], None]
 
@@ -29,77 +30,6 @@ AUDIO_SUFFIXES = frozenset(
     (".wav", ".wave", ".flac", ".mp3", ".ogg", ".oga", ".opus", ".aif", ".aiff", ".aifc", ".au")
 )
 """Names that claim audio: such a file that does not decode is an audio error, not a transcript."""
-
-
-@dataclass(frozen=True)
-class BvhSummary:
-    """What a BVH file holds, without parsing its motion numbers.
-
-    Attributes
-    ----------
-    skeleton : Skeleton
-    frame_time : float
-        Seconds per frame (``Frame Time:``).
-    frames : int
-        Number of non-blank motion lines (the real frame count).
-    header_frames : int
-        The ``Frames:`` header value, which may disagree with ``frames``.
-    """
-
-    skeleton: Skeleton
-    frame_time: float
-    frames: int
-    header_frames: int
-
-    @property
-    def duration(self) -> float:
-        """``frames * frame_time`` in seconds."""
-        return self.frames * self.frame_time
-
-
-def bvh_summary(path: str | os.PathLike[str]) -> BvhSummary:
-    """Read a BVH header and count its motion lines (numbers are not parsed: fast on big files).
-
-    Raises
-    ------
-    BvhError
-        When the file is unreadable, or its header is malformed.
-    """
-    path = Path(path)
-    try:
-        with open(path, "rb") as fh:
-            header: list[str] = []
-            for raw in fh:
-                line = raw.decode("utf-8")
-                if line.strip().upper() == "MOTION":
-                    break
-                header.append(line)
-            else:
-                if not header or not header[0].strip().upper().startswith("HIERARCHY"):
-                    raise BvhError("does not start with HIERARCHY, so it is not a BVH", path=path)
-                raise BvhError("has no MOTION section (truncated?)", path=path)
-            if not header or not header[0].strip().upper().startswith("HIERARCHY"):
-                raise BvhError("does not start with HIERARCHY, so it is not a BVH", path=path)
-            skeleton = parse_hierarchy(header, source=str(path))
-            fields: dict[str, str] = {}
-            for key in ("frames", "frame time"):
-                name, _, value = fh.readline().decode("utf-8").partition(":")
-                if name.strip().lower() != key:
-                    raise BvhError(f"expected '{key.title()}:' after MOTION", path=path)
-                fields[key] = value.strip()
-            frames = sum(1 for raw in fh if raw.strip())
-    except UnicodeDecodeError:
-        raise BvhError("is not a text file, so not a BVH file", path=path) from None
-    except OSError as exc:
-        raise BvhError(f"cannot be read: {exc.strerror}", path=path) from None
-    try:
-        header_frames = int(float(fields["frames"]))
-        frame_time = float(fields["frame time"])
-    except ValueError:
-        raise BvhError("Frames or Frame Time is not a number", path=path) from None
-    if not frame_time > 0:
-        raise BvhError(f"Frame Time must be positive, found {frame_time}", path=path)
-    return BvhSummary(skeleton, frame_time, frames, header_frames)
 
 
 def channel_summary(skeleton: Skeleton) -> str:
@@ -233,10 +163,10 @@ def _kind(path: Path) -> str:
 
 
 def _inspect_folder(root: Path, out: _Report) -> None:
-    from .corpus_beat2 import is_beat2_root
+    from ..corpus_beat2 import is_beat2_root
 
     if is_beat2_root(root):
-        from .inspect_beat2 import inspect_beat2_folder
+        from .beat2 import inspect_beat2_folder
 
         inspect_beat2_folder(root, add=out.add, warning=out.warning)
         return
@@ -361,7 +291,7 @@ def inspect_paths(
             if kind == "bvh":
                 _inspect_bvh(path, out)
             elif kind == "npz":
-                from .inspect_beat2 import inspect_beat2_file
+                from .beat2 import inspect_beat2_file
 
                 inspect_beat2_file(path, add=out.add)
             elif kind == "audio":

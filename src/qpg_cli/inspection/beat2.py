@@ -11,14 +11,14 @@ from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
-from .audio import audio_info
-from .constants import SPLITS
-from .corpus import LENGTH_TOLERANCE_S
-from .corpus_beat2 import SPLIT_FILE, scan_beat2, split_counts
-from .errors import QpgError
-from .inspect import _listed, _plural
-from .smplx.beat2_npz import BEAT2_FPS, beat2_frames, read_beat2_npz
-from .smplx.joints import NUM_JOINTS
+from ..audio import audio_info
+from ..constants import SPLITS
+from ..corpus import LENGTH_TOLERANCE_S
+from ..corpus_beat2 import SPLIT_FILE, scan_beat2, split_counts
+from ..errors import QpgError
+from ..smplx.beat2_npz import BEAT2_FPS, beat2_frames, read_beat2_npz
+from ..smplx.joints import NUM_JOINTS
+from .paths import _listed, _plural
 
 Report = Callable[[str], None]
 
