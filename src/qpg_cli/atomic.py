@@ -166,12 +166,18 @@ def _write_errno(exc: BaseException, tmp: Path) -> int | None:
     limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
     if limit != resource.RLIM_INFINITY and size >= limit:
         return errno.EFBIG
+    free = free_space(tmp.parent)
+    return errno.ENOSPC if free is not None and free < 1 << 20 else None
+
+
+def free_space(folder: str | os.PathLike[str]) -> int | None:
+    """Bytes this process may still write on the file system of ``folder`` (root may use the
+    blocks reserved for it); None when the system does not say."""
     try:
-        fs = os.statvfs(tmp.parent)
+        fs = os.statvfs(folder)
     except OSError:
         return None
-    free = (fs.f_bfree if os.geteuid() == 0 else fs.f_bavail) * fs.f_frsize
-    return errno.ENOSPC if free < 1 << 20 else None
+    return (fs.f_bfree if os.geteuid() == 0 else fs.f_bavail) * fs.f_frsize
 
 
 def _write_failed(path: Path, code: int) -> OutputError:
@@ -181,6 +187,24 @@ def _write_failed(path: Path, code: int) -> OutputError:
         path=path,
         hint=_WRITE_HINTS.get(code),
     )
+
+
+def write_error(
+    exc: BaseException,
+    *,
+    path: str | os.PathLike[str],
+    written: str | os.PathLike[str] | None = None,
+) -> OutputError | None:
+    """The :class:`OutputError` of ``exc`` when it is a failed write of ``path`` (full disk,
+    file size limit, ...), as :func:`atomic_path` raises it; None for any other error.
+
+    ``written`` is the file the write went to (default ``path``): when ``exc`` hides its errno,
+    its size is compared with the file size limit.
+    """
+    if not isinstance(exc, Exception) or isinstance(exc, QpgError):
+        return None
+    code = _write_errno(exc, Path(written if written is not None else path))
+    return None if code is None else _write_failed(Path(path), code)
 
 
 @contextlib.contextmanager
@@ -212,13 +236,11 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
                 f"could not be renamed into place: {exc.strerror}", path=path
             ) from None
     except BaseException as exc:
-        code = None
-        if isinstance(exc, Exception) and not isinstance(exc, QpgError):
-            code = _write_errno(exc, tmp_path)
+        error = write_error(exc, path=path, written=tmp_path)
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
-        if code is not None:
-            raise _write_failed(path, code) from None
+        if error is not None:
+            raise error from None
         raise
 
 
