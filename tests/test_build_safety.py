@@ -2,7 +2,8 @@
 
 A build that fails before any stage finished leaves nothing; a second build of the same database
 is refused while the first runs; a build killed (SIGKILL) or interrupted (SIGINT) after a stage
-finished, or inside a training, resumes to the very bytes of an uninterrupted build.
+finished, or inside a training, resumes to the very bytes of an uninterrupted build; so does one
+whose write of a scratch file, a checkpoint or the database met the file size limit.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import os
+import resource
 import shutil
 import signal
 import subprocess
@@ -21,6 +23,7 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
+from qpg_cli.build import api as build_api
 from qpg_cli.build import build_database
 from qpg_cli.build import stages as build_stages
 from qpg_cli.cli import main
@@ -368,3 +371,106 @@ def test_a_build_killed_inside_the_vqvae_training_resumes_to_the_same_bytes(
     assert "vq-vae   continues its training after epoch" in resumed.stderr
     assert out.read_bytes() == reference_long
     assert _leftovers(tmp_path, out) == ["log"]
+
+
+# A write that meets the file size limit (ulimit -f) ---------------------------------------------
+# The small corpus's files: features.h5 0.8 MB, the VQ-VAE's checkpoint 2.0 MB, the phase
+# autoencoder's 4.4 MB, the database 2.1 MB (HDF5 2.0).
+
+
+def _size_limit(limit: int):
+    def preexec() -> None:
+        # a write past the limit then fails with EFBIG instead of killing the process (Python
+        # ignores SIGXFSZ anyway; the feature workers inherit both)
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    return preexec
+
+
+def _build(corpus: Path, out: Path, *extra: str, limit: int | None = None):
+    return subprocess.run(
+        _command(corpus, out, *SETTINGS, *extra),
+        capture_output=True,
+        text=True,
+        timeout=WAIT,
+        preexec_fn=None if limit is None else _size_limit(limit),
+    )
+
+
+def _refused_for_the_limit(res: subprocess.CompletedProcess, out: Path, kept: str) -> str:
+    """The one error line of a build stopped by the size limit (no traceback, no crash of HDF5's
+    freed objects), saying what ``--resume`` keeps."""
+    assert res.returncode == 2, res.stderr
+    assert "Traceback" not in res.stderr and "Exception ignored" not in res.stderr, res.stderr
+    error = _error_line(res.stderr)
+    assert error.startswith(f"error: {out}: could not be written: File too large (EFBIG); ")
+    assert "(the file size limit (ulimit -f) is below the output's size: raise it; " in error
+    assert error.endswith(f"{kept})")
+    return error
+
+
+@pytest.mark.parametrize(
+    ("limit", "kept", "files"),
+    [
+        (400_000, "no stage had finished: --resume has nothing to continue", None),
+        (
+            1_500_000,
+            "keeps the finished stage features: the same command with --resume continues",
+            ["config.json", "features.h5"],
+        ),
+    ],
+    ids=["features", "vqvae-checkpoint"],
+)
+def test_a_scratch_write_past_the_file_size_limit_is_one_line_and_resumes(
+    tmp_path, small_corpus, reference, limit, kept, files
+):
+    """The features stage's file, then the VQ-VAE's first checkpoint, outgrow the limit: one line
+    (naming the database, as any output's failed write does), no temporary left, and the
+    finished stages kept; --resume without the limit ends with the uninterrupted build's bytes."""
+    out = tmp_path / "db.h5"
+    error = _refused_for_the_limit(_build(small_corpus, out, limit=limit), out, kept)
+    assert "nothing was left behind" in error and not out.exists()
+    scratch = out.with_name("db.h5.partial")
+    if files is None:
+        assert _leftovers(tmp_path, out) == []
+        return
+    assert f"{scratch} {kept}" in error
+    assert _leftovers(tmp_path, out) == ["db.h5.partial"]  # the lock is gone
+    assert sorted(p.name for p in scratch.iterdir()) == files  # no .tmp, no half stage
+    res = _build(small_corpus, out, "--resume")
+    assert res.returncode == 0, res.stderr
+    assert "features reused from the unfinished build" in res.stderr
+    assert out.read_bytes() == reference
+    assert _leftovers(tmp_path, out) == []
+
+
+def test_a_database_past_the_file_size_limit_is_one_line_and_the_old_one_survives(
+    tmp_path, small_corpus, reference, monkeypatch
+):
+    """Every stage finished (as a Ctrl-C just before the final write leaves them), an older
+    database in place: the final write outgrows the limit, the old file is unchanged, every
+    stage kept, and --resume without the limit writes only the database."""
+    out = tmp_path / "db.h5"
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(build_api, "write_final", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        build_database(small_corpus, out=out, preset="tiny", epochs=1, progress=False)
+    monkeypatch.undo()
+    out.write_bytes(b"the previous database")
+    scratch = out.with_name("db.h5.partial")
+    stages = "features, vqvae, phase, audio, text"
+    kept = f"{scratch} keeps the finished stages {stages}: the same command with --resume continues"
+    res = _build(small_corpus, out, "--resume", limit=1_500_000)
+    error = _refused_for_the_limit(res, out, kept)
+    assert "the previous file is unchanged" in error
+    assert out.read_bytes() == b"the previous database"
+    assert _leftovers(tmp_path, out) == ["db.h5.partial"]  # no temporary of the database
+    res = _build(small_corpus, out, "--resume")
+    assert res.returncode == 0, res.stderr
+    assert res.stderr.count("reused from the unfinished build") == 5
+    assert out.read_bytes() == reference
+    assert _leftovers(tmp_path, out) == []

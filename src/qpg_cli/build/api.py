@@ -3,8 +3,10 @@
 The build works in the scratch folder ``<db>.partial`` (:mod:`.scratch`), runs the stages
 (:mod:`.stages`) and writes the final file fresh (:mod:`.final`). A build that fails before any
 stage finished removes its scratch folder; otherwise the error says what it kept for
-``--resume``. A Ctrl-C stops it at the next safe point (:mod:`.interrupt`). With
-``models_from`` the models of another database are reused (:mod:`.source`).
+``--resume``. A write that fails (full disk, file size limit), of a scratch file, a checkpoint or
+the database, is the one error line of any output (:func:`~qpg_cli.atomic.write_error`). A
+Ctrl-C stops it at the next safe point (:mod:`.interrupt`). With ``models_from`` the models of
+another database are reused (:mod:`.source`).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from pathlib import Path
 
 import torch
 
-from ..atomic import check_writable
+from ..atomic import check_writable, write_error
 from ..constants import (
     AUDIO_TOKENS,
     DEFAULT_DEVICE,
@@ -31,7 +33,7 @@ from ..constants import (
     SPLITS,
 )
 from ..corpus import Take, corpus_fingerprint, discover_takes, split_takes
-from ..errors import CorpusError, InputError, QpgError, check_seed
+from ..errors import CorpusError, InputError, OutputError, QpgError, check_seed
 from ..inspect import bvh_summary
 from ..models.training import deterministic_cuda, torch_threads
 from ..outputs import check_outputs
@@ -280,7 +282,15 @@ def _build(
         deferred_interrupt() as stop,
     ):
         # the device too: a resumed training must continue on the kind it started on
-        scratch = Scratch(out_path, {**config, "device": device}, resume=resume)  # or refuses
+        try:
+            scratch = Scratch(out_path, {**config, "device": device}, resume=resume)  # or refuses
+        except Exception as exc:  # it removed what it made
+            partial = out_path.with_name(out_path.name + ".partial")
+            error = write_error(exc, path=out_path, written=partial)
+            if error is None:
+                raise
+            raise error from None
+        stop.checks.append(scratch.check_writes)
         try:
             run_stages(
                 StageContext(
@@ -301,13 +311,38 @@ def _build(
             stop.check()
             write_final(scratch, out_path, ordered, config, warn=warn)
         except BaseException as exc:
-            kept = scratch.abort(interrupted=isinstance(exc, KeyboardInterrupt))
-            if kept is not None:
-                note = f"{scratch.path} keeps {kept}: the same command with --resume continues"
-                if isinstance(exc, QpgError):  # its one line says so
-                    exc.hint = f"{exc.hint}; {note}" if exc.hint else note
-                else:
-                    warn(note)
+            error = _abort(scratch, exc, out_path, warn=warn)
+            if error is not None:
+                raise error from None
             raise
     scratch.remove()
     return report
+
+
+def _abort(
+    scratch: Scratch, exc: BaseException, out_path: Path, *, warn: Callable[[str], None]
+) -> OutputError | None:
+    """After ``exc``: keep what ``--resume`` can use and add what was kept to the error line.
+
+    Returns the error to raise instead of ``exc`` when ``exc`` comes of a failed write (full
+    disk, file size limit), which names the database as any output's failed write does; None
+    to raise ``exc``.
+    """
+    # a failed write to the stage's file is the cause of whatever followed it
+    cause = scratch.write_failure() or exc
+    error = write_error(cause, path=out_path, written=scratch.writing or scratch.path)
+    kept = scratch.abort(
+        interrupted=isinstance(exc, KeyboardInterrupt), write_failed=error is not None
+    )
+    told = exc if error is None else error
+    if kept is not None:
+        note = f"{scratch.path} keeps {kept}: the same command with --resume continues"
+    elif error is not None:
+        note = "no stage had finished: --resume has nothing to continue"
+    else:
+        return None
+    if isinstance(told, QpgError):  # its one line says so
+        told.hint = f"{told.hint}; {note}" if told.hint else note
+    else:
+        warn(note)
+    return error

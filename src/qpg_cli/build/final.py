@@ -3,12 +3,16 @@
 Every object of the final file is written anew from the scratch files' values, in name order
 and in row blocks, under a temporary name that is renamed at the very end: an interrupted build
 never touches an earlier database, and a resumed build gives the same bytes as an uninterrupted
-one (docs/method.md §8.1, docs/db-format.md).
+one (docs/method.md §8.1, docs/db-format.md). Each large write is preceded by a check that the
+file size limit and the disk leave room for it (:class:`~qpg_cli.h5write.Room`), so that a
+database too large for them is one error line, not a crash of HDF5.
 """
 
 from __future__ import annotations
 
+import errno
 import json
+import os
 import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -18,7 +22,7 @@ import h5py
 import numpy as np
 
 from .. import __version__
-from ..atomic import atomic_path
+from ..atomic import atomic_path, free_space
 from ..bvh import BvhMotion, Skeleton, format_hierarchy, read_bvh
 from ..constants import FRAMES_PER_CODE
 from ..corpus import Take
@@ -32,6 +36,7 @@ from ..features import (
     resample_plan,
     resample_rotations,
 )
+from ..h5write import Room
 from ..inertialize import continuous_euler, euler_quaternions, pose_keys
 from ..inspect import bvh_summary
 from ..rotations import EULER_ORDERS, euler_to_matrix, matrix_to_euler
@@ -116,21 +121,23 @@ def write_final(
 
     with atomic_path(out_path) as tmp:
         with h5py.File(tmp, "w") as out:
+            room = Room(out)
             out.attrs["schema_version"] = SCHEMA_VERSION
             out.attrs["qpg_version"] = __version__
             out.attrs["config"] = json.dumps(config, sort_keys=True)
-            _write_takes(out, ordered, tables)
-            _write_gesture(out, h5, tables)
+            _write_takes(out, ordered, tables, room=room)
+            _write_gesture(out, h5, tables, room=room)
             for group in ("phase", "audio", "text"):
-                _copy_fresh(h5[group], out, group)
+                _copy_fresh(h5[group], out, group, room=room)
             models = out.create_group("models")
             for name in h5.names("models"):  # the VQ-VAE and the PAE, from their stages' files
-                _copy_fresh(h5[f"models/{name}"], models, name)
-            _write_audio_index(out, tables)
-            _write_skeleton(out, template, source=first_train.stem)
+                _copy_fresh(h5[f"models/{name}"], models, name, room=room)
+            _write_audio_index(out, tables, room=room)
+            _write_skeleton(out, template, source=first_train.stem, room=room)
+            room.check(speakers.nbytes + offsets.nbytes)
             out["skeleton"].create_dataset("speakers", data=speakers)
             out["skeleton"].create_dataset("offsets", data=offsets)
-            _write_motion(out, h5, ordered, tables, template, config, warn=warn)
+            _write_motion(out, h5, ordered, tables, template, config, room=room, warn=warn)
         # Validate before the rename: a database that does not open is never left behind.
         with open_database(tmp):
             pass
@@ -140,7 +147,9 @@ def write_final(
 _COPY_BLOCK = 1 << 24
 
 
-def _copy_fresh(src: h5py.Group | h5py.Dataset, parent: h5py.Group, name: str) -> None:
+def _copy_fresh(
+    src: h5py.Group | h5py.Dataset, parent: h5py.Group, name: str, *, room: Room
+) -> None:
     """Write ``src`` as ``parent[name]`` from its values: attributes (by name), then members
     (by name, recursively) or the data (in row blocks, so memory stays bounded).
 
@@ -166,8 +175,9 @@ def _copy_fresh(src: h5py.Group | h5py.Dataset, parent: h5py.Group, name: str) -
         dst.attrs.create(key, src.attrs[key], shape=attr.shape, dtype=attr.dtype)
     if isinstance(src, h5py.Group):
         for key in sorted(src):
-            _copy_fresh(src[key], dst, key)
+            _copy_fresh(src[key], dst, key, room=room)
     elif src.ndim == 0:
+        room.check(src.dtype.itemsize)
         dst[()] = src[()]
     elif src.size:
         row = max(src.dtype.itemsize * (src.size // src.shape[0]), 1)
@@ -175,11 +185,19 @@ def _copy_fresh(src: h5py.Group | h5py.Dataset, parent: h5py.Group, name: str) -
         if src.chunks is not None:  # whole chunks per block: each chunk is compressed once
             step = max(step // src.chunks[0], 1) * src.chunks[0]
         for start in range(0, src.shape[0], step):
-            dst[start : start + step] = src[start : start + step]
+            block = src[start : start + step]
+            room.check(block.nbytes, into=dst)
+            dst[start : start + step] = block
 
 
-def _write_takes(out: h5py.File, ordered: list[tuple[str, Take]], tables: _CodeTables) -> None:
+def _write_takes(
+    out: h5py.File, ordered: list[tuple[str, Take]], tables: _CodeTables, *, room: Room
+) -> None:
     """``/takes``: every take of the build, its split and its codes (docs/db-format.md)."""
+    # the stem and split strings (heap objects of 16 bytes of header each), the five tables of
+    # one integer per take and the codes
+    strings = sum(len(take.stem) + len(split) + 32 for split, take in ordered)
+    room.check(strings + 40 * len(ordered) + sum(codes.nbytes for codes in tables.codes))
     group = out.create_group("takes")
     group.create_dataset(
         "stem", data=np.array([take.stem for _, take in ordered], dtype=h5py.string_dtype())
@@ -197,21 +215,22 @@ def _write_takes(out: h5py.File, ordered: list[tuple[str, Take]], tables: _CodeT
     )
 
 
-def _write_gesture(out: h5py.File, h5: Layers, tables: _CodeTables) -> None:
+def _write_gesture(out: h5py.File, h5: Layers, tables: _CodeTables, *, room: Room) -> None:
     """``/gesture``: the code tables of the search, over the training takes' rows."""
     group = out.create_group("gesture")
     for name in ("norm_mean", "norm_std", "signatures", "code_distance", "usage"):
-        _copy_fresh(h5[f"gesture/{name}"], group, name)
+        _copy_fresh(h5[f"gesture/{name}"], group, name, room=room)
     for name, data in (
         ("codes", tables.train_codes),
         ("take", tables.take_of_code),
         ("position", tables.position),
         ("candidates", tables.candidates),
     ):
+        room.check(data.nbytes)
         group.create_dataset(name, data=data, compression="gzip", shuffle=True)
 
 
-def _write_audio_index(out: h5py.File, tables: _CodeTables) -> None:
+def _write_audio_index(out: h5py.File, tables: _CodeTables, *, room: Room) -> None:
     """``/audio/index``: the symbol index of the search, so ``qpg match`` need not build it
     (one sort of every window cell: about 1 s at full-BEAT scale). Not written for windows of
     a small alphabet (the stroke tokenizer's), which the search never indexes."""
@@ -220,6 +239,7 @@ def _write_audio_index(out: h5py.File, tables: _CodeTables) -> None:
         return
     group = out.create_group("audio/index")
     for name, data in SymbolIndex.build(windows).to_arrays().items():
+        room.check(data.nbytes)
         group.create_dataset(name, data=data)
 
 
@@ -255,11 +275,14 @@ def _speaker_offsets(
     return np.array(speakers, dtype=np.int64), np.stack(offsets).astype(np.float64)
 
 
-def _write_skeleton(out: h5py.File, template: BvhMotion, *, source: str) -> None:
+def _write_skeleton(out: h5py.File, template: BvhMotion, *, source: str, room: Room) -> None:
     """``/skeleton``: the output skeleton, its rest pose and where it came from."""
+    hierarchy = "\n".join(format_hierarchy(template.skeleton))
+    rest = template.values[0].astype(np.float32)
+    room.check(len(hierarchy.encode()) + rest.nbytes)
     group = out.create_group("skeleton")
-    group.create_dataset("hierarchy", data="\n".join(format_hierarchy(template.skeleton)))
-    group.create_dataset("rest", data=template.values[0].astype(np.float32))
+    group.create_dataset("hierarchy", data=hierarchy)
+    group.create_dataset("rest", data=rest)
     group.attrs["frame_time"] = 1.0 / FEATURE_FPS
     group.attrs["source"] = source
 
@@ -283,6 +306,7 @@ def _write_motion(
     template: BvhMotion,
     config: dict,
     *,
+    room: Room,
     warn: Callable[[str], None],
 ) -> None:
     """``/motion``: every moving joint's rotation channels over the searchable takes, at 60 fps,
@@ -301,11 +325,13 @@ def _write_motion(
     train = [index for index, (split, _) in enumerate(ordered) if split == "train"]
     compat = bool(config.get("compat_euler", False))
     with tempfile.TemporaryDirectory(prefix="qpg-motion-") as folder:
+        work_file = Path(folder) / "motion.npy"
+        size = 4 * n_rows * 3 * len(joints)
+        free = free_space(folder)
+        if free is not None and free < size:  # a mapped page with no block is a SIGBUS
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(work_file))
         work = np.lib.format.open_memmap(
-            Path(folder) / "motion.npy",
-            mode="w+",
-            dtype=np.float32,
-            shape=(n_rows, 3 * len(joints)),
+            work_file, mode="w+", dtype=np.float32, shape=(n_rows, 3 * len(joints))
         )
         for index in train:
             take = ordered[index][1]
@@ -329,9 +355,10 @@ def _write_motion(
         )
         moving = [k for k in range(len(joints)) if std[3 * k : 3 * k + 3].max() > MOVING_STD_DEG]
         columns = np.array([3 * k + c for k in moving for c in range(3)], dtype=np.int64)
+        names = [joints[k] for k in moving]
+        room.check(sum(len(name) + 16 for name in names) + 8 * len(columns))
         group = out.create_group("motion")
         group.attrs["moving_std_deg"] = MOVING_STD_DEG
-        names = [joints[k] for k in moving]
         group.create_dataset("joints", data=np.array(names, dtype=h5py.string_dtype()))
         channels = [int(c) for name in names for c in skeleton.rotation_columns(name)]
         group.create_dataset("channels", data=np.array(channels, dtype=np.int64))
@@ -346,7 +373,9 @@ def _write_motion(
         if len(columns):
             step = MOTION_CHUNK_ROWS * 256
             for start in range(0, n_rows, step):
-                frames[start : start + step] = work[start : start + step][:, columns]
+                block = work[start : start + step][:, columns]
+                room.check(block.nbytes, into=frames)
+                frames[start : start + step] = block
         # contiguous and uncompressed: the search reads the few rows it compares where they lie
         keys = group.create_dataset(
             "keys", shape=(len(tables.train_codes), len(names), 7), dtype=np.float16
@@ -364,6 +393,7 @@ def _write_motion(
             angles = work[first + near][:, columns].reshape(len(near), len(names), 3)
             quaternions[near] = euler_quaternions(angles, groups)
             found = pose_keys(quaternions, frames=starts, first=0, last=rows - 1, fps=FEATURE_FPS)
+            room.check(found.size * 2)
             keys[code0 : code0 + n_codes] = found.astype(np.float16)
         del work
 

@@ -13,7 +13,7 @@ import contextlib
 import logging
 import signal
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 log = logging.getLogger("qpg")
 
@@ -25,9 +25,15 @@ class StopRequest:
 
     def __init__(self) -> None:
         self.requested = False
+        #: Called first by :meth:`check`: each raises when the build must stop for another
+        #: reason (a write to the scratch files that failed).
+        self.checks: list[Callable[[], None]] = []
 
     def check(self) -> None:
-        """Raise ``KeyboardInterrupt`` if a stop was asked for."""
+        """Raise what a registered check raises, or ``KeyboardInterrupt`` if a stop was asked
+        for."""
+        for check in self.checks:
+            check()
         if self.requested:
             raise KeyboardInterrupt
 

@@ -3,7 +3,9 @@
 One HDF5 file per finished stage, written under a temporary name and renamed when complete, so
 that a build killed at any moment can be resumed from its finished stages (:class:`Scratch`);
 :class:`Layers` reads them as one tree. A training saves a checkpoint after every epoch
-(``<stage>.checkpoint.h5``), so a resumed build continues from the last finished epoch.
+(``<stage>.checkpoint.h5``), so a resumed build continues from the last finished epoch. The
+files are written through :class:`~qpg_cli.h5write.HDF5Writer`, so that a full disk or a file
+size limit stops the build with one error, its finished stages and checkpoints kept.
 docs/method.md §8.1.
 """
 
@@ -20,6 +22,7 @@ from pathlib import Path
 import h5py
 
 from ..errors import OutputError, QpgError
+from ..h5write import HDF5Writer
 from ..models.checkpoint import TrainingCheckpoint
 
 #: The build's stages in the order they run; each one's scratch file is ``<stage>.h5``.
@@ -82,10 +85,14 @@ class _BuildLock:
             os.close(fd)
         else:
             raise OutputError(f"could not take {path.name}: it keeps being replaced", path=out_path)
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())  # named in the second build's error
         self.fd: int | None = fd
         self.ident = (mine.st_dev, mine.st_ino)
+        try:
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())  # named in the second build's error
+        except OSError:  # a full disk: the build cannot start
+            self.release()
+            raise
 
     def release(self) -> None:
         """Remove the lock file and let go (in that order: see ``__init__``)."""
@@ -185,8 +192,8 @@ class Scratch:
     audio or text stage stopped by Ctrl-C is closed cleanly as ``<stage>.unfinished.h5``, and
     ``--resume`` continues it from its last take (or block). The trainings of the vqvae and
     phase stages keep ``<stage>.checkpoint.h5`` (:meth:`checkpoint`), replaced after every
-    epoch, so that ``--resume`` continues them from their last finished epoch after a Ctrl-C or
-    a kill.
+    epoch, so that ``--resume`` continues them from their last finished epoch after a Ctrl-C, a
+    kill or a failed write (full disk, file size limit).
     """
 
     def __init__(self, out_path: Path, config: dict, *, resume: bool) -> None:
@@ -194,6 +201,7 @@ class Scratch:
         self.lock = _BuildLock(out_path.with_name(out_path.name + ".lock"), out_path)
         self.h5 = Layers()
         self.stage: str | None = None
+        self._writer: HDF5Writer | None = None  # the stage's file, while it is written
         self.finished: list[str] = []
         try:
             self._open(json.dumps(config, sort_keys=True), resume)
@@ -224,8 +232,12 @@ class Scratch:
             self._remove()
             folder.mkdir()
             tmp = folder / f"{_CONFIG}.tmp"
-            tmp.write_text(config, encoding="utf-8")
-            os.replace(tmp, folder / _CONFIG)
+            try:
+                tmp.write_text(config, encoding="utf-8")
+                os.replace(tmp, folder / _CONFIG)
+            except BaseException:  # a full disk: the new folder goes, with what it holds
+                self._remove()
+                raise
         for name in os.listdir(folder):
             # a killed writer's file cannot be trusted (the checkpoints' temporaries likewise)
             if name.endswith((".writing.h5", ".h5.tmp")):
@@ -281,17 +293,33 @@ class Scratch:
         unfinished = self.path / f"{stage}.unfinished.h5"
         if unfinished.exists():
             os.replace(unfinished, writing)
-            self.h5.current = h5py.File(writing, "a")
+            self._writer = HDF5Writer(writing, mode="r+")
         else:
-            self.h5.current = h5py.File(writing, "w")
+            self._writer = HDF5Writer(writing)
+        self.h5.current = self._writer.file
         self.stage = stage
+
+    @property
+    def writing(self) -> Path | None:
+        """The file of the stage being written, if one is."""
+        return None if self.stage is None else self.path / f"{self.stage}.writing.h5"
+
+    def write_failure(self) -> OSError | None:
+        """The write to the stage's file that failed (full disk, file size limit), if one did."""
+        return None if self._writer is None else self._writer.failure
+
+    def check_writes(self) -> None:
+        """Raise :meth:`write_failure`, if any: the build stops at its next safe point, not at
+        the end of the stage."""
+        if self._writer is not None:
+            self._writer.check()
 
     def finish(self) -> None:
         """Make the stage being written a finished one: close, sync, rename, reopen read-only."""
-        stage, current = self.stage, self.h5.current
-        assert stage is not None and current is not None
-        current.close()
-        self.h5.current, self.stage = None, None
+        stage, writer = self.stage, self._writer
+        assert stage is not None and writer is not None
+        writer.close()
+        writer.check()  # until the rename, a failure leaves the stage's file to abort()
         writing, done = self.path / f"{stage}.writing.h5", self.path / f"{stage}.h5"
         fd = os.open(writing, os.O_RDONLY)
         try:  # on disk before the name says finished: a lost machine leaves no empty stage
@@ -299,29 +327,33 @@ class Scratch:
         finally:
             os.close(fd)
         os.replace(writing, done)
+        self.h5.current, self.stage, self._writer = None, None, None
         self.h5.finished.append(h5py.File(done, "r"))
         self.finished.append(stage)
         if stage in _TRAINED:  # its model is in the stage's file now
             self.checkpoint(stage).remove()
 
-    def abort(self, *, interrupted: bool) -> str | None:
+    def abort(self, *, interrupted: bool, write_failed: bool = False) -> str | None:
         """After a failed or interrupted run: keep what ``--resume`` can use, remove the rest.
 
         Returns what was kept (for the error message), or None when nothing was and the folder
-        is gone. Only an interruption keeps a stage's per-take work and training checkpoints:
-        after an error (a broken take, a diverged training), the corpus or the settings must
-        change, and with them the configuration that ``--resume`` checks.
+        is gone. An interruption keeps a stage's per-take work and the training checkpoints; a
+        failed write (``write_failed``: full disk, file size limit) keeps the checkpoints, whose
+        files are whole (the one being written is a temporary); the stage's file is dropped when
+        one of its writes failed. After another error (a broken take, a diverged training), the
+        corpus or the settings must change, and with them the configuration that ``--resume``
+        checks: only the finished stages are kept.
         """
-        stage, current = self.stage, self.h5.current
+        stage, current, writer = self.stage, self.h5.current, self._writer
         partial = 0
         kept_work = ""
-        if current is not None:
+        if current is not None and writer is not None:
             group, told = _CONTINUED.get(stage or "", ("", ""))
-            if interrupted and group and group in current:
+            if interrupted and writer.failure is None and group and group in current:
                 partial = len(current[group])
                 kept_work = told.format(n=partial, s="s" * (partial > 1))
-            self.h5.current, self.stage = None, None
-            current.close()
+            self.h5.current, self.stage, self._writer = None, None, None
+            writer.close()
             writing = self.path / f"{stage}.writing.h5"
             if partial:
                 os.replace(writing, self.path / f"{stage}.unfinished.h5")
@@ -333,7 +365,7 @@ class Scratch:
             checkpoint = self.checkpoint(trained) if self.path.is_dir() else None
             if checkpoint is None:
                 continue
-            progress = checkpoint.progress() if interrupted else None
+            progress = checkpoint.progress() if interrupted or write_failed else None
             if progress is None:
                 checkpoint.remove()
             else:

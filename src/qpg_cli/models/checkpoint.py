@@ -8,7 +8,9 @@ best epoch so far. The continued run is the uninterrupted one, step for step and
 
 Tensors are datasets; everything else is JSON (tuples, counters and integer-keyed dicts are
 tagged so that they come back as they were). Nothing is pickled. The file is written under a
-temporary name, synced and renamed, so a kill at any moment leaves the previous epoch's file.
+temporary name, synced and renamed, so a kill at any moment leaves the previous epoch's file;
+so does a write that fails (full disk, file size limit), which raises its ``OSError`` (written
+through :class:`~qpg_cli.h5write.HDF5Writer`, so that HDF5 never meets it).
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 import torch
+
+from ..h5write import HDF5Writer
 
 __all__ = ["TrainingCheckpoint", "TrainingState"]
 
@@ -130,8 +134,22 @@ class TrainingCheckpoint:
             return None
 
     def save(self, state: TrainingState) -> None:
-        """Write ``state`` (tmp file, fsync, rename over the previous epoch's file)."""
-        with h5py.File(self.tmp, "w") as f:
+        """Write ``state`` (tmp file, fsync, rename over the previous epoch's file); a write that
+        fails removes the tmp file and raises its ``OSError``."""
+        try:
+            self._write(state)
+            fd = os.open(self.tmp, os.O_RDONLY)
+            try:  # on disk before it replaces the previous epoch's file
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            os.replace(self.tmp, self.path)
+        except BaseException:
+            self.tmp.unlink(missing_ok=True)
+            raise
+
+    def _write(self, state: TrainingState) -> None:
+        with HDF5Writer(self.tmp) as f:
             f.attrs["key"] = _dumps(state.key)
             f.attrs["epoch"] = state.epoch
             f.attrs["history"] = _dumps(state.history)
@@ -155,12 +173,6 @@ class TrainingCheckpoint:
                 _write_state_dict(
                     rng.create_group("cuda"), {str(i): s for i, s in enumerate(state.cuda_rng)}
                 )
-        fd = os.open(self.tmp, os.O_RDONLY)
-        try:  # on disk before it replaces the previous epoch's file
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(self.tmp, self.path)
 
     def load(self) -> TrainingState | None:
         """The saved state, or None when there is no file."""
