@@ -187,13 +187,12 @@ class Scratch:
     features and codes, models, tables). A stage writes ``<stage>.writing.h5`` and renames it
     when complete; finished files are only read. A build killed at any moment therefore leaves
     its finished stages intact, and the next run drops the half-written file (the metadata of an
-    HDF5 file open for writing when its process is killed can point past its end: measured
-    after a SIGKILL in the phase stage, the old single scratch file no longer opened). A features,
-    audio or text stage stopped by Ctrl-C is closed cleanly as ``<stage>.unfinished.h5``, and
-    ``--resume`` continues it from its last take (or block). The trainings of the vqvae and
-    phase stages keep ``<stage>.checkpoint.h5`` (:meth:`checkpoint`), replaced after every
-    epoch, so that ``--resume`` continues them from their last finished epoch after a Ctrl-C, a
-    kill or a failed write (full disk, file size limit).
+    HDF5 file open for writing when its process is killed can point past its end, and then the
+    file does not open). A features, audio or text stage stopped by Ctrl-C is closed cleanly as
+    ``<stage>.unfinished.h5``, and ``--resume`` continues it from its last take (or block). The
+    trainings of the vqvae and phase stages keep ``<stage>.checkpoint.h5`` (:meth:`checkpoint`),
+    replaced after every epoch, so that ``--resume`` continues them from their last finished
+    epoch after a Ctrl-C, a kill or a failed write (full disk, file size limit).
     """
 
     def __init__(self, out_path: Path, config: dict, *, resume: bool) -> None:
