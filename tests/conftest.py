@@ -55,3 +55,12 @@ def demo_db(demo_corpus: Path, tmp_path_factory: pytest.TempPathFactory) -> Path
     out = tmp_path_factory.mktemp("db") / "demo.h5"
     build_database(demo_corpus, out=out, preset="tiny", seed=0, progress=False)
     return out
+
+
+@pytest.fixture(scope="session")
+def beat_motion():
+    """8 s of a demo take on the BEAT skeleton at 60 fps, as qpg match writes it (the source
+    motion of the retargeting tests)."""
+    from retarget_helpers import beat_source
+
+    return beat_source(seconds=8.0)

@@ -57,6 +57,10 @@ class TranscriptError(InputError):
     """A transcript cannot be parsed."""
 
 
+class RetargetError(InputError):
+    """A skeleton's joints cannot be paired with humanoid bones, or a joint map cannot be used."""
+
+
 class CorpusError(QpgError):
     """A corpus folder holds no usable takes, or its split cannot be made."""
 

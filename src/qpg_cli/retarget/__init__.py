@@ -1,0 +1,32 @@
+"""Put a motion on the user's own character: retargeting and in-place motion.
+
+* :mod:`~qpg_cli.retarget.names`: humanoid bone names and the built-in joint-name tables
+  (BEAT/ZEGGS, Mixamo, SMPL-X, VRM, Unity, Unreal); :mod:`~qpg_cli.retarget.joint_map`: the
+  ``--joint-map FILE`` format for any other skeleton.
+* :mod:`~qpg_cli.retarget.rest`: the rest poses compared bone by bone.
+* :mod:`~qpg_cli.retarget.transfer`: the motion written on the target's hierarchy.
+* :mod:`~qpg_cli.retarget.inplace`: the hips still, the legs at rest.
+
+The method and its measured accuracy: docs/retarget.md.
+"""
+
+from .inplace import in_place
+from .joint_map import apply_joint_map, read_joint_map
+from .names import BONES, KEY_BONES, TABLES, VRM_BONES, HumanoidMap, check_key_bones, humanoid_map
+from .transfer import RetargetPlan, plan_retarget, retarget
+
+__all__ = [
+    "BONES",
+    "KEY_BONES",
+    "TABLES",
+    "VRM_BONES",
+    "HumanoidMap",
+    "RetargetPlan",
+    "apply_joint_map",
+    "check_key_bones",
+    "humanoid_map",
+    "in_place",
+    "plan_retarget",
+    "read_joint_map",
+    "retarget",
+]
