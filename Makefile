@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
 	# torch first: the CPU build on disk; the project's torch range then pulls nothing more.
 	$(VENV)/bin/pip install -q torch==2.13.0
-	$(VENV)/bin/pip install -q -e '.[dev,render,align,serve]'
+	$(VENV)/bin/pip install -q -e '.[dev,render,align,serve,vrm]'
 	# librosa's numba kernels compiled into their cache now (26 s of CPU, measured), not by the
 	# first qpg command that aligns plain text or scores beats (3 s each once cached)
 	$(PY) -c "import numpy as np, librosa; y = np.zeros(16000, np.float32); \

@@ -1,4 +1,4 @@
-"""Put a motion on the user's own character: retargeting and in-place motion.
+"""Put a motion on the user's own character: retargeting, in-place motion, VRM Animation.
 
 * :mod:`~qpg_cli.retarget.names`: humanoid bone names and the built-in joint-name tables
   (BEAT/ZEGGS, Mixamo, SMPL-X, VRM, Unity, Unreal); :mod:`~qpg_cli.retarget.joint_map`: the
@@ -6,6 +6,7 @@
 * :mod:`~qpg_cli.retarget.rest`: the rest poses compared bone by bone.
 * :mod:`~qpg_cli.retarget.transfer`: the motion written on the target's hierarchy.
 * :mod:`~qpg_cli.retarget.inplace`: the hips still, the legs at rest.
+* :mod:`~qpg_cli.retarget.vrma`: VRM Animation (``.vrma``) files.
 
 The method and its measured accuracy: docs/retarget.md.
 """
@@ -14,6 +15,7 @@ from .inplace import in_place
 from .joint_map import apply_joint_map, read_joint_map
 from .names import BONES, KEY_BONES, TABLES, VRM_BONES, HumanoidMap, check_key_bones, humanoid_map
 from .transfer import RetargetPlan, plan_retarget, retarget
+from .vrma import vrm_rig, write_vrma
 
 __all__ = [
     "BONES",
@@ -29,4 +31,6 @@ __all__ = [
     "plan_retarget",
     "read_joint_map",
     "retarget",
+    "vrm_rig",
+    "write_vrma",
 ]
