@@ -723,3 +723,44 @@ def serve(
         echo=lambda line: click.echo(line, err=True),
         log_level="debug" if log.level <= logging.DEBUG else "info",
     )
+
+
+@main.command("retarget")
+@click.argument("motion", type=click.Path(path_type=Path))
+@click.option(
+    "-o",
+    "--out",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="BVH to write, or a .vrma (VRM Animation, for any VRM 1.0 avatar).",
+)
+@click.option(
+    "--target",
+    type=click.Path(path_type=Path),
+    help="The character's BVH: its skeleton, rest pose, joint names, channel orders and frame "
+    "rate are written (its motion is not read).",
+)
+@click.option(
+    "--joint-map",
+    type=click.Path(path_type=Path),
+    help="Which joint is which humanoid bone, one '<joint> <bone>' line each, for a skeleton no "
+    "built-in table names (the target's, or MOTION's without --target; docs/retarget.md).",
+)
+@click.option("--in-place", is_flag=True, help="Keep the hips still and the legs at rest.")
+def retarget_command(
+    motion: Path, out: Path, target: Path | None, joint_map: Path | None, in_place: bool
+) -> None:
+    """Put MOTION (a BVH, e.g. what qpg match wrote) on another character, in place, or as VRM
+    Animation.
+
+    Joints are paired by built-in name tables (BEAT and ZEGGS, Mixamo, SMPL-X, VRM, Unity,
+    Unreal) or --joint-map; the rest poses are aligned bone by bone (T-pose, A-pose, ...).
+    """
+    from .retarget import retarget_file
+
+    report = retarget_file(motion, out=out, target=target, joint_map=joint_map, in_place=in_place)
+    click.echo(
+        f"wrote {report.out}: {report.n_frames} frames at {report.fps:g} fps, "
+        f"{report.paired} bones paired ({report.names} names, {report.joints} joints)"
+        + (", in place" if in_place else "")
+    )

@@ -7,10 +7,12 @@
 * :mod:`~qpg_cli.retarget.transfer`: the motion written on the target's hierarchy.
 * :mod:`~qpg_cli.retarget.inplace`: the hips still, the legs at rest.
 * :mod:`~qpg_cli.retarget.vrma`: VRM Animation (``.vrma``) files.
+* :mod:`~qpg_cli.retarget.api`: ``qpg retarget``, file to file.
 
 The method and its measured accuracy: docs/retarget.md.
 """
 
+from .api import RetargetReport, is_vrma, retarget_file
 from .inplace import in_place
 from .joint_map import apply_joint_map, read_joint_map
 from .names import BONES, KEY_BONES, TABLES, VRM_BONES, HumanoidMap, check_key_bones, humanoid_map
@@ -24,13 +26,16 @@ __all__ = [
     "VRM_BONES",
     "HumanoidMap",
     "RetargetPlan",
+    "RetargetReport",
     "apply_joint_map",
     "check_key_bones",
     "humanoid_map",
     "in_place",
+    "is_vrma",
     "plan_retarget",
     "read_joint_map",
     "retarget",
+    "retarget_file",
     "vrm_rig",
     "write_vrma",
 ]
