@@ -67,6 +67,19 @@ def test_a_target_that_cannot_be_paired_is_one_line_listing_the_key_joints(motio
     assert not (tmp_path / "o.bvh").exists()
 
 
+def test_a_joint_map_that_misses_key_joints_says_which(motion, tmp_path):
+    write_bvh(tmp_path / "odd.bvh", renamed_beat("Bip01_"))
+    (tmp_path / "map.txt").write_text("Bip01_Hips hips\nBip01_Spine spine\n")
+    result = invoke(
+        "retarget", motion, "--target", tmp_path / "odd.bvh", "--joint-map", tmp_path / "map.txt",
+        "-o", tmp_path / "o.bvh",
+    )  # fmt: skip
+    assert result.exit_code == 2 and result.output.count("\n") == 1
+    assert "joints for neck, head, leftUpperArm" in result.output
+    assert f"by the joint map {tmp_path / 'map.txt'}" in result.output
+    assert "add a '<joint> <humanoid bone>' line for each to the joint map" in result.output
+
+
 def test_reruns_are_byte_identical(samples, motion, tmp_path):
     pytest.importorskip("pygltflib")
     for suffix, extra in ((".bvh", ["--target", samples / ZEGGS]), (".vrma", [])):

@@ -336,16 +336,16 @@ def check_key_bones(
         The skeleton's file, named first in the message.
     """
     missing = hmap.missing(KEY_BONES)
-    if missing:
-        how = (
-            f"the joint map {hmap.source}"
-            if hmap.source not in TABLES
-            else f"any built-in name table ({', '.join(TABLE_NAMES.values())})"
-        )
-        raise RetargetError(
-            f"the {role}'s joints for {', '.join(missing)} cannot be paired by {how}",
-            path=path,
-            hint="give --joint-map FILE, one '<joint> <humanoid bone>' line per joint "
-            "(docs/retarget.md)",
-        )
-    return hmap
+    if not missing:
+        return hmap
+    if hmap.source in TABLES:
+        how = f"any built-in name table ({', '.join(TABLE_NAMES.values())})"
+        hint = "give --joint-map FILE, one '<joint> <humanoid bone>' line per joint"
+    else:
+        how = f"the joint map {hmap.source}"
+        hint = "add a '<joint> <humanoid bone>' line for each to the joint map"
+    raise RetargetError(
+        f"the {role}'s joints for {', '.join(missing)} cannot be paired by {how}",
+        path=path,
+        hint=f"{hint} (docs/retarget.md)",
+    )
