@@ -240,7 +240,7 @@ def resample_rotations(rotations: np.ndarray, *, src_fps: float, dst_fps: float)
     return out
 
 
-def _resample_linear(x: np.ndarray, *, src_fps: float, dst_fps: float) -> np.ndarray:
+def resample_linear(x: np.ndarray, *, src_fps: float, dst_fps: float) -> np.ndarray:
     """Resample (T, ...) values with the same frame plan as :func:`resample_rotations`."""
     i0, i1, w = resample_plan(x.shape[0], src_fps=src_fps, dst_fps=dst_fps)
     w = w.reshape((-1,) + (1,) * (x.ndim - 1))
@@ -295,21 +295,15 @@ def joint_positions(
     sub_parents = np.array([remap.get(int(parents[j]), -1) for j in sub], dtype=np.int64)
     rot = _joint_rotations(motion, sub, compat_euler=False)
     roots = [k for k, q in enumerate(sub_parents) if q < 0]
-    values = np.asarray(motion.values, dtype=np.float64)
-    root_pos = np.zeros((values.shape[0], 3))
     if hip_centric:
         rot[:, roots] = np.eye(3)
+        root_pos = np.zeros((motion.num_frames, 3))
     else:
-        root = skel.joints[sub[roots[0]]]
-        root_pos[:] = root.offset
-        cols = skel.channel_columns(root.name)
-        for col, channel in zip(cols, root.channels, strict=True):
-            if channel.endswith("position"):
-                root_pos[:, "XYZ".index(channel[0])] = values[:, col]
+        root_pos = root_positions(motion)
     if fps is not None:
         src = motion_fps(motion)
         rot = resample_rotations(rot, src_fps=src, dst_fps=fps)
-        root_pos = _resample_linear(root_pos, src_fps=src, dst_fps=fps)
+        root_pos = resample_linear(root_pos, src_fps=src, dst_fps=fps)
     pos = forward_kinematics(
         parents=sub_parents,
         offsets=skel.offsets[sub],
@@ -317,6 +311,20 @@ def joint_positions(
         root_positions=root_pos,
     )
     return pos[:, [remap[j] for j in wanted]]
+
+
+def root_positions(motion: BvhMotion) -> np.ndarray:
+    """The root's world position per frame, (T, 3), float64: its position channels where it has
+    them (absolute, as BVH root channels are), its OFFSET on the other axes."""
+    skel = motion.skeleton
+    root = skel.joints[0]  # a BVH hierarchy has one root, written first
+    out = np.empty((motion.num_frames, 3))
+    out[:] = root.offset
+    values = np.asarray(motion.values, dtype=np.float64)
+    for col, channel in zip(skel.channel_columns(root.name), root.channels, strict=True):
+        if channel.endswith("position"):
+            out[:, "XYZ".index(channel[0])] = values[:, col]
+    return out
 
 
 #: The wrists whose speed marks a gesture's strokes.

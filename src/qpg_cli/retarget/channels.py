@@ -7,7 +7,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..bvh import BvhMotion, Skeleton
+from ..bvh import Skeleton
 from ..errors import RetargetError
 from ..inertialize import continuous_euler
 from ..rotations import EULER_ORDERS, matrix_to_euler
@@ -35,19 +35,6 @@ def check_writable_rotations(
             path=path,
             hint="give a target whose joints have Xrotation, Yrotation and Zrotation in any order",
         )
-
-
-def root_positions(motion: BvhMotion) -> np.ndarray:
-    """The root's world position per frame, (T, 3), float64: its position channels where it has
-    them (absolute, as BVH root channels are), its OFFSET on the other axes."""
-    skel = motion.skeleton
-    root = skel.joints[0]
-    out = np.broadcast_to(np.array(root.offset, dtype=np.float64), (motion.num_frames, 3)).copy()
-    values = np.asarray(motion.values, dtype=np.float64)
-    for col, channel in zip(skel.channel_columns(root.name), root.channels, strict=True):
-        if channel.endswith("position"):
-            out[:, "XYZ".index(channel[0])] = values[:, col]
-    return out
 
 
 def set_rotations(

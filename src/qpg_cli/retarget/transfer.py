@@ -23,9 +23,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..bvh import BvhMotion
-from ..features import local_rotations, motion_fps, resample_plan, resample_rotations
+from ..features import (
+    local_rotations,
+    motion_fps,
+    resample_linear,
+    resample_rotations,
+    root_positions,
+)
 from ..kinematics import forward_kinematics, forward_kinematics_rotations
-from .channels import check_writable_rotations, root_positions, set_positions, set_rotations
+from .channels import check_writable_rotations, set_positions, set_rotations
 from .names import HumanoidMap, check_key_bones, humanoid_map
 from .rest import body_frame, bone_alignments, rest_positions, standing_height, world_alignment
 
@@ -182,9 +188,7 @@ def resampled(motion: BvhMotion, *, fps: float) -> tuple[np.ndarray, np.ndarray]
     (:func:`~qpg_cli.features.resample_rotations`; positions linearly, same frames)."""
     src_fps = motion_fps(motion)
     rotations = resample_rotations(local_rotations(motion), src_fps=src_fps, dst_fps=fps)
-    i0, i1, w = resample_plan(motion.num_frames, src_fps=src_fps, dst_fps=fps)
-    roots = root_positions(motion)
-    return rotations, (1.0 - w[:, None]) * roots[i0] + w[:, None] * roots[i1]
+    return rotations, resample_linear(root_positions(motion), src_fps=src_fps, dst_fps=fps)
 
 
 def motion_on(target: BvhMotion, rotations: np.ndarray, roots: np.ndarray) -> BvhMotion:
