@@ -13,7 +13,7 @@ from qpg_cli.beat_skeleton import beat_skeleton
 from qpg_cli.bvh import BvhMotion, Joint, Skeleton
 from qpg_cli.demo_corpus.motion import demo_skeleton, synthesize_motion
 from qpg_cli.demo_corpus.plan import plan_take
-from qpg_cli.features import joint_positions, local_rotations, motion_fps
+from qpg_cli.features import joint_positions, local_rotations, motion_fps, resample_rotations
 from qpg_cli.kinematics import forward_kinematics
 from qpg_cli.metrics import rotation_speed
 from qpg_cli.rotations import elementary_matrix
@@ -236,8 +236,6 @@ BEAT_ARMS = {s: (f"{s}Arm", f"{s}ForeArm", f"{s}Hand") for s, _ in SIDES}
 
 def speeds(motion: BvhMotion, joints: list[str], *, fps: float) -> np.ndarray:
     """Local rotation speeds (deg/s) of ``joints`` at ``fps``, pooled, (N,)."""
-    from qpg_cli.features import resample_rotations
-
     idx = [motion.skeleton.index(j) for j in joints]
     rot = local_rotations(motion, joints=idx)
     rot = resample_rotations(rot, src_fps=motion_fps(motion), dst_fps=fps)
