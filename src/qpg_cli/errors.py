@@ -65,6 +65,10 @@ class Beat2Error(InputError):
     """A BEAT2 (SMPL-X) motion npz is malformed or lacks what is needed."""
 
 
+class RetargetError(InputError):
+    """A skeleton's joints cannot be paired with humanoid bones, or a joint map cannot be used."""
+
+
 class CorpusError(QpgError):
     """A corpus folder holds no usable takes, or its split cannot be made."""
 
