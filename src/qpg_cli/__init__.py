@@ -5,8 +5,8 @@ Data flow, one module per stage::
     corpus -> features -> models -> database -> match -> decode -> BVH
 
 The command line (:mod:`qpg_cli.cli`) is a thin layer over the Python API, whose public names
-are re-exported here: ``from qpg_cli import Matcher, match_speech``. They are loaded on first
-use (PEP 562), so ``import qpg_cli`` (and ``qpg --help``) stays cheap: no numpy, torch or h5py
+are re-exported here: ``from qpg_cli import Matcher, MatchOptions, match_speech``. They are
+loaded on first use (PEP 562), so ``import qpg_cli`` (and ``qpg --help``) stays cheap: no numpy, torch or h5py
 until a name that needs them is touched.
 """
 
@@ -18,6 +18,9 @@ _EXPORTS = {
     "match_speech": "qpg_cli.match",
     "match_many": "qpg_cli.match",
     "Matcher": "qpg_cli.match",
+    "MatchResult": "qpg_cli.match",
+    "MatchOptions": "qpg_cli.options",
+    "DecodeMode": "qpg_cli.options",
     "build_database": "qpg_cli.build",
     "open_database": "qpg_cli.database",
     "search_codes": "qpg_cli.search",
@@ -46,8 +49,11 @@ if TYPE_CHECKING:  # what type checkers see (the same names as _EXPORTS: tests/t
     from .errors import QpgError as QpgError
     from .errors import TranscriptError as TranscriptError
     from .match import Matcher as Matcher
+    from .match import MatchResult as MatchResult
     from .match import match_many as match_many
     from .match import match_speech as match_speech
+    from .options import DecodeMode as DecodeMode
+    from .options import MatchOptions as MatchOptions
     from .render import render_video as render_video
     from .search import search_codes as search_codes
 

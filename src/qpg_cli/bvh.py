@@ -10,11 +10,13 @@ channel order (``Xrotation Yrotation Zrotation`` means R = Rx · Ry · Rz).
 
 from __future__ import annotations
 
+import io
 import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
@@ -415,6 +417,18 @@ def write_bvh(path: str | os.PathLike[str], motion: BvhMotion, *, decimals: int 
     is the true row count. Values are written with ``decimals`` decimals, so that reading the file
     back gives the same float32 numbers (up to that rounding).
     """
+    with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8", newline="\n") as fh:
+        _write_text(fh, motion, decimals=decimals)
+
+
+def bvh_bytes(motion: BvhMotion, *, decimals: int = 6) -> bytes:
+    """The bytes :func:`write_bvh` writes for ``motion``, without a file (for the service)."""
+    buffer = io.StringIO(newline="\n")
+    _write_text(buffer, motion, decimals=decimals)
+    return buffer.getvalue().encode("utf-8")
+
+
+def _write_text(fh: TextIO, motion: BvhMotion, *, decimals: int) -> None:
     skel = motion.skeleton
     values = np.asarray(motion.values)
     if values.ndim != 2 or values.shape[1] != skel.num_channels:
@@ -424,8 +438,6 @@ def write_bvh(path: str | os.PathLike[str], motion: BvhMotion, *, decimals: int 
     frame_time = motion.frame_time_text or f"{motion.frame_time:.6f}"
     lines = format_hierarchy(skel)
     lines += ["MOTION", f"Frames: {values.shape[0]}", f"Frame Time: {frame_time}"]
-    fmt = f"%.{decimals}f"
-    with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8", newline="\n") as fh:
-        fh.write("\n".join(lines) + "\n")
-        if values.shape[0]:
-            np.savetxt(fh, values.astype(np.float64), fmt=fmt, delimiter=" ")
+    fh.write("\n".join(lines) + "\n")
+    if values.shape[0]:
+        np.savetxt(fh, values.astype(np.float64), fmt=f"%.{decimals}f", delimiter=" ")

@@ -16,25 +16,20 @@ from . import __version__
 from .constants import (
     AUDIO_TOKENS,
     BONES,
-    DECODE_MODES,
     DEFAULT_AUDIO_TOKENS,
-    DEFAULT_DECODE,
     DEFAULT_DEVICE,
-    DEFAULT_ENGINE,
     DEFAULT_EVAL_SPLIT,
     DEFAULT_PRESET,
     DEFAULT_SPLIT_RULE,
     DEVICES,
-    ENGINES,
-    FEATURE_FPS,
-    FPS_RANGE,
     PRESET_NAMES,
     SCORE_DEFAULTS,
     SPLIT_RULES,
     SPLITS,
     SYSTEMS,
 )
-from .errors import InputError, OutputError, QpgError, check_range, check_seed
+from .errors import InputError, OutputError, QpgError
+from .options import MatchOptions, option_kind
 
 log = logging.getLogger("qpg")
 
@@ -225,55 +220,40 @@ def info(db: Path) -> None:
             click.echo(line)
 
 
-def _match_fps(ctx: click.Context, param: click.Parameter, value: float) -> float:
-    # the API's own check, run while parsing: match-many refuses before it opens the database
-    # or makes OUT_DIR, and says it once, not once per recording
-    return check_range(value, "fps", *FPS_RANGE, unit=" frames per second")
+_CLICK_TYPES = {"integer": int, "number": float, "string": str}
 
 
-def _match_seed(ctx: click.Context, param: click.Parameter, value: int) -> int:
-    return check_seed(value)
-
-
-def _matching_options(command):
-    """The options ``match`` and ``match-many`` share: database, seed, ablations, decode mode,
-    frame rate."""
-    options = (
-        click.option(
-            "--db", type=click.Path(path_type=Path), help="Database [$QPG_DB or db/*.h5]."
-        ),
-        click.option(
-            "--seed",
-            default=0,
-            show_default=True,
-            callback=_match_seed,
-            help="Initial database position.",
-        ),
-        click.option("--no-audio", is_flag=True, help="Ablation: no audio matching."),
-        click.option("--no-text", is_flag=True, help="Ablation: no text matching."),
-        click.option("--no-phase", is_flag=True, help="Ablation: no phase guidance."),
-        click.option(
-            "--speaker",
-            type=int,
-            help="Search only this speaker's takes; write on their skeleton (qpg info lists them).",
-        ),
-        click.option(
-            "--decode",
-            type=click.Choice(DECODE_MODES),
-            default=DEFAULT_DECODE,
-            show_default=True,
-            help="frames: play back the corpus's frames of every moving joint (inertialized "
-            "transitions); vqvae: the VQ-VAE's decode (15 upper-body joints); hybrid: the "
-            "VQ-VAE's joints, the others (fingers) played back.",
-        ),
-        click.option(
-            "--fps",
-            default=float(FEATURE_FPS),
-            show_default=True,
-            callback=_match_fps,
-            help="Output frame rate.",
-        ),
-    )
+def _match_options(command):
+    """The flags ``match`` and ``match-many`` share: ``--db`` and one for every field of
+    :class:`~qpg_cli.options.MatchOptions`, made from the fields (names, help, defaults,
+    choices), so that an option added there is a flag here."""
+    options = [
+        click.option("--db", type=click.Path(path_type=Path), help="Database [$QPG_DB or db/*.h5].")
+    ]
+    for f, spec in MatchOptions.fields():
+        name = MatchOptions.outside_name(f)
+        flag = "--" + name.replace("_", "-")
+        if spec.invert:
+            options.append(click.option(flag, name, is_flag=True, help=spec.help))
+        elif spec.choices:
+            options.append(
+                click.option(
+                    flag,
+                    name,
+                    type=click.Choice(spec.choices),
+                    default=str(f.default),
+                    show_default=True,
+                    help=spec.help,
+                )
+            )
+        else:
+            kind = _CLICK_TYPES[option_kind(f)]
+            shown = f.default is not None
+            options.append(
+                click.option(
+                    flag, name, type=kind, default=f.default, show_default=shown, help=spec.help
+                )
+            )
     for option in reversed(options):  # listed in --help in this order
         command = option(command)
     return command
@@ -283,8 +263,7 @@ def _matching_options(command):
 @click.argument("speech", type=click.Path(path_type=Path))
 @click.argument("transcript", required=False, type=click.Path(path_type=Path))
 @click.option("-o", "--out", required=True, type=click.Path(path_type=Path), help="BVH to write.")
-@_matching_options
-@click.option("--engine", type=click.Choice(ENGINES), default=DEFAULT_ENGINE, show_default=True)
+@_match_options
 @click.option("--trace", type=click.Path(path_type=Path), help="JSON saying why each step won.")
 @click.option("--render", "render_to", type=click.Path(path_type=Path), help="Also render a video.")
 def match(
@@ -292,16 +271,9 @@ def match(
     transcript: Path | None,
     out: Path,
     db: Path | None,
-    seed: int,
-    no_audio: bool,
-    no_text: bool,
-    no_phase: bool,
-    speaker: int | None,
-    decode: str,
-    engine: str,
-    fps: float,
     trace: Path | None,
     render_to: Path | None,
+    **flags: object,
 ) -> None:
     """Generate gestures for SPEECH (and its TRANSCRIPT) as a BVH file.
 
@@ -314,6 +286,7 @@ def match(
     from .match import match_speech
     from .outputs import STDOUT, check_outputs
 
+    options = MatchOptions.from_outside(flags)  # refused here, before any file is opened
     to_stdout = str(out) == STDOUT
     check_outputs(  # -o - is standard output, the only output that may be "-"
         {"-o": out, "--trace": trace, "--render": render_to},
@@ -326,36 +299,24 @@ def match(
     if to_stdout:  # stdout gets the finished BVH, copied from a private folder: never a partial one
         scratch = tempfile.TemporaryDirectory(prefix="qpg-match-")
         bvh = Path(click.get_current_context().with_resource(scratch)) / "out.bvh"
-    report = match_speech(
-        speech,
-        transcript,
-        out=bvh,
-        db=db,
-        seed=seed,
-        use_audio=not no_audio,
-        use_text=not no_text,
-        use_phase=not no_phase,
-        engine=engine,
-        fps=fps,
-        trace=trace,
-        speaker=speaker,
-        decode=decode,
-    )
+    result = match_speech(speech, transcript, out=bvh, db=db, options=options, trace=trace)
     if to_stdout:
         _copy_to_stdout(bvh, what="the BVH")
-    won = [s.winner for s in report.result.steps]
+    won = [s.winner for s in result.search.steps]
     counts = ", ".join(f"{m} {won.count(m)}" for m in sorted(set(won)))
     click.echo(
-        f"wrote {'standard output' if to_stdout else report.out}: {report.n_frames} frames at "
-        f"{report.fps:g} fps "
-        f"({report.duration:.2f} s; steps won by {counts}) in {report.seconds['total']:.2f} s",
+        f"wrote {'standard output' if to_stdout else result.out}: {result.n_frames} frames at "
+        f"{result.fps:g} fps "
+        f"({result.duration:.2f} s; steps won by {counts}) in {result.seconds['total']:.2f} s",
         err=to_stdout,
     )
     if render_to is not None:
         from .render import render_video
 
-        timed = _words(transcript) if transcript is not None and not no_text else None
-        video = render_video([bvh], render_to, audio=speech, words=timed, log=lambda m: log.info(m))
+        # the words the match read, timed (plain text aligned); None with --no-text
+        video = render_video(
+            [bvh], render_to, audio=speech, words=result.words, log=lambda m: log.info(m)
+        )
         click.echo(
             f"wrote {video.path}: {video.frames} frames, {video.duration:.2f} s", err=to_stdout
         )
@@ -391,20 +352,14 @@ def _copy_to_stdout(path: Path, *, what: str) -> None:
 @click.option(
     "-d", "--out-dir", required=True, type=click.Path(path_type=Path), help="Folder for the BVHs."
 )
-@_matching_options
+@_match_options
 @click.option("--traces", is_flag=True, help="Also write OUT_DIR/<stem>.trace.json for each.")
 def match_many(
     speech: tuple[Path, ...],
     out_dir: Path,
     db: Path | None,
-    seed: int,
-    no_audio: bool,
-    no_text: bool,
-    no_phase: bool,
-    speaker: int | None,
-    decode: str,
-    fps: float,
     traces: bool,
+    **flags: object,
 ) -> None:
     """Generate gestures for every SPEECH file, loading the database and models once.
 
@@ -416,13 +371,15 @@ def match_many(
     from .match import RecordingResult
     from .match import match_many as match_recordings
 
+    options = MatchOptions.from_outside(flags)  # once, before OUT_DIR or the database
+
     def say(outcome) -> None:  # each recording's line as soon as it is done
         if isinstance(outcome, RecordingResult):
-            report, words = outcome.report, outcome.transcript
+            result, words = outcome.result, outcome.transcript
             click.echo(
-                f"wrote {report.out}: {report.n_frames} frames ({report.duration:.2f} s), "
+                f"wrote {result.out}: {result.n_frames} frames ({result.duration:.2f} s), "
                 f"transcript {words.name if words is not None else 'none'}, "
-                f"{report.seconds['total']:.2f} s"
+                f"{result.seconds['total']:.2f} s"
             )
         else:
             click.echo(f"error: {outcome.message}", err=True)
@@ -431,16 +388,10 @@ def match_many(
         speech,
         out_dir=out_dir,
         db=db,
-        seed=seed,
-        use_audio=not no_audio,
-        use_text=not no_text,
-        use_phase=not no_phase,
-        fps=fps,
+        options=options,
         traces=traces,
         debug=bool(click.get_current_context().obj.get("debug")),  # --debug: tracebacks
         on_done=say,
-        speaker=speaker,
-        decode=decode,
     )
     if report.failures:
         failed = ", ".join(str(f.speech) for f in report.failures)

@@ -22,6 +22,14 @@ FEATURE_FPS = 60
 FRAMES_PER_CODE = 8
 #: Output frame rates ``qpg match --fps`` takes (a 1e9 fps would exhaust memory).
 FPS_RANGE = (1.0, 1000.0)
+
+
+def frame_count(duration: float, fps: float = FEATURE_FPS) -> int:
+    """Frames of ``duration`` seconds at ``fps``: any length in gives ``round(duration · fps)``
+    frames out, and at least one."""
+    return max(1, int(round(duration * fps)))
+
+
 #: Seconds of motion one code covers (2/15 s).
 CODE_SECONDS = FRAMES_PER_CODE / FEATURE_FPS
 #: Audio tokens per gesture code are 40/3 (8 frames at 60 fps, 100 tokens per second): code q
@@ -74,16 +82,9 @@ DEFAULT_EVAL_SPLIT = "test"
 #: Search engines (``qpg match --engine``): the fast one, and the plain loop that checks it.
 ENGINES: tuple[str, ...] = ("fast", "reference")
 DEFAULT_ENGINE = "fast"
-#: How a search result becomes motion (``qpg match --decode``): the VQ-VAE's decode of the codes
-#: (the paper's; 15 upper-body joints), playback of the corpus's stored frames of every moving
-#: joint, or the VQ-VAE's joints with the other moving joints played back (docs/method.md §7).
-DECODE_MODES: tuple[str, ...] = ("vqvae", "frames", "hybrid")
-DEFAULT_DECODE = "frames"
-#: The decode modes whose search plays, of a code's equally near positions, the one that joins
-#: best onto the motion so far: those that play the positions' frames of the upper body. The
-#: VQ-VAE decodes only the codes, and for it the first position measured better
-#: (docs/method.md §6.8).
-JOINED_DECODES: tuple[str, ...] = ("frames",)
+#: The decode modes (``qpg match --decode``) are :class:`qpg_cli.options.DecodeMode`, whose
+#: members carry their rules.
+
 #: Every system ``qpg eval-take`` can run, in table order (``gt`` is the reference).
 SYSTEMS: tuple[str, ...] = (
     "gt",

@@ -22,16 +22,17 @@ import numpy as np
 
 from .blas import one_blas_thread
 from .bvh import BvhMotion
-from .constants import DECODE_MODES, FEATURE_FPS, FRAMES_PER_CODE
+from .constants import FEATURE_FPS, FRAMES_PER_CODE, UPPER_BODY_JOINTS, frame_count
 from .database import GestureDatabase
 from .errors import DatabaseError
-from .features import UPPER_BODY_JOINTS, features_to_motion, resample_rotations
+from .features import features_to_motion, resample_rotations
 from .inertialize import (
     continuous_euler,
     ease_edge_rotations,
 )
 from .models.vqvae_numpy import NumpyDecoder, decoder_shapes
-from .playback import play_motion, played_joints
+from .options import DecodeMode
+from .playback import play_motion
 from .rotations import rotation_project
 
 #: Codes of mirrored context decoded before and after the codes of a clip, then cut away: the
@@ -116,7 +117,7 @@ def decode_motion(
     fps: float = FEATURE_FPS,
     model: NumpyDecoder | None = None,
     template: BvhMotion | None = None,
-    mode: str = "vqvae",
+    mode: DecodeMode | str = DecodeMode.VQVAE,
     positions: np.ndarray | None = None,
     ease_edges: bool = True,
 ) -> BvhMotion:
@@ -137,8 +138,8 @@ def decode_motion(
     template : BvhMotion, optional
         The output skeleton, e.g. a speaker's :meth:`GestureDatabase.speaker_template`;
         None: the database's :attr:`~GestureDatabase.template`.
-    mode : {"vqvae", "frames", "hybrid"}
-        See the module docstring (:data:`qpg_cli.constants.DECODE_MODES`).
+    mode : DecodeMode or its name
+        See the module docstring.
     positions : np.ndarray, shape (S,), int, optional
         Database position of every search step: needed by ``frames`` and ``hybrid``.
     ease_edges : bool
@@ -149,21 +150,18 @@ def decode_motion(
     -------
     BvhMotion
     """
-    if mode not in DECODE_MODES:
-        raise ValueError(f"mode must be one of {', '.join(DECODE_MODES)}, got {mode!r}")
+    mode = DecodeMode(mode)
     template = template if template is not None else db.template
-    if mode != "vqvae" and positions is None:
+    if mode.plays_frames and positions is None:
         raise ValueError(f"--decode {mode} plays database frames: give the steps' positions")
     edges = EDGE_SECONDS if ease_edges else 0.0
-    if mode == "frames":
-        return play_motion(
-            db, positions, duration=duration, fps=fps, template=template, edge_seconds=edges
+    motion = None
+    if mode.needs_vqvae:
+        motion = _decode_vqvae(
+            db, codes, duration=duration, fps=fps, model=model, template=template, edges=edges
         )
-    motion = _decode_vqvae(
-        db, codes, duration=duration, fps=fps, model=model, template=template, edges=edges
-    )
-    if mode == "hybrid":
-        others = played_joints(db, mode)
+    if mode.plays_frames:
+        played = mode.played_joints(db.motion_joints, decoded=UPPER_BODY_JOINTS)
         motion = play_motion(
             db,
             positions,
@@ -171,7 +169,7 @@ def decode_motion(
             fps=fps,
             template=template,
             base=motion,
-            joints=others,
+            joints=None if motion is None else played,
             edge_seconds=edges,
         )
     return motion
@@ -189,8 +187,8 @@ def _decode_vqvae(
 ) -> BvhMotion:
     """The VQ-VAE's decode of ``codes`` (the 15 upper-body joints; the rest at rest), eased in
     and out over ``edges`` seconds."""
-    n_out = max(1, int(round(duration * fps)))
-    n60 = max(1, int(round(duration * FEATURE_FPS)))
+    n_out = frame_count(duration, fps)
+    n60 = frame_count(duration)
     codes = np.asarray(codes, dtype=np.int64)
     context = EDGE_CONTEXT_CODES
     padded = np.pad(codes, context, mode="reflect" if len(codes) > 1 else "edge")

@@ -6,6 +6,8 @@ through the same sentence model and context rule as the database. Any length in 
 length out: the search runs continuously over the whole utterance, the last partial step is padded
 and the output trimmed to ``round(duration · fps)`` frames.
 
+What a match may do differently is one :class:`~qpg_cli.options.MatchOptions` value; what it made
+is one :class:`MatchResult` (the motion, the words it read, the search's steps, the trace).
 :class:`Matcher` keeps one database and its models loaded for many recordings; :func:`match_many`
 adds what a batch needs on top of it: each recording's transcript found beside it, every output
 checked before any work, and a recording that fails reported while the others go on.
@@ -18,8 +20,9 @@ import logging
 import os
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -27,24 +30,22 @@ from . import __version__
 from .align import align_transcript
 from .atomic import atomic_outputs, check_writable
 from .audio import load_audio
-from .bvh import write_bvh
+from .bvh import BvhMotion, write_bvh
 from .constants import (
     CODE_SECONDS,
     CODES_PER_STEP,
-    DECODE_MODES,
-    DEFAULT_DECODE,
-    ENGINES,
     FEATURE_FPS,
-    FPS_RANGE,
     FRAMES_PER_CODE,
-    JOINED_DECODES,
     SAMPLE_RATE,
+    UPPER_BODY_JOINTS,
+    frame_count,
 )
 from .database import GestureDatabase, locate_database, open_database
 from .decode import decode_motion, load_vqvae
-from .errors import DatabaseError, InputError, QpgError, check_range, check_seed
+from .errors import DatabaseError, InputError, QpgError
+from .options import MatchOptions
 from .outputs import check_outputs
-from .playback import playback_switches, played_joints
+from .playback import playback_switches
 from .search import (
     Query,
     SearchResult,
@@ -60,23 +61,62 @@ from .transcript import Transcript, read_transcript
 
 log = logging.getLogger("qpg")
 
+PathLike = str | os.PathLike[str]
+Warn = Callable[[str], None]
 
-"""Output frame rates accepted: the decoded motion is allocated at this rate."""
 
+@dataclass(frozen=True)
+class MatchResult:
+    """What one match made, and how.
 
-@dataclass
-class MatchReport:
-    """What ``match_speech`` did: sizes, choices and timings."""
+    Attributes
+    ----------
+    motion : BvhMotion
+        The output motion, ``round(duration · fps)`` frames on the output skeleton.
+    options : MatchOptions
+        The options it ran with.
+    out : Path or None
+        Where the BVH was written (None: it was not).
+    duration : float
+        Seconds of speech.
+    n_codes : int
+        Gesture codes searched (8 frames at 60 fps each).
+    words : Transcript or None
+        The timed words the text branch read: aligned where the transcript had no times, cut to
+        the speech's length; None without a transcript or with ``use_text=False``.
+    aligner : str or None
+        What timed the words (None: they came timed).
+    search : SearchResult
+        The codes chosen and, per step, which modality won and by how much.
+    trace : dict or None
+        The trace (what ``--trace`` writes), when one was asked for.
+    seconds : dict of str to float
+        Where the time went, by stage, and ``total``.
+    warnings : tuple of str
+        The warnings of the match (also sent to its ``warn``).
+    """
 
-    out: Path
+    motion: BvhMotion
+    options: MatchOptions
+    out: Path | None
     duration: float
-    fps: float
-    n_frames: int
     n_codes: int
+    words: Transcript | None
     aligner: str | None
-    result: SearchResult
-    seconds: dict[str, float] = field(default_factory=dict)
-    warnings: list[str] = field(default_factory=list)
+    search: SearchResult
+    trace: dict[str, Any] | None
+    seconds: dict[str, float]
+    warnings: tuple[str, ...]
+
+    @property
+    def fps(self) -> float:
+        """The output frame rate."""
+        return self.options.fps
+
+    @property
+    def n_frames(self) -> int:
+        """Frames of the output motion."""
+        return self.motion.num_frames
 
 
 def load_search_tables(db: GestureDatabase, speaker: int | None = None) -> SearchTables:
@@ -105,8 +145,8 @@ def load_search_tables(db: GestureDatabase, speaker: int | None = None) -> Searc
         keys=db.motion_keys,  # read row by row: the join reads a few rows a step
     )
     # stored by build-db, except for windows of a small alphabet (the stroke tokenizer's), which
-    # the search compares once per distinct window; older files are indexed on first use, and
-    # so are one speaker's candidates (the stored index covers every speaker's)
+    # the search compares once per distinct window; one speaker's candidates are indexed here
+    # (the stored index covers every speaker's)
     if db.audio_index is not None and speaker is None:
         try:
             tables.use_index(SymbolIndex.from_arrays(db.audio_index))
@@ -138,8 +178,7 @@ def speech_query(
     tokenizer: AudioTokenizer | None = None,
 ) -> Query:
     """Per-code query features of an utterance: audio windows and text context vectors."""
-    duration = len(wav) / SAMPLE_RATE
-    n_codes = max(1, -(-max(1, int(round(duration * FEATURE_FPS))) // FRAMES_PER_CODE))
+    n_codes = -(-frame_count(len(wav) / SAMPLE_RATE) // FRAMES_PER_CODE)
     tokenizer = tokenizer if tokenizer is not None else load_tokenizer(db)
     windows = audio_windows(tokenizer.tokenize(wav), n_codes=n_codes, entries=tokenizer.entries)
     vectors = None
@@ -151,33 +190,35 @@ def speech_query(
 
 
 def _trace(
-    report: MatchReport,
     db: GestureDatabase,
-    seed: int,
-    flags: dict[str, bool],
-    engine: str,
-    speaker: int | None = None,
-    decode: str = DEFAULT_DECODE,
-    switches: dict[int, float] | None = None,
-) -> dict:
+    *,
+    options: MatchOptions,
+    search: SearchResult,
+    duration: float,
+    n_frames: int,
+    n_codes: int,
+    aligner: str | None,
+    text: bool,
+) -> dict[str, Any]:
+    """The trace of a match: per step, what was chosen and why (``qpg match --trace``)."""
     takes = db.takes
+    # frames and hybrid: when the output switched to each step's take (an inertialized
+    # transition, moved up to 0.2 s from the step's start); None: it continues the last
+    switches = _switch_times(db, search, duration=duration, options=options)
     steps = []
-    for st in report.result.steps:
-        # frames and hybrid: when the output switched to this step's take (an inertialized
-        # transition, moved up to 0.2 s from the step's start); None: it continues the last
-        switch = None if switches is None else switches.get(st.index)
+    for st in search.steps:
         take = takes[int(db.code_take[st.position])]
         q = int(db.code_position[st.position])
         steps.append(
             {
                 "step": st.index,
                 "start": round(st.query_code * CODE_SECONDS, 4),
-                "end": round(min((st.query_code + 4) * CODE_SECONDS, report.duration), 4),
+                "end": round(min((st.query_code + 4) * CODE_SECONDS, duration), 4),
                 "winner": st.winner,
                 "take": take.stem,
                 "speaker": take.speaker,
                 "take_time": round(q * CODE_SECONDS, 4),
-                **({} if switches is None else {"switch": switch}),
+                **({} if switches is None else {"switch": switches.get(st.index)}),
                 "codes": st.codes,
                 "audio_distance": st.audio_distance,
                 "text_distance": None if st.text_distance is None else round(st.text_distance, 6),
@@ -190,51 +231,68 @@ def _trace(
         "qpg_version": __version__,
         "database": str(db.path),
         "database_fingerprint": db.fingerprint,
-        "audio_duration": round(report.duration, 6),
-        "fps": report.fps,
-        "frames": report.n_frames,
-        "codes": report.n_codes,
-        "seed": seed,
-        "engine": engine,
-        "decode": decode,
+        "audio_duration": round(duration, 6),
+        "fps": options.fps,
+        "frames": n_frames,
+        "codes": n_codes,
+        "seed": options.seed,
+        "engine": options.engine,
+        "decode": str(options.decode),
         # which of a code's equally near positions the search took (docs/method.md §6.8)
-        "ties": "joined" if decode in JOINED_DECODES else "first",
-        "speaker": speaker,  # None: every speaker's takes searched, the template skeleton
-        "aligner": report.aligner,
-        **{f"use_{k}": v for k, v in flags.items()},
+        "ties": "joined" if options.decode.joins_ties else "first",
+        "speaker": options.speaker,  # None: every speaker's takes searched, the template skeleton
+        "aligner": aligner,
+        "use_audio": options.use_audio,
+        "use_text": text,
+        "use_phase": options.use_phase,
         "steps": steps,
     }
 
 
 def _switch_times(
-    db: GestureDatabase, result: SearchResult, *, duration: float, decode: str
-) -> dict[int, float]:
-    """Step index → output time (s) of the playback's transition into that step."""
-    played = played_joints(db, decode)
-    positions = [step.position for step in result.steps]
-    n_frames = max(1, int(round(duration * FEATURE_FPS)))
-    frames = playback_switches(db, positions, n_frames=n_frames, joints=played)
+    db: GestureDatabase, search: SearchResult, *, duration: float, options: MatchOptions
+) -> dict[int, float] | None:
+    """Step index → output time (s) of the playback's transition into that step; None for a
+    mode that plays no stored frames (it has no switches)."""
+    if not options.decode.plays_frames:
+        return None
+    played = options.decode.played_joints(db.motion_joints, decoded=UPPER_BODY_JOINTS)
+    positions = [step.position for step in search.steps]
+    frames = playback_switches(db, positions, n_frames=frame_count(duration), joints=played)
     step_frames = CODES_PER_STEP * FRAMES_PER_CODE  # a switch lies within 0.2 s of its step
     return {int(round(f / step_frames)): round(f / FEATURE_FPS, 4) for f in frames}
 
 
-def match_speech(
-    speech: str | os.PathLike[str],
-    transcript: str | os.PathLike[str] | None = None,
+def check_match_outputs(
+    out: PathLike | None,
+    trace: PathLike | bool | None,
     *,
-    out: str | os.PathLike[str],
-    db: str | os.PathLike[str] | None = None,
-    seed: int = 0,
-    use_audio: bool = True,
-    use_text: bool = True,
-    use_phase: bool = True,
-    engine: str = "fast",
-    fps: float = FEATURE_FPS,
-    trace: str | os.PathLike[str] | None = None,
-    warn: Callable[[str], None] | None = None,
-    speaker: int | None = None,
-    decode: str = DEFAULT_DECODE,
-) -> MatchReport:
+    speech: PathLike,
+    transcript: PathLike | None,
+    db: PathLike,
+) -> None:
+    """Refuse, before any work, a BVH or trace that is the recording, the transcript, the
+    database or each other, or that cannot be written."""
+    trace_path = None if isinstance(trace, bool) else trace
+    check_outputs(
+        {"BVH": out, "trace": trace_path},
+        {"speech": speech, "transcript": transcript, "database": db},
+    )
+    for path in (out, trace_path):
+        if path is not None:
+            check_writable(path)
+
+
+def match_speech(
+    speech: PathLike,
+    transcript: PathLike | None = None,
+    *,
+    out: PathLike | None,
+    db: PathLike | None = None,
+    options: MatchOptions | None = None,
+    trace: PathLike | bool | None = None,
+    warn: Warn | None = None,
+) -> MatchResult:
     """Generate gestures for a speech recording and write them as BVH.
 
     Parameters
@@ -244,85 +302,43 @@ def match_speech(
     transcript : path, optional
         TextGrid, TSV or gentle JSON with word times, or plain text (aligned to the speech).
         Without it the text branch is off.
-    out : path
+    out : path or None
         The BVH to write (atomically; checked before any work: writable, a regular file or a
-        new name, and neither an input nor ``trace``, also through links or ``..``).
+        new name, and neither an input nor ``trace``, also through links or ``..``). None: the
+        motion is only returned.
     db : path, optional
         The database; else ``$QPG_DB``, else the only ``*.h5`` in ``./db/``.
-    seed : int
-        Fixes the initial database position; same inputs and seed give a byte-identical BVH.
-    use_audio, use_text, use_phase : bool
-        Ablations (``--no-audio``, ``--no-text``, ``--no-phase``).
-    engine : {"fast", "reference"}
-    fps : float
-        Output frame rate.
-    trace : path, optional
-        A JSON file saying, per step, what was chosen and why.
-    speaker : int, optional
-        Search only this speaker's takes and write the output on their skeleton (their bone
-        offsets); None: every speaker's takes, on the database's template skeleton.
-    decode : {"frames", "vqvae", "hybrid"}
-        How the search result becomes motion (:data:`~qpg_cli.constants.DECODE_MODES`):
-        ``frames`` plays back the corpus's own frames of every moving joint at the chosen
-        positions, joined by inertialized transitions; ``vqvae`` decodes the codes with the
-        VQ-VAE (the paper's decode: 15 upper-body joints, the others at rest); ``hybrid`` is
-        the VQ-VAE's 15 joints with the other moving joints (fingers) played back.
+    options : MatchOptions, optional
+        Seed, ablations, speaker, decode mode, engine, frame rate; None: the defaults. The same
+        inputs and options give a byte-identical BVH.
+    trace : path or bool, optional
+        A JSON file to write the trace to (per step, what was chosen and why), written with the
+        BVH or not at all; True: the trace only in the result.
+    warn : callable, optional
+        Called with each warning (a transcript's odd intervals, words past the audio's end);
+        else they are logged.
 
     Returns
     -------
-    MatchReport
+    MatchResult
 
     See Also
     --------
     Matcher : the same for many recordings, with the database and models loaded once.
     """
-    # checked before the database is opened (Matcher.match checks again, for its own callers)
-    _check_options(engine, fps, seed, decode)
+    options = options if options is not None else MatchOptions()
     db = locate_database(db)
-    _check_match_outputs(out, trace, speech=speech, transcript=transcript, db=db)
-    out = check_writable(out)
-    if trace is not None:
-        trace = check_writable(trace)
+    # before the database is opened: an output that is an input is refused without reading it
+    check_match_outputs(out, trace, speech=speech, transcript=transcript, db=db)
     with Matcher(db) as matcher:
-        return matcher.match(
+        return matcher._match(
             speech,
             transcript,
             out=out,
-            seed=seed,
-            use_audio=use_audio,
-            use_text=use_text,
-            use_phase=use_phase,
-            engine=engine,
-            fps=fps,
+            options=options.checked(matcher.database),
             trace=trace,
             warn=warn,
-            speaker=speaker,
-            decode=decode,
         )
-
-
-def _check_match_outputs(
-    out: str | os.PathLike[str],
-    trace: str | os.PathLike[str] | None,
-    *,
-    speech: str | os.PathLike[str],
-    transcript: str | os.PathLike[str] | None,
-    db: str | os.PathLike[str],
-) -> None:
-    """Refuse a BVH or trace that is the recording, the transcript, the database or each other."""
-    check_outputs(
-        {"BVH": out, "trace": trace},
-        {"speech": speech, "transcript": transcript, "database": db},
-    )
-
-
-def _check_options(engine: str, fps: float, seed: int, decode: str = DEFAULT_DECODE) -> None:
-    if engine not in ENGINES:
-        raise InputError(f"unknown engine {engine!r}", hint=f"use {' or '.join(ENGINES)}")
-    if decode not in DECODE_MODES:
-        raise InputError(f"unknown decode mode {decode!r}", hint=f"use {', '.join(DECODE_MODES)}")
-    check_range(fps, "fps", *FPS_RANGE, unit=" frames per second")
-    check_seed(seed)
 
 
 class Matcher:
@@ -345,7 +361,7 @@ class Matcher:
     ...         matcher.match(wav, wav.with_suffix(".TextGrid"), out=wav.with_suffix(".bvh"))
     """
 
-    def __init__(self, db: str | os.PathLike[str] | None = None) -> None:
+    def __init__(self, db: PathLike | None = None) -> None:
         self.database = open_database(locate_database(db))
         self._tables: dict[int | None, SearchTables] = {}  # by speaker (None: all of them)
         self._tokenizer: AudioTokenizer | None = None
@@ -366,21 +382,14 @@ class Matcher:
 
     def match(
         self,
-        speech: str | os.PathLike[str],
-        transcript: str | os.PathLike[str] | None = None,
+        speech: PathLike,
+        transcript: PathLike | None = None,
         *,
-        out: str | os.PathLike[str],
-        seed: int = 0,
-        use_audio: bool = True,
-        use_text: bool = True,
-        use_phase: bool = True,
-        engine: str = "fast",
-        fps: float = FEATURE_FPS,
-        trace: str | os.PathLike[str] | None = None,
-        warn: Callable[[str], None] | None = None,
-        speaker: int | None = None,
-        decode: str = DEFAULT_DECODE,
-    ) -> MatchReport:
+        out: PathLike | None,
+        options: MatchOptions | None = None,
+        trace: PathLike | bool | None = None,
+        warn: Warn | None = None,
+    ) -> MatchResult:
         """Generate gestures for one recording; the arguments are those of :func:`match_speech`.
 
         Raises
@@ -388,6 +397,12 @@ class Matcher:
         DatabaseError
             After :meth:`close` (or the end of the ``with`` block), which closed the database.
         """
+        self._check_open()
+        options = (options if options is not None else MatchOptions()).checked(self.database)
+        check_match_outputs(out, trace, speech=speech, transcript=transcript, db=self.database.path)
+        return self._match(speech, transcript, out=out, options=options, trace=trace, warn=warn)
+
+    def _check_open(self) -> None:
         if self._closed:  # else h5py's KeyError from deep inside, after the audio was read
             raise DatabaseError(
                 "this Matcher is closed: close(), or the end of its with block, closed its "
@@ -395,16 +410,21 @@ class Matcher:
                 path=self.database.path,
                 hint="call match inside the with block, or make a new Matcher",
             )
+
+    def _match(
+        self,
+        speech: PathLike,
+        transcript: PathLike | None,
+        *,
+        out: PathLike | None,
+        options: MatchOptions,
+        trace: PathLike | bool | None,
+        warn: Warn | None,
+    ) -> MatchResult:
+        """:meth:`match` once its options and outputs were checked (by it, or by a caller that
+        checks them once for many recordings)."""
+        self._check_open()
         warn = warn or (lambda msg: log.warning(msg))
-        _check_options(engine, fps, seed, decode)
-        if speaker is not None:  # before any work: an unknown speaker lists the known ones
-            speaker = self.database.check_speaker(speaker)
-        _check_match_outputs(
-            out, trace, speech=speech, transcript=transcript, db=self.database.path
-        )
-        out = check_writable(out)
-        if trace is not None:
-            trace = check_writable(trace)
         database = self.database
         t0 = time.perf_counter()
         seconds: dict[str, float] = {}
@@ -414,7 +434,7 @@ class Matcher:
         warnings: list[str] = []
         aligner = None
         words = None
-        if transcript is not None and use_text:
+        if transcript is not None and options.use_text:
             t1 = time.perf_counter()
             words = read_transcript(transcript, warn=lambda m: (warn(m), warnings.append(m)))
             words, aligner = align_transcript(words, wav, sr=SAMPLE_RATE)
@@ -425,7 +445,7 @@ class Matcher:
                 warnings.append(msg)
             log.info("transcript: %d words, timing by %s", len(words.words), aligner)
             seconds["align"] = time.perf_counter() - t1
-        elif use_text:
+        elif options.use_text:
             log.info("no transcript: text branch off, phase chooses between audio candidates")
         t1 = time.perf_counter()
         if self._tokenizer is None:
@@ -437,63 +457,62 @@ class Matcher:
         )
         seconds["features"] = time.perf_counter() - t1
         t1 = time.perf_counter()
+        speaker = options.speaker
         if speaker not in self._tables:
             self._tables[speaker] = load_search_tables(database, speaker)
         seconds["tables"] = time.perf_counter() - t1
         t1 = time.perf_counter()
-        result = search_codes(
-            self._tables[speaker],
-            query,
-            seed=seed,
-            use_audio=use_audio,
-            use_text=use_text,
-            use_phase=use_phase,
-            engine=engine,
-            join=decode in JOINED_DECODES,
-        )
+        search = search_codes(self._tables[speaker], query, options=options)
         seconds["search"] = time.perf_counter() - t1
         t1 = time.perf_counter()
-        if self._model is None and decode != "frames":  # playback needs no decoder
+        if self._model is None and options.decode.needs_vqvae:
             self._model = load_vqvae(database)
         motion = decode_motion(
             database,
-            result.codes,
+            search.codes,
             duration=duration,
-            fps=fps,
+            fps=options.fps,
             model=self._model,
             template=database.speaker_template(speaker),
-            mode=decode,
-            positions=np.array([step.position for step in result.steps], dtype=np.int64),
+            mode=options.decode,
+            positions=np.array([step.position for step in search.steps], dtype=np.int64),
         )
-        report = MatchReport(
-            out=Path(out),
-            duration=duration,
-            fps=fps,
-            n_frames=motion.num_frames,
-            n_codes=query.n_codes,
-            aligner=aligner,
-            result=result,
-            seconds=seconds,
-            warnings=warnings,
-        )
+        trace_json = None
         with atomic_outputs() as outputs:  # the BVH and the trace, or neither (a failed trace)
-            with outputs.path(out) as tmp:
-                write_bvh(tmp, motion)
+            if out is not None:
+                with outputs.path(out) as tmp:
+                    write_bvh(tmp, motion)
             seconds["decode"] = time.perf_counter() - t1
-            if trace is not None:
-                flags = {"audio": use_audio, "text": words is not None, "phase": use_phase}
-                switches = None
-                if decode != "vqvae":
-                    switches = _switch_times(database, result, duration=duration, decode=decode)
-                with outputs.text(trace) as fh:
-                    trace_json = _trace(
-                        report, database, seed, flags, engine, speaker, decode, switches
-                    )
-                    json.dump(trace_json, fh, indent=1)
-                    fh.write("\n")
+            if trace is not None and trace is not False:
+                trace_json = _trace(
+                    database,
+                    options=options,
+                    search=search,
+                    duration=duration,
+                    n_frames=motion.num_frames,
+                    n_codes=query.n_codes,
+                    aligner=aligner,
+                    text=words is not None,
+                )
+                if not isinstance(trace, bool):
+                    with outputs.text(trace) as fh:
+                        json.dump(trace_json, fh, indent=1)
+                        fh.write("\n")
         seconds["total"] = time.perf_counter() - t0
         log.info("seconds: %s", ", ".join(f"{k} {v:.3f}" for k, v in seconds.items()))
-        return report
+        return MatchResult(
+            motion=motion,
+            options=options,
+            out=None if out is None else Path(out),
+            duration=duration,
+            n_codes=query.n_codes,
+            words=words,
+            aligner=aligner,
+            search=search,
+            trace=trace_json,
+            seconds=seconds,
+            warnings=tuple(warnings),
+        )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -523,7 +542,7 @@ class RecordingResult:
 
     speech: Path
     transcript: Path | None
-    report: MatchReport
+    result: MatchResult
 
 
 @dataclass(frozen=True)
@@ -548,27 +567,20 @@ class MatchManyReport:
 
 
 def match_many(
-    speech: str | os.PathLike[str] | Iterable[str | os.PathLike[str]],
+    speech: PathLike | Iterable[PathLike],
     *,
-    out_dir: str | os.PathLike[str],
-    db: str | os.PathLike[str] | None = None,
-    seed: int = 0,
-    use_audio: bool = True,
-    use_text: bool = True,
-    use_phase: bool = True,
-    engine: str = "fast",
-    fps: float = FEATURE_FPS,
+    out_dir: PathLike,
+    db: PathLike | None = None,
+    options: MatchOptions | None = None,
     traces: bool = False,
     debug: bool = False,
     on_done: Callable[[RecordingResult | RecordingFailure], None] | None = None,
-    warn: Callable[[str], None] | None = None,
-    speaker: int | None = None,
-    decode: str = DEFAULT_DECODE,
+    warn: Warn | None = None,
 ) -> MatchManyReport:
     """Generate gestures for many recordings, with the database and models loaded once.
 
     Each recording's transcript is :func:`transcript_beside` it (none: audio only; with
-    ``use_text=False`` none is looked for). ``out_dir/<stem>.bvh`` is exactly what
+    ``options.use_text`` False none is looked for). ``out_dir/<stem>.bvh`` is exactly what
     :func:`match_speech` writes for the same arguments.
 
     Parameters
@@ -579,7 +591,7 @@ def match_many(
     out_dir : path
         Where ``<stem>.bvh`` (and ``<stem>.trace.json`` with ``traces``) go; made with the first
         of them if missing.
-    db, seed, use_audio, use_text, use_phase, engine, fps, warn, speaker, decode
+    db, options, warn
         As for :func:`match_speech`.
     traces : bool
         Also write each recording's trace, ``out_dir/<stem>.trace.json``.
@@ -597,11 +609,11 @@ def match_many(
     Raises
     ------
     QpgError
-        Before any recording is matched: for options out of range, two recordings with one
-        stem, an output that is an input (a recording, a transcript, the database) or cannot
-        be written, a database that cannot be opened, and a speaker it does not hold.
+        Before any recording is matched: for two recordings with one stem, an output that is an
+        input (a recording, a transcript, the database) or cannot be written, a database that
+        cannot be opened, and a speaker it does not hold.
     """
-    _check_options(engine, fps, seed, decode)
+    options = options if options is not None else MatchOptions()
     if isinstance(speech, str | os.PathLike):  # one path, not its characters
         speech = [speech]
     recordings = [Path(p) for p in speech]
@@ -614,37 +626,30 @@ def match_many(
                 hint="give recordings with distinct names, or run them in separate folders",
             )
         stems[path.stem] = path
-    transcripts = {p: transcript_beside(p) if use_text else None for p in recordings}
+    transcripts = {p: transcript_beside(p) if options.use_text else None for p in recordings}
     # traces are <stem>.trace.json: a <stem>.json beside a recording is its gentle transcript
     suffixes = (".bvh", TRACE_SUFFIX) if traces else (".bvh",)
     outputs = [out_dir / f"{stem}{ext}" for stem in stems for ext in suffixes]
-    # before any work: no output may be a recording, a transcript or the database
+    # before any work, once for the batch: no output may be a recording, a transcript or the
+    # database, and each must be writable (out_dir is made by the first)
     check_outputs(outputs, [*recordings, *transcripts.values(), locate_database(db)])
-    for output in outputs:  # every output checked before any work (out_dir made by the first)
+    for output in outputs:
         check_writable(output)
     results: list[RecordingResult] = []
     failures: list[RecordingFailure] = []
     with Matcher(db) as matcher:
-        if speaker is not None:  # refused once, before any recording
-            speaker = matcher.database.check_speaker(speaker)
+        options = options.checked(matcher.database)  # an unknown speaker: before any recording
         for path in recordings:
             words = transcripts[path]
             outcome: RecordingResult | RecordingFailure
             try:
-                report = matcher.match(
+                result = matcher._match(
                     path,
                     words,
                     out=out_dir / f"{path.stem}.bvh",
-                    seed=seed,
-                    use_audio=use_audio,
-                    use_text=use_text,
-                    use_phase=use_phase,
-                    engine=engine,
-                    fps=fps,
+                    options=options,
                     trace=out_dir / f"{path.stem}{TRACE_SUFFIX}" if traces else None,
                     warn=warn,
-                    speaker=speaker,
-                    decode=decode,
                 )
             except QpgError as exc:
                 outcome = RecordingFailure(path, words, exc, str(exc))
@@ -655,7 +660,7 @@ def match_many(
                 outcome = RecordingFailure(path, words, exc, _unforeseen(exc, path, words))
                 failures.append(outcome)
             else:
-                outcome = RecordingResult(path, words, report)
+                outcome = RecordingResult(path, words, result)
                 results.append(outcome)
             if on_done is not None:
                 on_done(outcome)

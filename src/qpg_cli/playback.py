@@ -22,10 +22,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from .bvh import BvhMotion
-from .constants import CODES_PER_STEP, FEATURE_FPS, FRAMES_PER_CODE
+from .constants import CODES_PER_STEP, FEATURE_FPS, FRAMES_PER_CODE, frame_count
 from .database import GestureDatabase
 from .errors import DatabaseError
-from .features import UPPER_BODY_JOINTS, resample_rotations
+from .features import resample_rotations
 from .inertialize import (
     VELOCITY_WEIGHT,
     continuous_euler,
@@ -281,14 +281,6 @@ def _plan(
     return plan, cache
 
 
-def played_joints(db: GestureDatabase, mode: str) -> list[str]:
-    """The stored joints playback plays in a ``--decode`` mode: all of them with ``frames``,
-    those the VQ-VAE does not decode with ``hybrid`` (the wrists' children, the fingers)."""
-    if mode == "hybrid":
-        return [name for name in db.motion_joints if name not in UPPER_BODY_JOINTS]
-    return list(db.motion_joints)
-
-
 def playback_switches(
     db: GestureDatabase,
     positions: Sequence[int],
@@ -417,8 +409,8 @@ def play_motion(
     -------
     BvhMotion
     """
-    n_out = max(1, int(round(duration * fps)))
-    n60 = max(1, int(round(duration * FEATURE_FPS)))
+    n_out = frame_count(duration, fps)
+    n60 = frame_count(duration)
     stored = db.motion_joints
     chosen = list(stored) if joints is None else list(joints)
     unknown = [name for name in chosen if name not in stored]

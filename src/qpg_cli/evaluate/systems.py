@@ -29,13 +29,14 @@ from ..bvh import read_bvh, write_bvh
 from ..constants import (
     CODE_SECONDS,
     CODES_PER_STEP,
-    DEFAULT_DECODE,
     FEATURE_FPS,
     FRAMES_PER_CODE,
     SAMPLE_RATE,
+    frame_count,
 )
 from ..database import GestureDatabase, open_database
 from ..errors import DatabaseError, InputError
+from ..options import DEFAULT_DECODE, DecodeMode, MatchOptions
 from ..outputs import check_outputs
 from ..transcript import Transcript, read_transcript, words_within, write_textgrid
 from .motion import crop_rows
@@ -46,14 +47,14 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("qpg")
 
-#: The systems that are ``qpg match`` runs, with their ablation switches and decode modes.
-MATCH_SYSTEMS: dict[str, dict[str, bool | str]] = {
-    "full": {},
-    "full-vqvae": {"decode": "vqvae"},
-    "full-hybrid": {"decode": "hybrid"},
-    "no-phase": {"use_phase": False},
-    "no-text": {"use_text": False},
-    "no-audio": {"use_audio": False},
+#: The systems that are ``qpg match`` runs, as their options (the plan's seed replaces theirs).
+MATCH_SYSTEMS: dict[str, MatchOptions] = {
+    "full": MatchOptions(),
+    "full-vqvae": MatchOptions(decode=DecodeMode.VQVAE),
+    "full-hybrid": MatchOptions(decode=DecodeMode.HYBRID),
+    "no-phase": MatchOptions(use_phase=False),
+    "no-text": MatchOptions(use_text=False),
+    "no-audio": MatchOptions(use_audio=False),
 }
 #: Codes per random segment: one matching step (0.53 s).
 RANDOM_SEGMENT_CODES = CODES_PER_STEP  # its starts are played back as step positions
@@ -222,13 +223,13 @@ def _run_decoded(plan: EvalPlan, system: str, take: PlanTake, out: Path) -> None
             )
         trace: dict = {"system": system, "take": take.stem, "database": plan.database}
         if system == "random":
-            n_codes = -(-max(1, int(round(duration * FEATURE_FPS))) // FRAMES_PER_CODE)
+            n_codes = -(-frame_count(duration) // FRAMES_PER_CODE)
             # one stream per take, so a take's output does not depend on which others ran
             rng = np.random.default_rng([plan.seed, take.index])
             codes, starts = random_codes(db, n_codes=n_codes, rng=rng)
             takes = db.takes
             trace["seed"] = plan.seed
-            trace["decode"] = DEFAULT_DECODE
+            trace["decode"] = str(DEFAULT_DECODE)
             trace["segments"] = [
                 {
                     "start": round(i * RANDOM_SEGMENT_CODES * CODE_SECONDS, 4),
@@ -246,8 +247,10 @@ def _run_decoded(plan: EvalPlan, system: str, take: PlanTake, out: Path) -> None
                 positions=np.asarray(starts, dtype=np.int64),
             )
         else:
-            trace["decode"] = "vqvae"
-            motion = decode_motion(db, db.take_codes(take.index), duration=duration, mode="vqvae")
+            trace["decode"] = str(DecodeMode.VQVAE)
+            motion = decode_motion(
+                db, db.take_codes(take.index), duration=duration, mode=DecodeMode.VQVAE
+            )
     write_bvh(out, motion)
     with atomic_text(out.with_suffix(".json")) as fh:
         json.dump(trace, fh, indent=1)
@@ -306,10 +309,9 @@ def run_take(
                 wav,
                 transcript,
                 out=out,
-                seed=plan.seed,
+                options=MATCH_SYSTEMS[system].replace(seed=plan.seed),
                 trace=out.with_suffix(".json"),
                 warn=warn,
-                **MATCH_SYSTEMS[system],
             )
         finally:
             if own:

@@ -8,8 +8,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..constants import CODES_PER_STEP, ENGINES
+from ..constants import CODES_PER_STEP
 from ..inertialize import pose_difference
+from ..options import MatchOptions
 from .audio_minima import audio_minima_bulk
 from .order import stable_rank
 from .phase import phase_distance
@@ -180,12 +181,7 @@ def search_codes(
     tables: SearchTables,
     query: Query,
     *,
-    seed: int = 0,
-    use_audio: bool = True,
-    use_text: bool = True,
-    use_phase: bool = True,
-    engine: str = "fast",
-    join: bool = True,
+    options: MatchOptions | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> SearchResult:
     """Choose database codes for an utterance.
@@ -195,18 +191,21 @@ def search_codes(
     tables : SearchTables
     query : Query
         Per-code features; a modality is used only if its flag is on and its features are given.
-    seed : int
-        Picks the initial database position (code and phase seed come from the same place).
-    use_audio, use_text, use_phase : bool
-        The paper's ablations. Phase guidance compares the audio and text winners when both
-        modalities are on, else the top two of the one modality; without phase the audio winner
-        is taken (text winner when audio is off), and with both modalities the combined score
-        20·(rank_pose + rank_audio + rank_text) + rank_usage decides, the position coming from
-        the modality in which that code ranks better (audio on ties).
-    engine : {"fast", "reference"}
-    join : bool
-        Of a code's candidates at its minimum, take the one whose first frame joins best onto
-        the frame after the last step (``tables.keys``); False: the first in database order.
+    options : MatchOptions, optional
+        What the search reads of them (None: the defaults):
+
+        - ``seed`` picks the initial database position (code and phase seed come from the same
+          place);
+        - ``use_audio``, ``use_text``, ``use_phase``, the paper's ablations. Phase guidance
+          compares the audio and text winners when both modalities are on, else the top two of
+          the one modality; without phase the audio winner is taken (text winner when audio is
+          off), and with both modalities the combined score 20·(rank_pose + rank_audio +
+          rank_text) + rank_usage decides, the position coming from the modality in which that
+          code ranks better (audio on ties);
+        - ``engine``, fast or reference (the same result);
+        - ``decode.joins_ties``: of a code's candidates at its minimum, take the one whose first
+          frame joins best onto the frame after the last step (``tables.keys``); else the first
+          in database order.
 
     Returns
     -------
@@ -218,8 +217,9 @@ def search_codes(
     The last emitted code is never chosen again, except in a database whose candidates all start
     with that one code: there it continues itself (every flag combination, both engines).
     """
-    if engine not in ENGINES:
-        raise ValueError(f"engine must be one of {ENGINES}, not {engine!r}")
+    options = options if options is not None else MatchOptions()
+    seed, engine, join = options.seed, options.engine, options.decode.joins_ties
+    use_audio, use_text, use_phase = options.use_audio, options.use_text, options.use_phase
     audio_on = use_audio and query.audio_windows is not None
     text_on = use_text and query.text_vectors is not None
     step_codes = _step_codes(query.n_codes)

@@ -17,11 +17,9 @@ from fastapi.responses import JSONResponse, Response
 from fastapi_offline import FastAPIOffline
 from starlette.exceptions import HTTPException
 
-from ..constants import DECODE_MODES, DEFAULT_DECODE, ENGINES, FPS_RANGE
-from ..errors import MAX_SEED
 from .form import _client_name, receive_form
 from .httperror import HttpError, _bad
-from .options import _flag, parse_options
+from .options import options_schema, parse_options, query_flag
 from .settings import ServeSettings, log
 from .worker import MatchWorker
 
@@ -49,8 +47,9 @@ def _asset(name: str) -> bytes:
     return (resources.files("qpg_cli") / "web" / name).read_bytes()
 
 
-def _match_body(fps_range: tuple[float, float]) -> dict:
-    """The request body of ``POST /v1/match`` as OpenAPI describes it (read as a stream)."""
+def _match_body() -> dict:
+    """The request body of ``POST /v1/match`` as OpenAPI describes it (read as a stream): the
+    files, and the option fields made from :class:`~qpg_cli.options.MatchOptions`."""
     return {
         "required": True,
         "content": {
@@ -70,27 +69,7 @@ def _match_body(fps_range: tuple[float, float]) -> dict:
                             "description": "TextGrid, start/end/word TSV, gentle JSON or "
                             "plain text: a file, or the text itself.",
                         },
-                        "seed": {
-                            "type": "integer",
-                            "default": 0,
-                            "minimum": 0,
-                            "maximum": MAX_SEED,
-                        },
-                        "fps": {
-                            "type": "number",
-                            "default": 60,
-                            "minimum": fps_range[0],
-                            "maximum": fps_range[1],
-                        },
-                        "no_audio": {"type": "boolean", "default": False},
-                        "no_text": {"type": "boolean", "default": False},
-                        "no_phase": {"type": "boolean", "default": False},
-                        "engine": {"type": "string", "enum": list(ENGINES)},
-                        "decode": {
-                            "type": "string",
-                            "enum": list(DECODE_MODES),
-                            "default": DEFAULT_DECODE,
-                        },
+                        **options_schema(),
                     },
                 }
             }
@@ -220,7 +199,7 @@ def create_app(
         "`?trace=1` and/or `?view=1`, JSON `{bvh, trace, view, warnings}` (`view`: joint "
         "positions per frame for the page). Bad input: 400 with `{error}`, the line qpg match "
         "prints; too large or too long: 413; queue full: 503 with Retry-After.",
-        openapi_extra={"requestBody": _match_body(FPS_RANGE)},
+        openapi_extra={"requestBody": _match_body()},
         responses={
             200: {"content": {"text/plain": {}, "application/json": {}}},
             400: {"description": "Bad input: `{error}`, one line."},
@@ -236,8 +215,7 @@ def create_app(
                 f"unknown query parameter {', '.join(repr(u) for u in unknown)}",
                 f"the query parameters are {', '.join(QUERY_OPTIONS)}",
             )
-        trace = _flag("trace", query.get("trace", "0"))
-        view = _flag("view", query.get("view", "0"))
+        trace, view = (query_flag(name, query.get(name, "0")) for name in QUERY_OPTIONS)
         worker.admit()
         try:
             with worker.request_folder() as folder:

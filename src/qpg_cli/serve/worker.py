@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import math
 import os
 import shutil
@@ -18,10 +17,11 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError, QpgError
+from ..options import DecodeMode, MatchOptions
 from .form import UploadedForm
 from .httperror import HttpError
 from .settings import ServeSettings, log
-from .view import _view_words, skeleton_view
+from .view import skeleton_view
 
 
 class MatchWorker:
@@ -88,9 +88,9 @@ class MatchWorker:
             self._matcher.match(
                 folder / "warm.wav",
                 folder / "warm.tsv",
-                out=folder / "warm.bvh",
+                out=None,
+                options=MatchOptions(decode=DecodeMode.HYBRID),
                 warn=_quiet,
-                decode="hybrid",
             )
 
     @contextlib.contextmanager
@@ -151,34 +151,30 @@ class MatchWorker:
         self,
         folder: Path,
         form: UploadedForm,
-        options: dict[str, Any],
+        options: MatchOptions,
         *,
         trace: bool,
         view: bool,
     ) -> dict:
-        """Match an uploaded form (on the match thread); the BVH bytes and what was asked for."""
+        """Match an uploaded form (on the match thread); the BVH bytes and what was asked for.
+
+        Nothing is written but the uploads: the BVH, the trace and the view come from the
+        match's result."""
+        from ..bvh import bvh_bytes
+
         shown = {path: name for name, path in form.files.values()}
         speech = form.files["speech"][1]
         transcript = form.files["transcript"][1] if "transcript" in form.files else None
         warnings: list[str] = []
-        out = folder / "out.bvh"
-        trace_path = folder / "out.json" if trace else None
         try:
-            self._matcher.match(
-                speech,
-                transcript,
-                out=out,
-                trace=trace_path,
-                warn=warnings.append,
-                **options,
+            matched = self._matcher.match(
+                speech, transcript, out=None, options=options, trace=trace, warn=warnings.append
             )
-            result: dict[str, Any] = {"bvh": out.read_bytes(), "warnings": warnings}
-            if trace_path is not None:
-                result["trace"] = json.loads(trace_path.read_text(encoding="utf-8"))
+            result: dict[str, Any] = {"bvh": bvh_bytes(matched.motion), "warnings": warnings}
+            if trace:
+                result["trace"] = matched.trace
             if view:
-                use_words = transcript if options.get("use_text", True) else None
-                words = _view_words(use_words, speech)
-                result["view"] = skeleton_view(out, fps=options["fps"], words=words)
+                result["view"] = skeleton_view(matched.motion, fps=options.fps, words=matched.words)
         except InputError as exc:  # the request's files
             raise HttpError(400, f"error: {_shown_error(exc, shown, folder)}") from None
         except QpgError as exc:  # the server's own (its database, its folder): not the client's
