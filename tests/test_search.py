@@ -11,6 +11,7 @@ from rapidfuzz.process import cdist
 
 from qpg_cli import search
 from qpg_cli.constants import CODES_PER_STEP
+from qpg_cli.options import DecodeMode, MatchOptions
 from qpg_cli.search import (
     Query,
     SearchTables,
@@ -69,14 +70,24 @@ def make_query(rng, tables, n_codes, *, vocab=12):
 FLAGS = list(itertools.product([True, False], repeat=3))
 
 
+def joined(join: bool) -> DecodeMode:
+    """A decode mode whose search joins tied positions (``join``) or takes the first."""
+    return DecodeMode.FRAMES if join else DecodeMode.VQVAE
+
+
+REFERENCE = MatchOptions(engine="reference")
+
+
 @pytest.mark.parametrize("join", [True, False])
 @pytest.mark.parametrize(("use_audio", "use_text", "use_phase"), FLAGS)
 def test_fast_engine_equals_reference(rng, use_audio, use_text, use_phase, join):
     tables = make_tables(rng)
     query = make_query(rng, tables, 37)
-    kw = dict(seed=3, use_audio=use_audio, use_text=use_text, use_phase=use_phase, join=join)
-    fast = search_codes(tables, query, engine="fast", **kw)
-    ref = search_codes(tables, query, engine="reference", **kw)
+    kw = MatchOptions(
+        seed=3, use_audio=use_audio, use_text=use_text, use_phase=use_phase, decode=joined(join)
+    )
+    fast = search_codes(tables, query, options=kw.replace(engine="fast"))
+    ref = search_codes(tables, query, options=kw.replace(engine="reference"))
     assert np.array_equal(fast.codes, ref.codes)
     assert [s.position for s in fast.steps] == [s.position for s in ref.steps]
     assert [s.winner for s in fast.steps] == [s.winner for s in ref.steps]
@@ -93,10 +104,12 @@ def test_output_has_exactly_the_codes_asked_for(rng, n_codes):
 def test_search_is_deterministic_and_seed_matters(rng):
     tables = make_tables(rng)
     query = make_query(rng, tables, 40)
-    a = search_codes(tables, query, seed=1)
-    b = search_codes(tables, query, seed=1)
+    a = search_codes(tables, query, options=MatchOptions(seed=1))
+    b = search_codes(tables, query, options=MatchOptions(seed=1))
     assert np.array_equal(a.codes, b.codes)
-    seeds = {search_codes(tables, query, seed=s).seed_position for s in range(8)}
+    seeds = {
+        search_codes(tables, query, options=MatchOptions(seed=s)).seed_position for s in range(8)
+    }
     assert len(seeds) > 1
 
 
@@ -137,9 +150,9 @@ def test_a_database_of_one_code_continues_that_code(rng, ends, use_audio, use_te
     )
     assert one.present.tolist() == [5]
     query = make_query(rng, one, 23)
-    kw = dict(seed=1, use_audio=use_audio, use_text=use_text, use_phase=use_phase)
-    fast = search_codes(one, query, engine="fast", **kw)
-    ref = search_codes(one, query, engine="reference", **kw)
+    kw = MatchOptions(seed=1, use_audio=use_audio, use_text=use_text, use_phase=use_phase)
+    fast = search_codes(one, query, options=kw.replace(engine="fast"))
+    ref = search_codes(one, query, options=kw.replace(engine="reference"))
     assert np.array_equal(fast.codes, ref.codes) and len(fast.codes) == 23
     assert [s.position for s in fast.steps] == [s.position for s in ref.steps]
     assert [s.winner for s in fast.steps] == [s.winner for s in ref.steps]
@@ -154,9 +167,9 @@ def test_no_text_means_no_step_is_won_by_text(rng):
     query = make_query(rng, tables, 40)
     full = search_codes(tables, query)
     assert {s.winner for s in full.steps} <= {"audio", "text"}
-    no_text = search_codes(tables, query, use_text=False)
+    no_text = search_codes(tables, query, options=MatchOptions(use_text=False))
     assert {s.winner for s in no_text.steps} == {"audio"}
-    no_audio = search_codes(tables, query, use_audio=False)
+    no_audio = search_codes(tables, query, options=MatchOptions(use_audio=False))
     assert {s.winner for s in no_audio.steps} == {"text"}
     assert all(s.text_distance is None for s in no_text.steps)
 
@@ -167,7 +180,7 @@ def test_audio_winner_matches_query_window_when_it_exists(rng):
     src = tables.candidates[::7][:10]
     windows = tables.audio_windows[np.repeat(src, CODES_PER_STEP)]
     query = Query(n_codes=len(windows), audio_windows=windows, text_vectors=None)
-    result = search_codes(tables, query, use_text=False, use_phase=False)
+    result = search_codes(tables, query, options=MatchOptions(use_text=False, use_phase=False))
     assert all(s.audio_distance is not None for s in result.steps)
     # with the pose term the winner need not be distance 0, but the per-code minimum found for the
     # source code must be 0: check through the best-possible distance of each step
@@ -209,7 +222,7 @@ def test_bulk_blocks_do_not_change_the_result(
     stay the same."""
     tables = make_tables(rng, vocab=vocab)
     query = make_query(rng, tables, 41, vocab=vocab)
-    ref = search_codes(tables, query, engine="reference")
+    ref = search_codes(tables, query, options=REFERENCE)
     monkeypatch.setattr(search.steps, "QUERY_CHUNK", query_chunk)
     monkeypatch.setattr(search.text_blocks, "TEXT_ROWS", text_rows)
     monkeypatch.setattr(search.text_minima, "TEXT_BLOCK", text_block)
@@ -276,7 +289,7 @@ def test_one_speakers_search_multiplies_only_its_contexts(rng):
     assert len(one.text_blocks.vectors) < 0.3 * len(tables.text_vectors)
     query = make_query(rng, one, 37)
     fast = search_codes(one, query)
-    ref = search_codes(one, query, engine="reference")
+    ref = search_codes(one, query, options=REFERENCE)
     assert [s.position for s in fast.steps] == [s.position for s in ref.steps]
     assert [s.text_distance for s in fast.steps] == [s.text_distance for s in ref.steps]
     assert {p // 60 for p in (s.position for s in fast.steps)} <= {1, 5}
@@ -351,7 +364,7 @@ def test_small_alphabets_compare_each_distinct_window_once(rng, vocab, packs):
     assert [strings[i] for i in inverse] == expected
     assert len(set(strings)) == len(strings) <= len(expected)
     query = make_query(rng, tables, 41, vocab=vocab)
-    fast, ref = search_codes(tables, query), search_codes(tables, query, engine="reference")
+    fast, ref = search_codes(tables, query), search_codes(tables, query, options=REFERENCE)
     assert np.array_equal(fast.codes, ref.codes)
     assert [s.audio_distance for s in fast.steps] == [s.audio_distance for s in ref.steps]
     assert tables._index is None  # the index was never needed
@@ -438,13 +451,15 @@ def test_the_context_table_is_mapped_from_the_open_file(demo_db, tmp_path):
 def test_equally_good_positions_go_to_the_one_that_joins_best(rng, join):
     """Of a winner code's candidates at its minimum, the search takes the one whose first frame
     joins best onto the frame after the last step (rotations and angular velocities), the first
-    among equals; without ``join``, the first: checked at every step against a plain
-    recomputation, and the rule must have had a choice to make (else the test proves nothing)."""
+    among equals; without ``join`` (a decode mode that does not join ties), the first: checked
+    at every step against a plain recomputation, and the rule must have had a choice to make
+    (else the test proves nothing)."""
     from qpg_cli.inertialize import pose_difference
 
     tables = make_tables(rng, takes=20, k=16, vocab=4)  # ~70 windows a code, 4 symbols: ties
     query = make_query(rng, tables, 120, vocab=4)
-    result = search_codes(tables, query, seed=2, use_text=False, use_phase=False, join=join)
+    options = MatchOptions(seed=2, use_text=False, use_phase=False, decode=joined(join))
+    result = search_codes(tables, query, options=options)
     cand = set(tables.candidates.tolist())
     keys = tables.keys.astype(np.float64)
     q, w = keys[..., :4] / np.linalg.norm(keys[..., :4], axis=-1, keepdims=True), keys[..., 4:]
