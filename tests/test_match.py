@@ -16,6 +16,7 @@ from qpg_cli.cli import main
 from qpg_cli.database import open_database
 from qpg_cli.errors import DatabaseError, OutputError
 from qpg_cli.match import Matcher, match_many, match_speech
+from qpg_cli.options import MatchOptions
 from qpg_cli.transcript import read_transcript
 
 
@@ -38,9 +39,13 @@ def test_fast_engine_equals_reference_engine(demo_db, test_take, tmp_path):
     out = {}
     for engine in ("fast", "reference"):
         out[engine] = match_speech(
-            short, grid, out=tmp_path / f"{engine}.bvh", db=demo_db, engine=engine
+            short,
+            grid,
+            out=tmp_path / f"{engine}.bvh",
+            db=demo_db,
+            options=MatchOptions(engine=engine),
         )
-    assert np.array_equal(out["fast"].result.codes, out["reference"].result.codes)
+    assert np.array_equal(out["fast"].search.codes, out["reference"].search.codes)
     assert (tmp_path / "fast.bvh").read_bytes() == (tmp_path / "reference.bvh").read_bytes()
 
 
@@ -51,16 +56,18 @@ def test_one_matcher_for_many_recordings_writes_what_match_speech_writes(
     short = tmp_path / "short.wav"
     sf.write(short, load_audio(wav)[: 16000 * 5], 16000)
     jobs = [  # a transcript, none, an ablation, another length: the cached parts must not leak
-        (wav, grid, {}),
-        (short, None, {}),
-        (wav, grid, {"use_audio": False, "seed": 3}),
-        (short, grid, {"fps": 30.0}),
+        (wav, grid, MatchOptions()),
+        (short, None, MatchOptions()),
+        (wav, grid, MatchOptions(use_audio=False, seed=3)),
+        (short, grid, MatchOptions(fps=30.0)),
     ]
     with Matcher(demo_db) as matcher:
-        for i, (speech, words, kw) in enumerate(jobs):
-            matcher.match(speech, words, out=tmp_path / f"batch{i}.bvh", **kw)
-    for i, (speech, words, kw) in enumerate(jobs):
-        alone = match_speech(speech, words, out=tmp_path / f"alone{i}.bvh", db=demo_db, **kw)
+        for i, (speech, words, options) in enumerate(jobs):
+            matcher.match(speech, words, out=tmp_path / f"batch{i}.bvh", options=options)
+    for i, (speech, words, options) in enumerate(jobs):
+        alone = match_speech(
+            speech, words, out=tmp_path / f"alone{i}.bvh", db=demo_db, options=options
+        )
         assert (tmp_path / f"batch{i}.bvh").read_bytes() == alone.out.read_bytes()
 
 
@@ -104,14 +111,14 @@ def test_match_many_in_python_reports_each_recording_and_goes_on(
     for name in ("a", "b", "c"):
         sf.write(clips / f"{name}.wav", audio[: 16000 * 2], 16000)
     (clips / "b.txt").write_text("so then we went home")
-    real = Matcher.match
+    real = Matcher._match  # what match_many runs for each recording, its options checked once
 
     def match(self, speech, *args, **kw):  # what a parser could raise on input nobody foresaw
         if Path(speech).stem == "c":
             raise ValueError("unforeseen\nsecond line")
         return real(self, speech, *args, **kw)
 
-    monkeypatch.setattr(Matcher, "match", match)
+    monkeypatch.setattr(Matcher, "_match", match)
     seen = []
     inputs = [clips / "a.wav", str(clips / "b.wav"), clips / "c.wav"]
     out = tmp_path / "out"
@@ -121,7 +128,7 @@ def test_match_many_in_python_reports_each_recording_and_goes_on(
         ("a.wav", None),
         ("b.wav", clips / "b.txt"),
     ]
-    assert report.results[1].report.out == out / "b.bvh"
+    assert report.results[1].result.out == out / "b.bvh"
     (failure,) = report.failures
     assert isinstance(failure.error, ValueError) and failure.speech == clips / "c.wav"
     c = clips / "c.wav"
@@ -185,7 +192,7 @@ def test_output_length_follows_the_input_whatever_it_is(demo_db, test_take, tmp_
 def test_other_output_fps(demo_db, test_take, tmp_path):
     wav = tmp_path / "in.wav"
     sf.write(wav, load_audio(test_take.with_suffix(".wav"))[: 16000 * 5], 16000)
-    match_speech(wav, out=tmp_path / "out.bvh", db=demo_db, fps=30)
+    match_speech(wav, out=tmp_path / "out.bvh", db=demo_db, options=MatchOptions(fps=30))
     motion = read_bvh(tmp_path / "out.bvh")
     assert abs(motion.num_frames - 150) <= 1 and abs(motion.fps - 30) < 1e-3
     for command in (["match", str(wav), "-o"], ["match-many", str(wav), "-d"]):
@@ -218,7 +225,8 @@ def test_plain_text_transcript_is_aligned(demo_db, test_take, tmp_path):
 def test_trace_says_why_each_step_won(demo_db, test_take, tmp_path):
     trace = tmp_path / "trace.json"
     match_speech(test_take.with_suffix(".wav"), test_take.with_suffix(".TextGrid"),
-                 out=tmp_path / "o.bvh", db=demo_db, trace=trace, seed=2)  # fmt: skip
+                 out=tmp_path / "o.bvh", db=demo_db, trace=trace,
+                 options=MatchOptions(seed=2))  # fmt: skip
     data = json.loads(trace.read_text())
     assert data["seed"] == 2 and data["fps"] == 60 and data["aligner"] == "timed"
     with open_database(demo_db) as db:
