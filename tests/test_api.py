@@ -103,4 +103,4 @@ def test_match_many_takes_one_path_as_a_list_of_one(demo_db, clip, tmp_path):
         report = match_many(one, out_dir=tmp_path / type(one).__name__, db=demo_db)
         assert report.failures == ()
         assert [r.speech for r in report.results] == [clip]
-        assert report.results[0].report.out == tmp_path / type(one).__name__ / "clip.bvh"
+        assert report.results[0].result.out == tmp_path / type(one).__name__ / "clip.bvh"

@@ -392,10 +392,11 @@ def test_python_api_refuses_bad_seeds_and_frame_rates(demo_db, clip, tmp_path):
     from qpg_cli.demo_corpus import write_demo_corpus
     from qpg_cli.evaluate import ScoreParams, plan_evaluation
     from qpg_cli.match import Matcher, match_speech
+    from qpg_cli.options import MatchOptions
 
     out = tmp_path / "out.bvh"
     calls = [
-        lambda: match_speech(clip, out=out, db=demo_db, seed=-7),
+        lambda: match_speech(clip, out=out, db=demo_db, options=MatchOptions(seed=-7)),
         lambda: build_database(tmp_path / "corpus", out=tmp_path / "x.h5", seed=-7),
         lambda: write_demo_corpus(tmp_path / "demo", seed=-7),
         lambda: plan_evaluation(demo_db, tmp_path / "corpus", seed=-7),
@@ -405,13 +406,13 @@ def test_python_api_refuses_bad_seeds_and_frame_rates(demo_db, clip, tmp_path):
         with pytest.raises(InputError, match="seed -7 is outside 0 to 4294967295"):
             call()
     with pytest.raises(InputError, match="not a whole number"):
-        match_speech(clip, out=out, db=demo_db, seed=1.5)  # type: ignore[arg-type]
+        match_speech(clip, out=out, db=demo_db, options=MatchOptions(seed=1.5))  # type: ignore[arg-type]
     with pytest.raises(InputError, match="fps 1e"):
-        match_speech(clip, out=out, db=demo_db, fps=1e9)
+        match_speech(clip, out=out, db=demo_db, options=MatchOptions(fps=1e9))
     with Matcher(demo_db) as matcher:
         for bad in ({"fps": 1e9}, {"fps": math.nan}, {"seed": -7}):
             with pytest.raises(InputError):
-                matcher.match(clip, out=out, **bad)
+                matcher.match(clip, out=out, options=MatchOptions(**bad))
     assert not out.exists() and not (tmp_path / "demo").exists()
 
 

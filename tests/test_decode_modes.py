@@ -21,22 +21,19 @@ from click.testing import CliRunner
 
 from qpg_cli.bvh import read_bvh
 from qpg_cli.cli import main
-from qpg_cli.constants import (
-    CODE_SECONDS,
-    DECODE_MODES,
-    DEFAULT_DECODE,
-    FEATURE_FPS,
-    JOINED_DECODES,
-)
+from qpg_cli.constants import CODE_SECONDS, FEATURE_FPS
 from qpg_cli.database import SCHEMA_VERSION, ScatteredRows, open_database
 from qpg_cli.decode import EDGE_SECONDS, decode_motion
 from qpg_cli.errors import DatabaseError
 from qpg_cli.features import UPPER_BODY_JOINTS, joint_positions, local_rotations
 from qpg_cli.match import Matcher
+from qpg_cli.options import DEFAULT_DECODE, DecodeMode, MatchOptions
 from qpg_cli.rotations import rotation_angle
 
 #: A joint moves when one of its rotation channels has a standard deviation over this (°).
 MOVING_STD = 0.01
+#: Every ``--decode`` mode, by name.
+DECODE_MODES = [m.value for m in DecodeMode]
 
 
 def invoke(*args: object):
@@ -91,7 +88,9 @@ def outputs(demo_db: Path, held_out: Path, silence: Path, tmp_path_factory) -> d
         ):
             for mode in DECODE_MODES:
                 out, trace = folder / f"{name}-{mode}.bvh", folder / f"{name}-{mode}.json"
-                matcher.match(speech, words, out=out, trace=trace, decode=mode)
+                matcher.match(
+                    speech, words, out=out, trace=trace, options=MatchOptions(decode=mode)
+                )
                 done[name, mode] = (out, trace)
     return done
 
@@ -236,8 +235,8 @@ def again(demo_db: Path, held_out: Path, silence: Path, tmp_path_factory) -> dic
     with Matcher(demo_db) as matcher:
         for mode in DECODE_MODES:
             same, slow = folder / f"{mode}.bvh", folder / f"{mode}-24.bvh"
-            matcher.match(held_out, words, out=same, decode=mode)
-            matcher.match(silence, out=slow, decode=mode, fps=24)
+            matcher.match(held_out, words, out=same, options=MatchOptions(decode=mode))
+            matcher.match(silence, out=slow, options=MatchOptions(decode=mode, fps=24))
             done[mode] = (same, slow)
     return done
 
@@ -269,7 +268,7 @@ def test_only_playback_of_the_upper_body_joins_equally_near_positions(outputs):
 
     def played(mode):
         data = json.loads(outputs["held-out", mode][1].read_text())
-        assert data["ties"] == ("joined" if mode in JOINED_DECODES else "first")
+        assert data["ties"] == ("joined" if DecodeMode(mode).joins_ties else "first")
         return [(s["take"], s["take_time"]) for s in data["steps"]]
 
     assert played("vqvae") == played("hybrid")
