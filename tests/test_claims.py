@@ -27,7 +27,7 @@ from scipy.stats import binomtest, ttest_rel
 
 from qpg_cli.audio import load_audio
 from qpg_cli.bvh import BvhMotion, read_bvh, write_bvh
-from qpg_cli.constants import DEFAULT_DECODE, HOP_LENGTH
+from qpg_cli.constants import HOP_LENGTH
 from qpg_cli.database import open_database
 from qpg_cli.decode import decode_motion, load_vqvae
 from qpg_cli.demo_corpus import (
@@ -41,6 +41,7 @@ from qpg_cli.features import hand_speed, joint_positions, motion_features
 from qpg_cli.match import load_search_tables, match_speech, speech_query
 from qpg_cli.models.vqvae import GestureVQVAE, encode_sequence
 from qpg_cli.models.weights import load_module
+from qpg_cli.options import DEFAULT_DECODE, MatchOptions
 from qpg_cli.search import search_codes
 from qpg_cli.text import SentenceEmbedder
 from qpg_cli.tokens.windows import audio_windows
@@ -148,7 +149,11 @@ def stroke_scores(claims_db, held_out, tmp_path_factory) -> dict[str, np.ndarray
     from qpg_cli.match import Matcher
 
     tmp = tmp_path_factory.mktemp("strokes")
-    systems = {"full": {}, "no-audio": {"use_audio": False}, "no-text": {"use_text": False}}
+    systems = {
+        "full": MatchOptions(),
+        "no-audio": MatchOptions(use_audio=False),
+        "no-text": MatchOptions(use_text=False),
+    }
     scores: dict[str, list[float]] = {name: [] for name in (*systems, "random", "ceiling")}
     with Matcher(claims_db) as matcher:
         for i, stem in enumerate(held_out):
@@ -157,9 +162,9 @@ def stroke_scores(claims_db, held_out, tmp_path_factory) -> dict[str, np.ndarray
             duration = len(load_audio(wav)) / 16000
             per_seed: dict[str, list[float]] = {name: [] for name in (*systems, "random")}
             for seed in take_seeds(i):
-                for system, kw in systems.items():
+                for system, options in systems.items():
                     out = tmp / f"{system}{i}.bvh"
-                    matcher.match(wav, grid, out=out, seed=seed, **kw)
+                    matcher.match(wav, grid, out=out, options=options.replace(seed=seed))
                     per_seed[system].append(onset_alignment(*wrist_speed(out), onsets))
                 out = tmp / f"random{i}.bvh"
                 write_bvh(out, random_segments(claims_db, duration, seed=seed))
@@ -199,7 +204,11 @@ def test_gesture_strokes_follow_stressed_syllables_better_with_audio(stroke_scor
 
 
 PLANTED_ENTRIES = 3  # pause, word, accented word's stressed syllable
-PLANTED_SYSTEMS = {"full": {}, "no-audio": {"use_audio": False}, "no-text": {"use_text": False}}
+PLANTED_SYSTEMS = {
+    "full": MatchOptions(),
+    "no-audio": MatchOptions(use_audio=False),
+    "no-text": MatchOptions(use_text=False),
+}
 
 
 def planted_tokens(plan: TakePlan, n_tokens: int) -> np.ndarray:
@@ -262,17 +271,18 @@ def planted_audio_scores(claims_db, held_out, tmp_path_factory) -> dict[str, np.
                 db, wav, words, embedder=embedder, tokenizer=PlantedTokenizer(plan)
             )
             duration = len(wav) / 16000
-            for system, kw in PLANTED_SYSTEMS.items():
+            for system, system_options in PLANTED_SYSTEMS.items():
                 per_seed = []
                 for seed in take_seeds(i):
-                    result = search_codes(tables, query, seed=seed, **kw)
+                    options = system_options.replace(seed=seed)
+                    result = search_codes(tables, query, options=options)
                     out = tmp / f"{system}{i}.bvh"
                     motion = decode_motion(
                         db,
                         result.codes,
                         duration=duration,
                         model=model,
-                        mode=DEFAULT_DECODE,
+                        mode=options.decode,
                         positions=np.array([st.position for st in result.steps]),
                     )
                     write_bvh(out, motion)
@@ -314,9 +324,12 @@ def test_semantic_gestures_appear_at_their_words_with_text(claims_db, held_out, 
     for i, stem in enumerate(held_out):
         wav, grid = stem.with_suffix(".wav"), stem.with_suffix(".TextGrid")
         words = [w for w in read_transcript(grid).words if w.text in GESTURE_DETECTORS]
-        for system, kw in (("text", {}), ("no-text", {"use_text": False})):
+        for system, options in (
+            ("text", MatchOptions()),
+            ("no-text", MatchOptions(use_text=False)),
+        ):
             out = tmp_path / f"{system}{i}.bvh"
-            match_speech(wav, grid, out=out, db=claims_db, seed=i, **kw)
+            match_speech(wav, grid, out=out, db=claims_db, options=options.replace(seed=i))
             pos = joint_positions(read_bvh(out), joints=("RightHand", "LeftHand"))
             apart = np.linalg.norm(pos[:, 0] - pos[:, 1], axis=-1)
             for w in words:
