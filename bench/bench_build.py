@@ -525,6 +525,7 @@ def bench_per_speaker(db_path: Path, corpus: Path, *, work: Path, repeat: int) -
     from qpg_cli.build import build_database
     from qpg_cli.database import open_database
     from qpg_cli.match import load_search_tables, speech_query
+    from qpg_cli.options import MatchOptions
     from qpg_cli.search import search_codes
     from qpg_cli.text import SentenceEmbedder
     from qpg_cli.transcript import read_transcript
@@ -569,12 +570,12 @@ def bench_per_speaker(db_path: Path, corpus: Path, *, work: Path, repeat: int) -
                 tables = load_search_tables(db, speaker)
                 prepare = time.perf_counter() - t0
                 t0 = time.perf_counter()
-                result = search_codes(tables, query, seed=0)
+                result = search_codes(tables, query, options=MatchOptions(seed=0))
                 first = time.perf_counter() - t0
                 warm = math.inf
                 for _ in range(repeat):
                     t0 = time.perf_counter()
-                    search_codes(tables, query, seed=0)
+                    search_codes(tables, query, options=MatchOptions(seed=0))
                     warm = min(warm, time.perf_counter() - t0)
                 codes[way] = np.asarray(result.codes)
                 n_codes = len(db.codes)

@@ -24,9 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from qpg_cli.constants import CODES_PER_STEP, DECODE_MODES, FEATURE_FPS, FRAMES_PER_CODE
+from qpg_cli.constants import CODES_PER_STEP, FEATURE_FPS, FRAMES_PER_CODE
 from qpg_cli.database import motion_storage, open_database
 from qpg_cli.decode import decode_motion, load_vqvae
+from qpg_cli.options import DecodeMode
 
 
 def _load() -> str:
@@ -72,7 +73,7 @@ def main() -> None:
             print(f"load average before: {_load()}")
             times: dict[str, list[float]] = {}
             cpu: dict[str, list[float]] = {}
-            for mode in DECODE_MODES:
+            for mode in [m.value for m in DecodeMode]:
                 decode_motion(  # warm: first reads, caches
                     db, codes, duration=args.seconds, mode=mode, positions=positions, model=model
                 )

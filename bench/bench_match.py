@@ -54,6 +54,7 @@ import numpy as np
 
 from qpg_cli.constants import CODE_SECONDS, CODES_PER_STEP, EMBEDDING_DIM
 from qpg_cli.database import ScatteredRows
+from qpg_cli.options import MatchOptions
 from qpg_cli.search import (
     Query,
     SearchTables,
@@ -446,7 +447,7 @@ def run_worker(folder: Path, *, repeat: int, reference_steps: int, speaker: int 
     if reference_steps > 0:
         short = _query(arrays, min(query.n_codes, reference_steps * CODES_PER_STEP))
         t0 = time.perf_counter()
-        ref = search_codes(tables, short, engine="reference")
+        ref = search_codes(tables, short, options=MatchOptions(engine="reference"))
         out["reference_s"] = time.perf_counter() - t0
         out["fast_same_s"], fast = _timed(lambda: search_codes(tables, short), repeat)
         out["reference_steps"] = len(ref.steps)
@@ -604,9 +605,10 @@ def run_match_worker(db: Path, wav: Path, transcript: Path, out: Path, *, import
     from qpg_cli import match as qmatch
     from qpg_cli.audio import SAMPLE_RATE, load_audio
     from qpg_cli.bvh import write_bvh
-    from qpg_cli.constants import DEFAULT_DECODE, FEATURE_FPS, FRAMES_PER_CODE
+    from qpg_cli.constants import FEATURE_FPS, FRAMES_PER_CODE
     from qpg_cli.database import open_database
     from qpg_cli.decode import decode_motion
+    from qpg_cli.options import DEFAULT_DECODE
     from qpg_cli.text import SentenceEmbedder, code_contexts, embed_unique
     from qpg_cli.tokens.frames import frame_features
     from qpg_cli.transcript import read_transcript
