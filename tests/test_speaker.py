@@ -26,6 +26,7 @@ from qpg_cli.match import (
     match_speech,
     speech_query,
 )
+from qpg_cli.options import DecodeMode, MatchOptions
 from qpg_cli.search import search_codes
 from serve_helpers import ServerProcess
 
@@ -114,7 +115,8 @@ def test_the_restricted_search_honours_the_speaker_with_an_index_too(two_kmeans_
             own = {i for i, t in enumerate(db.takes) if t.speaker == speaker}
             assert set(db.code_take[tables.candidates].tolist()) <= own
             results = [
-                search_codes(tables, query, engine=engine) for engine in ("fast", "reference")
+                search_codes(tables, query, options=MatchOptions(engine=engine))
+                for engine in ("fast", "reference")
             ]
             assert np.array_equal(results[0].codes, results[1].codes)
             for step in results[0].steps:
@@ -125,7 +127,7 @@ def test_the_bvh_has_the_chosen_speakers_offsets(two_db, speech, corpus, tmp_pat
     offsets = {}
     for speaker in SPEAKERS:
         out = tmp_path / f"{speaker}.bvh"
-        match_speech(speech, out=out, db=two_db, speaker=speaker)
+        match_speech(speech, out=out, db=two_db, options=MatchOptions(speaker=speaker))
         skeleton = read_bvh(out).skeleton
         offsets[speaker] = skeleton.bone_offsets()
         # the corpus's own skeleton of that speaker (the demo speakers differ in size)
@@ -154,7 +156,8 @@ def test_without_speaker_the_output_is_the_template_one(two_db, speech, tmp_path
         tables = load_search_tables(db)
         assert np.array_equal(tables.candidates, db.candidates)
         # the VQ-VAE's decode takes the first of equally near positions (no join)
-        codes = search_codes(tables, speech_query(db, wav, None), join=False).codes
+        vqvae = MatchOptions(decode=DecodeMode.VQVAE)
+        codes = search_codes(tables, speech_query(db, wav, None), options=vqvae).codes
         motion = decode_motion(db, codes, duration=len(wav) / 16000)
         expected = tmp_path / "expected.bvh"
         write_bvh(expected, motion)
@@ -167,12 +170,14 @@ def test_one_matcher_serves_every_speaker_as_match_speech_does(two_db, speech, t
     with Matcher(two_db) as matcher:
         for speaker in (1, None, 2, 1):
             via = tmp_path / f"matcher-{speaker}.bvh"
-            matcher.match(speech, out=via, speaker=speaker)
+            options = MatchOptions(speaker=speaker)
+            matcher.match(speech, out=via, options=options)
             alone = tmp_path / f"alone-{speaker}.bvh"
-            match_speech(speech, out=alone, db=two_db, speaker=speaker)
+            match_speech(speech, out=alone, db=two_db, options=options)
             assert via.read_bytes() == alone.read_bytes()
     many = tmp_path / "many"  # without its transcript, as above
-    report = match_many([speech], out_dir=many, db=two_db, speaker=2, traces=True, use_text=False)
+    options = MatchOptions(speaker=2, use_text=False)
+    report = match_many([speech], out_dir=many, db=two_db, options=options, traces=True)
     assert not report.failures
     assert (tmp_path / "many" / f"{speech.stem}.bvh").read_bytes() == (
         tmp_path / "alone-2.bvh"
@@ -190,9 +195,9 @@ def test_an_unknown_speaker_is_one_line_listing_the_speakers(two_db, speech, tmp
     assert not (tmp_path / "x.bvh").exists()
     assert not list((tmp_path).glob("many/*.bvh"))
     with pytest.raises(InputError, match=r"speakers with searchable takes: 1, 2"):
-        match_speech(speech, out=tmp_path / "y.bvh", db=two_db, speaker=3)
+        match_speech(speech, out=tmp_path / "y.bvh", db=two_db, options=MatchOptions(speaker=3))
     with pytest.raises(InputError, match="whole number"):
-        match_speech(speech, out=tmp_path / "y.bvh", db=two_db, speaker=1.5)
+        match_speech(speech, out=tmp_path / "y.bvh", db=two_db, options=MatchOptions(speaker=1.5))
 
 
 def test_info_lists_the_speakers_and_their_hours(two_db):
@@ -274,7 +279,7 @@ def test_the_service_takes_a_speaker_as_qpg_match_does(two_db, speech, tmp_path)
             f"{server.url}/v1/match", files=files, data={"speaker": "2"}, timeout=300
         )
         assert response.status_code == 200, response.text
-        match_speech(speech, out=tmp_path / "two.bvh", db=two_db, speaker=2)
+        match_speech(speech, out=tmp_path / "two.bvh", db=two_db, options=MatchOptions(speaker=2))
         assert response.content == (tmp_path / "two.bvh").read_bytes()
         unknown = httpx.post(
             f"{server.url}/v1/match", files=files, data={"speaker": "7"}, timeout=300
