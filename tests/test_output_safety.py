@@ -18,6 +18,7 @@ import stat
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -470,7 +471,8 @@ def test_a_match_whose_trace_fails_leaves_no_bvh(demo_db, short_take, tmp_path, 
 
     with Matcher(demo_db) as matcher:
         written = matcher.match(wav, grid, out=tmp_path / "new" / "out.bvh").out.read_bytes()
-        monkeypatch.setattr(match_module, "_trace", full_disk)  # the trace write fails
+        # the trace's write fails (match.py's json.dump, into the trace's temporary)
+        monkeypatch.setattr(match_module, "json", SimpleNamespace(dump=full_disk))
         for out in (old, tmp_path / "fresh" / "out.bvh"):
             trace = tmp_path / "traces" / "t.json"
             with pytest.raises(OutputError, match="No space left") as err:
