@@ -181,11 +181,11 @@ def test_output_length_follows_the_input_whatever_it_is(demo_db, test_take, tmp_
     clip = np.resize(audio, n)  # tiles the take for 60 s
     wav = tmp_path / "in.wav"
     sf.write(wav, clip, 16000)
-    report = match_speech(wav, out=tmp_path / "out.bvh", db=demo_db)
+    result = match_speech(wav, out=tmp_path / "out.bvh", db=demo_db)
     motion = read_bvh(tmp_path / "out.bvh")
     assert abs(motion.num_frames - seconds * 60) <= 1
     assert motion.frame_time_text is not None and abs(motion.frame_time - 1 / 60) < 1e-6
-    assert report.n_frames == motion.num_frames
+    assert result.n_frames == motion.num_frames
     assert len(motion.skeleton.joints) == 75  # the corpus's own skeleton
 
 
@@ -273,10 +273,10 @@ def test_words_past_the_end_are_clipped_with_a_warning(demo_db, test_take, tmp_p
     wav = tmp_path / "short.wav"
     sf.write(wav, load_audio(test_take.with_suffix(".wav"))[: 16000 * 5], 16000)
     warnings: list[str] = []
-    report = match_speech(wav, test_take.with_suffix(".TextGrid"), out=tmp_path / "o.bvh",
+    result = match_speech(wav, test_take.with_suffix(".TextGrid"), out=tmp_path / "o.bvh",
                           db=demo_db, warn=warnings.append)  # fmt: skip
     assert any("past the end" in w for w in warnings)
-    assert report.n_frames == 300
+    assert result.n_frames == 300
 
 
 def test_missing_or_foreign_database(tmp_path, test_take, monkeypatch):
