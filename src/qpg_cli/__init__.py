@@ -6,8 +6,8 @@ Data flow, one module per stage::
 
 The command line (:mod:`qpg_cli.cli`) is a thin layer over the Python API, whose public names
 are re-exported here: ``from qpg_cli import Matcher, MatchOptions, match_speech``. They are
-loaded on first use (PEP 562), so ``import qpg_cli`` (and ``qpg --help``) stays cheap: no numpy, torch or h5py
-until a name that needs them is touched.
+loaded on first use (PEP 562), so ``import qpg_cli`` (and ``qpg --help``) stays cheap: no
+numpy, torch or h5py until a name that needs them is touched.
 """
 
 TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing (12 ms); checkers know it
