@@ -158,7 +158,7 @@ def test_without_speaker_the_output_is_the_template_one(two_db, speech, tmp_path
         # the VQ-VAE's decode takes the first of equally near positions (no join)
         vqvae = MatchOptions(decode=DecodeMode.VQVAE)
         codes = search_codes(tables, speech_query(db, wav, None), options=vqvae).codes
-        motion = decode_motion(db, codes, duration=len(wav) / 16000)
+        motion = decode_motion(db, codes, duration=len(wav) / 16000, mode=vqvae.decode)
         expected = tmp_path / "expected.bvh"
         write_bvh(expected, motion)
         hierarchy = db.h5["skeleton/hierarchy"][()].decode()

@@ -117,7 +117,7 @@ def decode_motion(
     fps: float = FEATURE_FPS,
     model: NumpyDecoder | None = None,
     template: BvhMotion | None = None,
-    mode: DecodeMode | str = DecodeMode.VQVAE,
+    mode: DecodeMode | str,
     positions: np.ndarray | None = None,
     ease_edges: bool = True,
 ) -> BvhMotion:
