@@ -16,6 +16,7 @@ from . import __version__
 from .constants import (
     AUDIO_TOKENS,
     BONES,
+    CORPUS_LAYOUTS,
     DECODE_MODES,
     DEFAULT_AUDIO_TOKENS,
     DEFAULT_DECODE,
@@ -114,12 +115,23 @@ def inspect(paths: tuple[Path, ...]) -> None:
 @click.option("--takes", default=10, show_default=True, help="Takes per speaker.")
 @click.option("--seconds", default=60.0, show_default=True, help="Length of each take.")
 @click.option("--seed", default=0, show_default=True, help="Random seed (same seed, same files).")
-def demo_corpus(root: Path, speakers: int, takes: int, seconds: float, seed: int) -> None:
+@click.option(
+    "--layout",
+    type=click.Choice(CORPUS_LAYOUTS),
+    default=CORPUS_LAYOUTS[0],
+    show_default=True,
+    help="beat: BVH per take; beat2: BEAT2's folders, SMPL-X npz motion.",
+)
+def demo_corpus(
+    root: Path, speakers: int, takes: int, seconds: float, seed: int, layout: str
+) -> None:
     """Write the synthetic BEAT-layout demo corpus to ROOT."""
     from .demo_corpus import write_demo_corpus
 
     # write_demo_corpus checks every range (speakers 1-10, takes 1-110, 3-600 s, the seed)
-    stems = write_demo_corpus(root, speakers=speakers, takes=takes, seconds=seconds, seed=seed)
+    stems = write_demo_corpus(
+        root, speakers=speakers, takes=takes, seconds=seconds, seed=seed, layout=layout
+    )
     click.echo(f"wrote {len(stems)} takes ({len(stems) * seconds / 60:.1f} min) to {root}")
 
 
@@ -129,13 +141,18 @@ def demo_corpus(root: Path, speakers: int, takes: int, seconds: float, seed: int
     "-o", "--out", type=click.Path(path_type=Path), help="Database file [db/<corpus>.h5]."
 )
 @click.option("--speakers", help="Only these speaker ids, e.g. 2,4.")
-@click.option("--types", default="0", show_default=True, help="BEAT take types (0 = speech).")
+@click.option("--types", help="BEAT take types (0 = speech) [0; a BEAT2 folder: all].")
 @click.option(
     "--split",
-    default=DEFAULT_SPLIT_RULE,
-    show_default=True,
-    help=f"{', '.join(SPLIT_RULES)}, or a split file.",
+    help=f"{', '.join(SPLIT_RULES)}, or a split file "
+    f"[{DEFAULT_SPLIT_RULE}; a BEAT2 folder: its train_test_split.csv].",
 )
+@click.option(
+    "--smplx-model",
+    type=click.Path(path_type=Path),
+    help="SMPL-X model file SMPLX_NEUTRAL_2020.npz (a BEAT2 folder's bone lengths).",
+)
+@click.option("--additional", is_flag=True, help="BEAT2: train on the csv's additional takes too.")
 @click.option(
     "--preset",
     type=click.Choice(PRESET_NAMES),
@@ -177,8 +194,10 @@ def build_db(
     corpus: Path,
     out: Path | None,
     speakers: str | None,
-    types: str,
-    split: str,
+    types: str | None,
+    split: str | None,
+    smplx_model: Path | None,
+    additional: bool,
     preset: str,
     epochs: int | None,
     audio_tokens: str | None,
@@ -197,8 +216,10 @@ def build_db(
         corpus,
         out=out,
         speakers=_int_list(speakers),
-        types=tuple(_int_list(types) or [0]),
+        types=None if types is None else tuple(_int_list(types) or [0]),
         split=split,
+        smplx_model=smplx_model,
+        additional=additional,
         preset=preset,
         epochs=epochs,
         audio_tokens=audio_tokens,

@@ -55,6 +55,9 @@ EMBEDDING_DIM = 384
 
 # Choices ----------------------------------------------------------------------------------------
 
+#: Corpus layouts: BEAT v0.2's (BVH per take) and BEAT2's (SMPL-X npz); ``qpg demo-corpus
+#: --layout`` writes either, ``qpg build-db`` recognises a BEAT2 root by its folders.
+CORPUS_LAYOUTS: tuple[str, ...] = ("beat", "beat2")
 #: Build presets (``qpg build-db --preset``), smallest first; their values are in qpg_cli.build.
 PRESET_NAMES: tuple[str, ...] = ("tiny", "cpu", "paper")
 DEFAULT_PRESET = "cpu"

@@ -86,6 +86,11 @@ class Take:
     not_files : tuple of (Path, str)
         Names of the take that are not regular files, with what each is, e.g.
         ``(Path("c/2_scott_0_1_1.wav"), "a folder")``: not used (see :meth:`why_missing`).
+    npz : Path or None
+        A BEAT2 take's motion (SMPL-X npz, :mod:`qpg_cli.corpus_beat2`), in place of ``bvh``.
+    rest_joints : tuple or None
+        A BEAT2 take's SMPL-X rest joints for its body shape, (55, 3) in metres as nested tuples:
+        the skeleton its motion is read onto (set by the build, which has the model file).
     """
 
     stem: str
@@ -95,11 +100,18 @@ class Take:
     transcript: Path | None
     span: tuple[float, float] | None = None
     not_files: tuple[tuple[Path, str], ...] = ()
+    npz: Path | None = None
+    rest_joints: tuple[tuple[float, ...], ...] | None = None
 
     @property
     def complete(self) -> bool:
-        """True when both the BVH and the audio are there."""
-        return self.bvh is not None and self.wav is not None
+        """True when both the motion (BVH or BEAT2 npz) and the audio are there."""
+        return self.motion_file is not None and self.wav is not None
+
+    @property
+    def motion_file(self) -> Path | None:
+        """The motion: the BVH, or a BEAT2 take's npz."""
+        return self.bvh if self.bvh is not None else self.npz
 
     def why_missing(self, what: str) -> str | None:
         """Why the take has no ``what`` (``"bvh"``, ``"audio"`` or ``"transcript"``) although a
@@ -136,8 +148,9 @@ def length_mismatch(take: Take, *, audio_seconds: float, motion_seconds: float) 
     diff = abs(audio_seconds - motion_seconds)
     if not diff > LENGTH_TOLERANCE_S:
         return None
+    motion = "BVH" if take.bvh is not None else "motion"
     return (
-        f"take {take.stem}: audio {audio_seconds:.3f} s vs BVH {motion_seconds:.3f} s, "
+        f"take {take.stem}: audio {audio_seconds:.3f} s vs {motion} {motion_seconds:.3f} s, "
         f"{diff:.3f} s apart (check that they belong together)"
     )
 
@@ -576,10 +589,11 @@ def split_takes(
 
 
 def corpus_fingerprint(takes: list[Take]) -> str:
-    """SHA-256 over every used file's name, size and first megabyte (cheap, content-based)."""
+    """SHA-256 over every used file's name, size and first megabyte (cheap, content-based), and
+    a BEAT2 take's rest joints (the skeleton the model file gives it)."""
     digest = hashlib.sha256()
     for take in takes:
-        for path in (take.bvh, take.wav, take.transcript):
+        for path in (take.bvh, take.npz, take.wav, take.transcript):
             if path is None:
                 continue
             digest.update(path.name.encode())
@@ -587,4 +601,6 @@ def corpus_fingerprint(takes: list[Take]) -> str:
             with open(path, "rb") as file:
                 digest.update(file.read(1 << 20))
         digest.update(repr(take.span).encode())
+        if take.rest_joints is not None:
+            digest.update(repr(take.rest_joints).encode())
     return digest.hexdigest()[:16]

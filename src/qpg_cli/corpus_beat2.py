@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .constants import SPLITS
-from .corpus import TakeName, parse_take_name, read_split_file
+from .corpus import Take, TakeName, parse_take_name, read_split_file
 from .errors import CorpusError
 
 Warn = Callable[[str], None]
@@ -157,3 +157,67 @@ def split_counts(takes: Iterable[Beat2Take]) -> dict[str, int]:
         if take.complete:
             counts[take.split] += 1
     return counts
+
+
+def discover_beat2(
+    root: str | os.PathLike[str],
+    *,
+    speakers: Iterable[int] | None = None,
+    types: Iterable[int] | None = None,
+    additional: bool = False,
+    warn: Warn | None = None,
+) -> tuple[list[Take], dict[str, str]]:
+    """The usable takes of a BEAT2 root (motion and audio both there), as a build reads them.
+
+    Parameters
+    ----------
+    root : str or PathLike
+        The folder holding ``smplxflame_30/``.
+    speakers, types : iterable of int, optional
+        Keep only these speaker ids and take types (None: all).
+    additional : bool
+        Train on the csv's ``additional`` takes too (:func:`scan_beat2`).
+    warn : callable, optional
+        Told about each take skipped for a missing file, and what :func:`scan_beat2` says.
+
+    Returns
+    -------
+    takes : list of Take
+        Each with ``npz`` (not ``bvh``), sorted as :func:`scan_beat2` sorts them.
+    split : dict
+        The csv's split of every take (``train``, ``val``, ``test`` or ``unused``), by stem.
+
+    Raises
+    ------
+    CorpusError
+        When no take is left; the message names the root and the filters.
+    """
+    wanted = None if types is None else {int(t) for t in types}
+    found = scan_beat2(root, speakers=speakers, additional=additional, warn=warn)
+    if wanted is not None:
+        found = [t for t in found if t.name is not None and t.name.type in wanted]
+    takes, split = [], {}
+    for take in found:
+        if not take.complete:
+            if warn is not None:
+                lacks = [
+                    what
+                    for what, path in (("motion (.npz)", take.npz), ("audio (.wav)", take.wav))
+                    if path is None
+                ]
+                warn(f"take {take.stem} skipped: no {' and '.join(lacks)} file")
+            continue
+        takes.append(Take(take.stem, take.name, None, take.wav, take.transcript, npz=take.npz))
+        split[take.stem] = take.split
+    if not takes:
+        filters = [
+            f"{what} {','.join(str(v) for v in values)}"
+            for what, values in (("speakers", speakers), ("types", types))
+            if values is not None
+        ]
+        raise CorpusError(
+            f"no usable BEAT2 take found ({' and '.join(filters) or 'no filter'})",
+            path=root,
+            hint=f"expected {MOTION_DIR}/<id>.npz and {AUDIO_DIR}/<id>.wav sharing an id",
+        )
+    return takes, split

@@ -8,8 +8,8 @@ and ends as smoothly as its middle (the decoder's zero padding would make its ed
 The decoded features are de-normalised, projected to rotations and written in each joint's
 declared channel order into the database's skeleton template (Hips fixed, other joints at their
 rest values). ``frames`` plays back the stored motion of every moving joint at the positions the
-search chose (:mod:`qpg_cli.playback`); ``hybrid`` is the VQ-VAE's 15 joints with every other
-stored joint (fingers, say) played back.
+search chose (:mod:`qpg_cli.playback`); ``hybrid`` is the VQ-VAE's joints (the database's
+upper body: BEAT's 15, SMPL-X's 13) with every other stored joint (fingers, say) played back.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from .bvh import BvhMotion
 from .constants import DECODE_MODES, FEATURE_FPS, FRAMES_PER_CODE
 from .database import GestureDatabase
 from .errors import DatabaseError
-from .features import UPPER_BODY_JOINTS, features_to_motion, resample_rotations
+from .features import features_to_motion, resample_rotations
 from .inertialize import (
     continuous_euler,
     ease_edge_rotations,
@@ -99,7 +99,8 @@ def decode_features(
 
     Returns
     -------
-    np.ndarray, shape (n_frames, 135), float32
+    np.ndarray, shape (n_frames, F), float32
+        F = 9 × the database's upper-body joints (135 for BEAT's 15).
     """
     model = model if model is not None else load_vqvae(db)
     # one BLAS thread: the same codes give the same bytes on any machine (tested)
@@ -187,8 +188,9 @@ def _decode_vqvae(
     template: BvhMotion,
     edges: float,
 ) -> BvhMotion:
-    """The VQ-VAE's decode of ``codes`` (the 15 upper-body joints; the rest at rest), eased in
-    and out over ``edges`` seconds."""
+    """The VQ-VAE's decode of ``codes`` (the database's upper-body joints; the rest at rest),
+    eased in and out over ``edges`` seconds."""
+    joints = db.upper_body_joints
     n_out = max(1, int(round(duration * fps)))
     n60 = max(1, int(round(duration * FEATURE_FPS)))
     codes = np.asarray(codes, dtype=np.int64)
@@ -200,23 +202,25 @@ def _decode_vqvae(
         len(feats),
         window=edges * FEATURE_FPS,
         matrices_at=lambda rows: rotation_project(
-            feats[rows].reshape(-1, 15, 3, 3).astype(np.float64)
+            feats[rows].reshape(-1, len(joints), 3, 3).astype(np.float64)
         ),
     )
     if len(moved):
         feats[moved] = eased.reshape(len(moved), -1).astype(np.float32)
     if fps != FEATURE_FPS:
-        rot = rotation_project(feats.reshape(-1, 15, 3, 3).astype(np.float64))
+        rot = rotation_project(feats.reshape(-1, len(joints), 3, 3).astype(np.float64))
         rot = resample_rotations(rot, src_fps=FEATURE_FPS, dst_fps=fps)
-        feats = rot.reshape(len(rot), 135).astype(np.float32)
+        feats = rot.reshape(len(rot), 9 * len(joints)).astype(np.float32)
     if len(feats) < n_out:  # resampling rounding: hold the last pose
         feats = np.concatenate([feats, np.repeat(feats[-1:], n_out - len(feats), axis=0)])
     compat = bool(db.config.get("compat_euler", False))
-    motion = features_to_motion(feats[:n_out], template=template, fps=fps, compat_euler=compat)
+    motion = features_to_motion(
+        feats[:n_out], template=template, fps=fps, compat_euler=compat, joints=joints
+    )
     # Euler angles continuous in time (no ±180° jumps where the rotation moves smoothly)
     skeleton = motion.skeleton
-    columns = np.concatenate([skeleton.rotation_columns(name) for name in UPPER_BODY_JOINTS])
+    columns = np.concatenate([skeleton.rotation_columns(name) for name in joints])
     values = np.array(motion.values, dtype=np.float32)
-    angles = values[:, columns].reshape(len(values), len(UPPER_BODY_JOINTS), 3)
+    angles = values[:, columns].reshape(len(values), len(joints), 3)
     values[:, columns] = continuous_euler(angles).reshape(len(values), -1).astype(np.float32)
     return motion.with_values(values)

@@ -1,9 +1,10 @@
-"""Motion representation: BVH motion <-> 135-d upper-body rotation-matrix features.
+"""Motion representation: BVH motion <-> upper-body rotation-matrix features.
 
-A feature frame holds the local rotation matrices of the 15 upper-body joints of
-:data:`UPPER_BODY_JOINTS`, each flattened row-major (``r00 r01 r02 r10 … r22``), joint-major, at
-:data:`FEATURE_FPS` frames per second. The Hips (root) is not part of it: the gestures are
-hip-centric.
+A feature frame holds the local rotation matrices of the upper-body joints, by default BEAT's 15
+of :data:`UPPER_BODY_JOINTS` (135 values; a database's own are its
+:class:`~qpg_cli.layout.BodyLayout`'s, e.g. SMPL-X's 13), each flattened row-major (``r00 r01
+r02 r10 … r22``), joint-major, at :data:`FEATURE_FPS` frames per second. The Hips (root) is not
+part of it: the gestures are hip-centric.
 
 Matrices are built from each joint's *declared* channel order (``Xrotation Yrotation Zrotation``
 gives R = Rx · Ry · Rz). The reference implementation instead reads every joint's three rotation
@@ -23,9 +24,10 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 
 from .bvh import BvhMotion, Skeleton
-from .constants import FEATURE_DIM, FEATURE_FPS, UPPER_BODY_JOINTS
+from .constants import FEATURE_FPS, UPPER_BODY_JOINTS
 from .errors import BvhError
 from .kinematics import forward_kinematics
+from .layout import HAND_JOINTS, mirror_name
 from .rotations import (
     EULER_ORDERS,
     elementary_matrix,
@@ -37,15 +39,6 @@ from .rotations import (
 # The reference's reading of a joint's three rotation columns (file order), see the module doc.
 _COMPAT_ORDER = "ZXY"
 
-# Mirror: joint k of the mirrored frame is joint _MIRROR_PERM[k] of the original (Left <-> Right).
-_MIRROR_PERM = np.array(
-    [
-        UPPER_BODY_JOINTS.index(
-            n.replace("Right", "\0").replace("Left", "Right").replace("\0", "Left")
-        )
-        for n in UPPER_BODY_JOINTS
-    ]
-)
 # Conjugation R -> S R S with S = diag(-1, 1, 1) flips the sign of entries (a, b) with s_a s_b = -1.
 _MIRROR_SIGNS = np.outer([-1.0, 1.0, 1.0], [-1.0, 1.0, 1.0])
 # Under the compat reading of an XYZ-declared file the file's X, Y, Z angles act about the Z, X, Y
@@ -298,10 +291,6 @@ def joint_positions(
     return pos[:, [remap[j] for j in wanted]]
 
 
-#: The wrists whose speed marks a gesture's strokes.
-HAND_JOINTS: tuple[str, ...] = ("RightHand", "LeftHand")
-
-
 def point_speed(positions: np.ndarray, *, fps: float) -> np.ndarray:
     """Speed of points between consecutive frames (forward differences), in units per second.
 
@@ -329,6 +318,7 @@ def hand_speed(
     *,
     fps: float | None = None,
     path: str | os.PathLike[str] | None = None,
+    joints: Sequence[str] = HAND_JOINTS,
 ) -> np.ndarray:
     """Speed of the faster wrist between consecutive frames, in file units per second.
 
@@ -339,13 +329,15 @@ def hand_speed(
         Resample to this rate first (as :func:`joint_positions`); default: the file's rate.
     path : str or PathLike, optional
         The motion's file, only to name it in errors.
+    joints : sequence of str
+        The wrists (default BEAT's, :data:`~qpg_cli.layout.HAND_JOINTS`).
 
     Returns
     -------
     np.ndarray, shape (T' - 1,), float64
         Sample ``i`` is the speed between frames ``i`` and ``i + 1``.
     """
-    pos = joint_positions(motion, joints=HAND_JOINTS, fps=fps, path=path)
+    pos = joint_positions(motion, joints=joints, fps=fps, path=path)
     rate = fps if fps is not None else motion_fps(motion)
     return point_speed(pos, fps=rate).max(axis=1)
 
@@ -356,8 +348,9 @@ def motion_features(
     fps: float = FEATURE_FPS,
     compat_euler: bool = False,
     path: str | os.PathLike[str] | None = None,
+    joints: Sequence[str] = UPPER_BODY_JOINTS,
 ) -> np.ndarray:
-    """Gesture features of a motion: the 15 upper-body joints' local rotation matrices.
+    """Gesture features of a motion: the upper-body joints' local rotation matrices.
 
     Parameters
     ----------
@@ -369,52 +362,64 @@ def motion_features(
         The reference's ``"ZXY"``-on-file-columns reading (see the module doc).
     path : str or PathLike, optional
         The motion's file, only to name it in errors.
+    joints : sequence of str
+        The upper-body joints, in feature order (default BEAT's 15, :data:`UPPER_BODY_JOINTS`).
 
     Returns
     -------
-    np.ndarray, shape (T', 135), float32
-        Row-major 3×3 matrices, joint-major in :data:`UPPER_BODY_JOINTS` order.
+    np.ndarray, shape (T', 9 · len(joints)), float32
+        Row-major 3×3 matrices, joint-major in ``joints`` order (135 values for BEAT's).
 
     Raises
     ------
     BvhError
-        If any of the 15 joints is missing, naming every missing one.
+        If any of the joints is missing, naming every missing one.
     """
-    idx = _joints_find(motion.skeleton, UPPER_BODY_JOINTS, what="gesture features", path=path)
+    idx = _joints_find(motion.skeleton, joints, what="gesture features", path=path)
     rot = _joint_rotations(motion, idx, compat_euler=compat_euler)
     rot = resample_rotations(rot, src_fps=motion_fps(motion), dst_fps=fps)
-    return rot.reshape(rot.shape[0], FEATURE_DIM).astype(np.float32)
+    return rot.reshape(rot.shape[0], 9 * len(idx)).astype(np.float32)
 
 
-def mirror_features(features: np.ndarray, *, compat_euler: bool = False) -> np.ndarray:
+def mirror_features(
+    features: np.ndarray,
+    *,
+    compat_euler: bool = False,
+    joints: Sequence[str] = UPPER_BODY_JOINTS,
+) -> np.ndarray:
     """Left/right mirror of gesture features (training augmentation).
 
-    Swaps every ``Left*`` joint with its ``Right*`` counterpart and conjugates each matrix by
+    Swaps every ``Left*`` joint with its ``Right*`` counterpart (SMPL-X: ``left_*`` and
+    ``right_*``, :func:`~qpg_cli.layout.mirror_name`) and conjugates each matrix by
     ``S = diag(-1, 1, 1)`` (R -> S R S), i.e. reflects the motion through the body's sagittal
     plane x = 0 (lateral axis X). This equals the reference's Euler mirror (Y and Z angles
     negated). It assumes a left/right symmetric skeleton whose rest pose is symmetric about
-    x = 0, with each ``Left*`` offset the x-negated ``Right*`` one, as BEAT skeletons are; on other
-    skeletons the result is a plausible but not exact mirror.
+    x = 0, with each ``Left*`` offset the x-negated ``Right*`` one, as BEAT skeletons are (and
+    SMPL-X's nearly is); on other skeletons the result is a plausible but not exact mirror.
 
     Parameters
     ----------
-    features : np.ndarray, shape (..., 135)
+    features : np.ndarray, shape (..., 9 · len(joints))
         Un-normalised features (mirror before normalising).
     compat_euler : bool
         Features made with ``compat_euler=True`` from files that declare ``XYZ`` rotations (BEAT):
         that reading puts the file's X, Y, Z angles on the Z, X, Y axes, so the same mirror is a
         conjugation by ``diag(1, 1, -1)``.
+    joints : sequence of str
+        The features' joints (default BEAT's 15); each one's counterpart must be among them.
 
     Returns
     -------
-    np.ndarray, shape (..., 135), same dtype
+    np.ndarray, same shape and dtype
         Mirroring twice gives the input back exactly.
     """
     x = np.asarray(features)
-    if x.shape[-1:] != (FEATURE_DIM,):
-        raise ValueError(f"features must have shape (..., {FEATURE_DIM}), got {x.shape}")
+    width = 9 * len(joints)
+    if x.shape[-1:] != (width,):
+        raise ValueError(f"features must have shape (..., {width}), got {x.shape}")
+    perm = [list(joints).index(mirror_name(name)) for name in joints]
     signs = _MIRROR_SIGNS_COMPAT if compat_euler else _MIRROR_SIGNS
-    m = x.reshape(*x.shape[:-1], len(UPPER_BODY_JOINTS), 3, 3)[..., _MIRROR_PERM, :, :]
+    m = x.reshape(*x.shape[:-1], len(joints), 3, 3)[..., perm, :, :]
     return (m * signs.astype(x.dtype)).reshape(x.shape)
 
 
@@ -476,6 +481,7 @@ def features_to_motion(
     fps: float = FEATURE_FPS,
     compat_euler: bool = False,
     path: str | os.PathLike[str] | None = None,
+    joints: Sequence[str] = UPPER_BODY_JOINTS,
 ) -> BvhMotion:
     """Turn (de-normalised) gesture features back into BVH motion.
 
@@ -486,7 +492,7 @@ def features_to_motion(
 
     Parameters
     ----------
-    features : np.ndarray, shape (T, 135)
+    features : np.ndarray, shape (T, 9 · len(joints))
         Rotation matrices as made by :func:`motion_features` (not normalised).
     template : BvhMotion
         Skeleton to write; its first motion row holds the rest value of every channel.
@@ -496,6 +502,8 @@ def features_to_motion(
         Write the inverse of the reference's ``"ZXY"`` reading, for features made that way.
     path : str or PathLike, optional
         The template's file, only to name it in errors.
+    joints : sequence of str
+        The features' joints (default BEAT's 15).
 
     Returns
     -------
@@ -505,18 +513,18 @@ def features_to_motion(
     Raises
     ------
     BvhError
-        If the template lacks one of the 15 joints (all named), has no motion row, or one of the
+        If the template lacks one of the joints (all named), has no motion row, or one of the
         joints does not have three distinct rotation channels.
     """
     f = np.asarray(features, dtype=np.float64)
-    if f.ndim != 2 or f.shape[1] != FEATURE_DIM:
-        raise ValueError(f"features must have shape (T, {FEATURE_DIM}), got {f.shape}")
+    if f.ndim != 2 or f.shape[1] != 9 * len(joints):
+        raise ValueError(f"features must have shape (T, {9 * len(joints)}), got {f.shape}")
     if not np.all(np.isfinite(f)):
         raise ValueError("features hold non-finite values")
     if not fps > 0:
         raise ValueError(f"fps must be positive, got {fps}")
     skel = template.skeleton
-    idx = _joints_find(skel, UPPER_BODY_JOINTS, what="writing gestures into it", path=path)
+    idx = _joints_find(skel, joints, what="writing gestures into it", path=path)
     if template.num_frames == 0:
         raise BvhError(
             "has no motion frame to take the rest pose from",
@@ -531,7 +539,7 @@ def features_to_motion(
             hint="use a template whose upper-body joints have X, Y and Z rotation channels",
         )
     n = f.shape[0]
-    mats = rotation_project(f.reshape(n, len(UPPER_BODY_JOINTS), 3, 3))
+    mats = rotation_project(f.reshape(n, len(idx), 3, 3))
     values = np.tile(np.asarray(template.values[0], dtype=np.float64), (n, 1))
     root = next(j for j in skel.joints if j.parent < 0)
     values[:, skel.channel_columns(root.name)] = 0.0

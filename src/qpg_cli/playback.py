@@ -25,7 +25,7 @@ from .bvh import BvhMotion
 from .constants import CODES_PER_STEP, FEATURE_FPS, FRAMES_PER_CODE
 from .database import GestureDatabase
 from .errors import DatabaseError
-from .features import UPPER_BODY_JOINTS, resample_rotations
+from .features import resample_rotations
 from .inertialize import (
     VELOCITY_WEIGHT,
     continuous_euler,
@@ -285,7 +285,7 @@ def played_joints(db: GestureDatabase, mode: str) -> list[str]:
     """The stored joints playback plays in a ``--decode`` mode: all of them with ``frames``,
     those the VQ-VAE does not decode with ``hybrid`` (the wrists' children, the fingers)."""
     if mode == "hybrid":
-        return [name for name in db.motion_joints if name not in UPPER_BODY_JOINTS]
+        return [name for name in db.motion_joints if name not in db.upper_body_joints]
     return list(db.motion_joints)
 
 

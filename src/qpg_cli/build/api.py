@@ -4,7 +4,9 @@ The build works in the scratch folder ``<db>.partial`` (:mod:`.scratch`), runs t
 (:mod:`.stages`) and writes the final file fresh (:mod:`.final`). A build that fails before any
 stage finished removes its scratch folder; otherwise the error says what it kept for
 ``--resume``. A Ctrl-C stops it at the next safe point (:mod:`.interrupt`). With
-``models_from`` the models of another database are reused (:mod:`.source`).
+``models_from`` the models of another database are reused (:mod:`.source`). A BEAT2 root
+(:func:`~qpg_cli.corpus_beat2.is_beat2_root`) is read with the SMPL-X model file
+(:mod:`.takes`) and gives a database of the ``beat2`` layout (:mod:`qpg_cli.layout`).
 """
 
 from __future__ import annotations
@@ -31,10 +33,12 @@ from ..constants import (
     SPLITS,
 )
 from ..corpus import Take, corpus_fingerprint, discover_takes, split_takes
+from ..corpus_beat2 import SPLIT_FILE, discover_beat2, is_beat2_root
 from ..errors import CorpusError, InputError, QpgError, check_seed
-from ..inspect import bvh_summary
+from ..layout import BEAT, BEAT2, BodyLayout
 from ..models.training import deterministic_cuda, torch_threads
 from ..outputs import check_outputs
+from ..smplx.model import load_smplx_model
 from ..text import MODEL_NAME
 from .final import write_final
 from .interrupt import deferred_interrupt
@@ -42,6 +46,7 @@ from .presets import PRESETS, Preset
 from .scratch import Scratch
 from .source import ModelSource
 from .stages import BuildReport, StageContext, run_stages
+from .takes import take_skeleton, with_rest_joints
 
 log = logging.getLogger("qpg")
 
@@ -56,8 +61,8 @@ def build_database(
     *,
     out: str | os.PathLike[str] | None = None,
     speakers: list[int] | None = None,
-    types: tuple[int, ...] = (0,),
-    split: str = DEFAULT_SPLIT_RULE,
+    types: tuple[int, ...] | None = None,
+    split: str | os.PathLike[str] | None = None,
     preset: str | None = None,
     epochs: int | None = None,
     audio_tokens: str | None = None,
@@ -69,17 +74,22 @@ def build_database(
     progress: bool = True,
     warn: Callable[[str], None] | None = None,
     models_from: str | os.PathLike[str] | None = None,
+    smplx_model: str | os.PathLike[str] | None = None,
+    additional: bool = False,
 ) -> BuildReport:
     """Build a gesture database from a corpus folder.
 
     Parameters
     ----------
     corpus : path
-        A folder of takes in BEAT layout (BVH + wav, TextGrid optional).
+        A folder of takes in BEAT layout (BVH + wav, TextGrid optional), or a BEAT2 root
+        (``smplxflame_30/``, ``wave16k/``, ``textgrid/``, ``train_test_split.csv``).
     out : path, optional
         Database file; default ``db/<corpus folder name>.h5``. Checked for writability first.
-    speakers, types : filters on the BEAT names (default: every speaker, type 0 = speech).
-    split : {"beat", "qpgesture"} or a split-file path
+    speakers, types : filters on the BEAT names (default: every speaker; type 0 = speech for
+        BEAT, every type for BEAT2, whose csv splits speech and conversation takes alike).
+    split : {"beat", "qpgesture"} or a split-file path, optional
+        Default ``"beat"``; for a BEAT2 root, its ``train_test_split.csv``.
     preset : {"tiny", "cpu", "paper"}, optional
         Default ``"cpu"``; with ``models_from``, the source's (and none may be given).
     epochs : int, optional
@@ -110,6 +120,11 @@ def build_database(
         reuses instead of training its own (checked: same schema, feature layout and skeleton);
         only this corpus's takes are encoded and indexed. Recorded in the config as
         ``models_from`` (path, corpus fingerprint, digest of the models).
+    smplx_model : path, optional
+        The SMPL-X model file (``SMPLX_NEUTRAL_2020.npz``): needed for a BEAT2 root, whose bone
+        lengths it gives; the database keeps what matching needs of it.
+    additional : bool
+        BEAT2: train on the csv's ``additional`` takes too (left out by default).
 
     Returns
     -------
@@ -140,18 +155,47 @@ def build_database(
     out_path = check_writable(out if out is not None else default_output(corpus))
     corpus = Path(corpus)
 
-    takes = discover_takes(corpus, speakers=speakers, types=types, warn=warn)
-    splits = split_takes(takes, rule=split, warn=warn)
+    layout = BEAT2 if is_beat2_root(corpus) else BEAT
+    model_file = None
+    if layout == BEAT2:
+        model = load_smplx_model(smplx_model)  # one line saying where to get it when missing
+        model_file = model.path
+        takes, csv_split = discover_beat2(
+            corpus, speakers=speakers, types=types, additional=additional, warn=warn
+        )
+        takes = with_rest_joints(takes, model)
+        if types is None:
+            types = tuple(sorted({take.name.type for take in takes if take.name is not None}))
+        if split is None:
+            split = str(corpus / SPLIT_FILE)
+            splits = {
+                part: [take for take in takes if csv_split[take.stem] == part]
+                for part in (*SPLITS, "unused")
+            }
+        else:
+            splits = split_takes(takes, rule=split, warn=warn)
+    else:
+        for given, option in ((smplx_model, "--smplx-model"), (additional or None, "--additional")):
+            if given is not None:
+                warn(f"{corpus}: not a BEAT2 folder (no smplxflame_30/), so {option} is not used")
+        types = (0,) if types is None else types
+        split = DEFAULT_SPLIT_RULE if split is None else split
+        takes = discover_takes(corpus, speakers=speakers, types=types, warn=warn)
+        splits = split_takes(takes, rule=split, warn=warn)
     # before any training: the database may not be one of the corpus files or the split file
     check_outputs(
         {"database": out_path},
-        [("corpus", path) for take in takes for path in (take.bvh, take.wav, take.transcript)]
+        [
+            ("corpus", path)
+            for take in takes
+            for path in (take.bvh, take.npz, take.wav, take.transcript)
+        ]
         + [("split", split if split not in SPLIT_RULES else None)]
-        + [("--models-from", models_from)],
+        + [("--models-from", models_from), ("--smplx-model", model_file)],
     )
     if not splits.get("train"):
         raise CorpusError(
-            f"no training takes after the {split!r} split "
+            f"no training takes after the {str(split)!r} split "
             f"(speakers {speakers or 'all'}, types {list(types)})",
             path=corpus,
             hint="check the names and the --split rule, or give a split file",
@@ -161,10 +205,10 @@ def build_database(
     ]
     source = None
     if models_from is not None:
-        source = ModelSource.open(models_from, compat_euler=compat_euler)
+        source = ModelSource.open(models_from, compat_euler=compat_euler, layout=layout)
         try:
             first_train = next(take for part, take in ordered if part == "train")
-            source.check_skeleton(bvh_summary(first_train.bvh).skeleton, where=first_train.bvh)
+            source.check_skeleton(take_skeleton(first_train), where=first_train.motion_file)
         except BaseException:
             source.close()
             raise
@@ -182,6 +226,8 @@ def build_database(
             speakers=speakers,
             types=types,
             compat_euler=compat_euler,
+            layout=layout,
+            additional=additional and layout == BEAT2,
             device=device,
             seed=seed,
             resume=resume,
@@ -242,10 +288,12 @@ def _build(
     source: ModelSource | None,
     preset: str,
     hyper_parameters: Preset,
-    split: str,
+    split: str | os.PathLike[str],
     speakers: list[int] | None,
     types: tuple[int, ...],
     compat_euler: bool,
+    layout: BodyLayout,
+    additional: bool,
     device: str,
     seed: int,
     resume: bool,
@@ -267,7 +315,14 @@ def _build(
         "text_model": MODEL_NAME,
         "fingerprint": corpus_fingerprint([take for _, take in ordered]),
         "takes": {part: sum(1 for p, _ in ordered if p == part) for part in SPLITS},
+        # the layout's joints (none for BEAT: its databases are as they were before BEAT2)
+        **layout.config(),
     }
+    if layout == BEAT2:
+        # BEAT2's hand poses are relative to a flat hand (measured: docs/beat2.md)
+        config["flat_hand_mean"] = True
+        if additional:
+            config["additional"] = True
     if source is not None:
         config["models_from"] = source.provenance
     report = BuildReport(path=out_path)

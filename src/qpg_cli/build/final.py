@@ -24,7 +24,6 @@ from ..constants import CODES_PER_STEP, FEATURE_FPS, FRAMES_PER_CODE
 from ..corpus import Take
 from ..database import SCHEMA_VERSION, open_database
 from ..features import (
-    UPPER_BODY_JOINTS,
     local_rotations,
     motion_fps,
     normalization_stats,
@@ -32,11 +31,14 @@ from ..features import (
     resample_rotations,
 )
 from ..inertialize import continuous_euler, euler_quaternions, pose_keys
-from ..inspect import bvh_summary
+from ..layout import BEAT, BodyLayout, layout_of
 from ..rotations import EULER_ORDERS, euler_to_matrix, matrix_to_euler
 from ..search import SymbolIndex, candidate_windows
+from ..smplx.beat2_npz import BETAS_SIZE, read_beat2_betas
+from ..smplx.joints import NUM_JOINTS
 from ..tokens.windows import windows_pack
 from .scratch import Layers, Scratch
+from .takes import read_take_motion, rest_template, take_skeleton
 
 
 @dataclass(frozen=True)
@@ -110,7 +112,11 @@ def write_final(
             "(give the build more varied motion, or more epochs)"
         )
     first_train = next(take for split, take in ordered if split == "train")
-    template = read_bvh(first_train.bvh)
+    layout = layout_of(config)
+    if first_train.npz is None:
+        template = read_bvh(first_train.bvh)
+    else:  # a BEAT2 take: SMPL-X's rest pose
+        template = rest_template(take_skeleton(first_train))
     speakers, offsets = _speaker_offsets(ordered, template.skeleton, warn=warn)
 
     with atomic_path(out_path) as tmp:
@@ -129,7 +135,9 @@ def write_final(
             _write_skeleton(out, template, source=first_train.stem)
             out["skeleton"].create_dataset("speakers", data=speakers)
             out["skeleton"].create_dataset("offsets", data=offsets)
-            _write_motion(out, h5, ordered, tables, template, config, warn=warn)
+            if first_train.npz is not None:
+                _write_body_shapes(out, ordered, speakers)
+            _write_motion(out, h5, ordered, tables, template, config, layout=layout, warn=warn)
         # Validate before the rename: a database that does not open is never left behind.
         with open_database(tmp):
             pass
@@ -236,22 +244,47 @@ def _speaker_offsets(
     A speaker whose skeleton has other joints than the template's keeps the template's offsets
     (with a warning): the decoded motion is written into the template's joints.
     """
-    first: dict[int, Take] = {}
-    for split, take in ordered:
-        if split == "train":
-            first.setdefault(_speaker(take), take)
+    first = _first_training_takes(ordered)
     speakers = sorted(first)
     offsets = []
     for speaker in speakers:
-        skeleton = bvh_summary(first[speaker].bvh).skeleton  # the header only
+        skeleton = take_skeleton(first[speaker])  # the header only
         if not skeleton.same_topology(template):
             warn(
-                f"{first[speaker].bvh}: its skeleton's joints or channels differ from the "
+                f"{first[speaker].motion_file}: its skeleton's joints or channels differ from the "
                 f"template's; speaker {speaker}'s output uses the template's bone offsets"
             )
             skeleton = template
         offsets.append(skeleton.bone_offsets())
     return np.array(speakers, dtype=np.int64), np.stack(offsets).astype(np.float64)
+
+
+def _first_training_takes(ordered: list[tuple[str, Take]]) -> dict[int, Take]:
+    """The first training take of every speaker with one."""
+    first: dict[int, Take] = {}
+    for split, take in ordered:
+        if split == "train":
+            first.setdefault(_speaker(take), take)
+    return first
+
+
+def _write_body_shapes(
+    out: h5py.File, ordered: list[tuple[str, Take]], speakers: np.ndarray
+) -> None:
+    """``/skeleton/betas`` and ``/skeleton/rest_joints`` of a BEAT2 database: each speaker's
+    body shape as their first training take's npz holds it (padded to 300), and the SMPL-X rest
+    joints in metres it gives (what ``/skeleton/offsets`` were made of), so that an npz output
+    needs no model file."""
+    first = _first_training_takes(ordered)
+    betas = np.zeros((len(speakers), BETAS_SIZE), dtype=np.float32)
+    rest = np.zeros((len(speakers), NUM_JOINTS, 3))
+    for row, speaker in enumerate(speakers):
+        take = first[int(speaker)]
+        shape = read_beat2_betas(take.npz)[:BETAS_SIZE]
+        betas[row, : shape.size] = shape
+        rest[row] = np.asarray(take.rest_joints, dtype=np.float64)
+    out["skeleton"].create_dataset("betas", data=betas)
+    out["skeleton"].create_dataset("rest_joints", data=rest)
 
 
 def _write_skeleton(out: h5py.File, template: BvhMotion, *, source: str) -> None:
@@ -282,6 +315,7 @@ def _write_motion(
     template: BvhMotion,
     config: dict,
     *,
+    layout: BodyLayout = BEAT,
     warn: Callable[[str], None],
 ) -> None:
     """``/motion``: every moving joint's rotation channels over the searchable takes, at 60 fps,
@@ -292,10 +326,15 @@ def _write_motion(
     holds), so that playback of one contiguous run gives back the take's frames; rounding them
     to 0.01° would triple the motion's jerk (docs/db-format.md). Each training take is read once:
     its candidate channels (every non-root joint with three rotations) go to a temporary
-    memory-mapped file, whose standard deviations then choose the joints that are stored.
+    memory-mapped file, whose standard deviations then choose the joints that are stored. The
+    layout's still joints (a BEAT2 database's pelvis, jaw and eyes) are never stored.
     """
     skeleton = template.skeleton
-    joints = [j.name for j in skeleton.joints if j.parent >= 0 and j.rotation_order in EULER_ORDERS]
+    joints = [
+        j.name
+        for j in skeleton.joints
+        if j.parent >= 0 and j.rotation_order in EULER_ORDERS and j.name not in layout.still
+    ]
     n_rows = FRAMES_PER_CODE * len(tables.train_codes)
     train = [index for index, (split, _) in enumerate(ordered) if split == "train"]
     compat = bool(config.get("compat_euler", False))
@@ -311,17 +350,19 @@ def _write_motion(
             rows = FRAMES_PER_CODE * int(tables.n_codes[index])
             first = FRAMES_PER_CODE * int(tables.db_start[index])
             values = take_motion(
-                read_bvh(take.bvh),
+                read_take_motion(take),
                 template,
                 joints,
                 start=take.first_frame,
                 n_frames=rows,
-                source=str(take.bvh),
+                source=str(take.motion_file),
                 warn=warn,
             )
             if not compat:
                 features = h5[f"work/features/{index}"]
-                _check_alignment(values, features, template.skeleton, joints, take)
+                _check_alignment(
+                    values, features, template.skeleton, joints, take, layout.upper_body
+                )
             work[first : first + rows] = values
         _, std = normalization_stats(
             (work[start : start + 65536] for start in range(0, n_rows, 65536)), min_std=0.0
@@ -450,17 +491,22 @@ def take_motion(
 
 
 def _check_alignment(
-    values: np.ndarray, features: h5py.Dataset, template: Skeleton, joints: list[str], take: Take
+    values: np.ndarray,
+    features: h5py.Dataset,
+    template: Skeleton,
+    joints: list[str],
+    take: Take,
+    upper_body: tuple[str, ...],
 ) -> None:
     """The stored motion of a take must be the frames its features (and codes) were made of: the
-    first and last frame's rotations of the 15 feature joints are compared with the features
-    stage's. A mismatch is a bug of the build, not of the corpus."""
+    first and last frame's rotations of the feature joints (``upper_body``) are compared with
+    the features stage's. A mismatch is a bug of the build, not of the corpus."""
     n = len(values)
     if not n:
         return
     for row in (0, n - 1):
-        stored = features[row].reshape(len(UPPER_BODY_JOINTS), 3, 3).astype(np.float64)
-        for slot, name in enumerate(UPPER_BODY_JOINTS):
+        stored = features[row].reshape(len(upper_body), 3, 3).astype(np.float64)
+        for slot, name in enumerate(upper_body):
             if name not in joints:
                 continue
             k = joints.index(name)

@@ -21,9 +21,10 @@ import h5py
 import numpy as np
 
 from ..bvh import Skeleton
-from ..constants import FEATURE_DIM, FEATURE_FPS, FRAMES_PER_CODE
+from ..constants import FEATURE_FPS, FRAMES_PER_CODE
 from ..database import GestureDatabase, open_database
 from ..errors import InputError
+from ..layout import BEAT, BodyLayout
 from .presets import Preset
 
 __all__ = ["MODEL_OBJECTS", "ModelSource"]
@@ -75,8 +76,11 @@ class ModelSource:
         self.provenance = provenance
 
     @classmethod
-    def open(cls, path: str | os.PathLike[str], *, compat_euler: bool) -> ModelSource:
-        """Open and check the source database (schema, feature layout, settings).
+    def open(
+        cls, path: str | os.PathLike[str], *, compat_euler: bool, layout: BodyLayout = BEAT
+    ) -> ModelSource:
+        """Open and check the source database (schema, feature layout, settings); ``layout``
+        is the build's (:mod:`qpg_cli.layout`), whose joints the source's features must have.
 
         Raises
         ------
@@ -88,7 +92,7 @@ class ModelSource:
         resolved = Path(path).resolve()
         db = open_database(resolved)
         try:
-            preset = cls._check(db, compat_euler=compat_euler)
+            preset = cls._check(db, compat_euler=compat_euler, layout=layout)
             provenance = {
                 "path": str(resolved),
                 "fingerprint": db.fingerprint,
@@ -100,7 +104,7 @@ class ModelSource:
         return cls(resolved, db, preset, provenance)
 
     @staticmethod
-    def _check(db: GestureDatabase, *, compat_euler: bool) -> Preset:
+    def _check(db: GestureDatabase, *, compat_euler: bool, layout: BodyLayout) -> Preset:
         config = db.config
         hint = "build its models on this corpus instead (without --models-from)"
 
@@ -117,9 +121,14 @@ class ModelSource:
             raise refuse(
                 f"it was built {said} --qpgesture-compat-euler, which this build must match"
             )
+        if db.layout.upper_body != layout.upper_body:
+            raise refuse(
+                f"its features are of the {db.layout.name} layout's joints, this build's of the "
+                f"{layout.name} layout's ({', '.join(layout.upper_body[:3])}, ...)"
+            )
         width = db.h5["gesture/norm_mean"].shape
-        if width != (FEATURE_DIM,):
-            raise refuse(f"its features have shape {width}, this build's ({FEATURE_DIM},)")
+        if width != (layout.feature_dim,):
+            raise refuse(f"its features have shape {width}, this build's ({layout.feature_dim},)")
         names = {f.name for f in fields(Preset)}
         stored = config.get("hyper_parameters")
         if not isinstance(stored, dict) or not names >= set(stored):

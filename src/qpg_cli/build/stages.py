@@ -41,11 +41,11 @@ import torch
 from tqdm import tqdm
 
 from ..audio import load_audio
-from ..bvh import read_bvh
 from ..constants import EMBEDDING_DIM, FEATURE_FPS, FRAMES_PER_CODE, SAMPLE_RATE, SPLITS
 from ..corpus import Take, length_mismatch
 from ..errors import CorpusError
 from ..features import hand_speed, motion_features, normalization_stats
+from ..layout import BodyLayout, layout_of
 from ..models import pae, vqvae
 from ..models.weights import load_module, save_module
 from ..rotations import rotation_angle, rotation_project
@@ -61,6 +61,7 @@ from .interrupt import StopRequest
 from .presets import Preset, budget_epochs
 from .scratch import STAGES, Layers, Scratch, forget_lock
 from .source import ModelSource
+from .takes import read_take_motion
 from .windows import FeatureReader, PhaseWindows, VQWindows
 
 log = logging.getLogger("qpg")
@@ -117,6 +118,11 @@ class StageContext:
         return self.scratch.h5
 
     @property
+    def layout(self) -> BodyLayout:
+        """The build's body layout (:mod:`qpg_cli.layout`), as its config records it."""
+        return layout_of(self.config)
+
+    @property
     def train_ids(self) -> list[int]:
         """Indices of the training takes."""
         return [index for index, (split, _) in enumerate(self.takes) if split == "train"]
@@ -170,19 +176,25 @@ def run_stages(ctx: StageContext) -> None:
 # Reading one take -------------------------------------------------------------------------------
 
 
-def _take_features(job: tuple[Take, bool]) -> tuple[np.ndarray, np.ndarray, str | None]:
+def _take_features(
+    job: tuple[Take, bool, BodyLayout],
+) -> tuple[np.ndarray, np.ndarray, str | None]:
     """Features and hand speed of one take cropped to its audio (and span). Runs in a worker.
 
-    ``job`` is the take and whether to read its rotations the reference's way (``compat_euler``).
-    The hand speed, shape (n - 1,), is the faster wrist's speed between consecutive feature
-    frames (file units per second): the stroke tokenizer's teacher. The third value is the
-    warning for audio and motion of different lengths (:func:`~qpg_cli.corpus.length_mismatch`).
+    ``job`` is the take, whether to read its rotations the reference's way (``compat_euler``)
+    and the build's layout (its joints). The hand speed, shape (n - 1,), is the faster wrist's
+    speed between consecutive feature frames (file units per second): the stroke tokenizer's
+    teacher. The third value is the warning for audio and motion of different lengths
+    (:func:`~qpg_cli.corpus.length_mismatch`).
     """
-    take, compat_euler = job
+    take, compat_euler, layout = job
     torch.set_num_threads(1)
-    motion = read_bvh(take.bvh)
-    features = motion_features(motion, fps=FEATURE_FPS, compat_euler=compat_euler, path=take.bvh)
-    speed = hand_speed(motion, fps=FEATURE_FPS, path=take.bvh)
+    motion = read_take_motion(take)
+    path = take.motion_file
+    features = motion_features(
+        motion, fps=FEATURE_FPS, compat_euler=compat_euler, path=path, joints=layout.upper_body
+    )
+    speed = hand_speed(motion, fps=FEATURE_FPS, path=path, joints=layout.hands)
     wav = load_audio(take.wav, sr=SAMPLE_RATE)
     audio_seconds = len(wav) / SAMPLE_RATE
     end = min(len(features), int(audio_seconds * FEATURE_FPS))
@@ -345,7 +357,8 @@ def features_stage(ctx: StageContext) -> str:
     ]
     n_workers = ctx.workers or min(2, os.cpu_count() or 1)
     bar = _progress(len(todo), "features", ctx.progress)
-    jobs = [(ctx.takes[index][1], bool(ctx.config["compat_euler"])) for index in todo]
+    compat_euler = bool(ctx.config["compat_euler"])
+    jobs = [(ctx.takes[index][1], compat_euler, ctx.layout) for index in todo]
     if n_workers > 1 and len(todo) > 1:
         lock = ctx.scratch.lock
         with ProcessPoolExecutor(
@@ -502,11 +515,20 @@ def _train_vqvae(
         stride=preset.vq_stride,
         mirror=preset.mirror,
         compat_euler=compat_euler,
+        joints=ctx.layout.upper_body,
         ahead=ctx.ahead,
         pin=ctx.ahead,
     )
     val_windows = (
-        VQWindows(reader, ctx.val_ids, mean=mean, std=std, length=_VQ_WINDOW, stride=_VQ_WINDOW)
+        VQWindows(
+            reader,
+            ctx.val_ids,
+            mean=mean,
+            std=std,
+            length=_VQ_WINDOW,
+            stride=_VQ_WINDOW,
+            joints=ctx.layout.upper_body,
+        )
         if ctx.val_ids
         else None
     )
@@ -538,17 +560,18 @@ def _reconstruction_quality(
     matrices to rotations), and the mean 9-D matrix error in normalised units.
     """
     angle_errors, baseline_errors, norm_errors = [], [], []
-    mean_pose = rotation_project(mean.reshape(15, 3, 3).astype(np.float64))
+    joints = len(mean) // 9  # the layout's upper-body joints: 15 for BEAT, 13 for SMPL-X
+    mean_pose = rotation_project(mean.reshape(joints, 3, 3).astype(np.float64))
     for features in takes:
         normalized = (features - mean) / std
         codes = vqvae.encode_sequence(model, normalized.astype(np.float32))
         decoded = vqvae.decode_codes(model, codes)[: len(features)]
         norm_errors.append(
-            np.linalg.norm((decoded - normalized).reshape(len(features), 15, 9), axis=-1).mean()
+            np.linalg.norm((decoded - normalized).reshape(len(features), joints, 9), axis=-1).mean()
         )
         rotations = decoded * std + mean
-        reconstructed = rotation_project(rotations.reshape(-1, 15, 3, 3).astype(np.float64))
-        true = features.reshape(-1, 15, 3, 3)
+        reconstructed = rotation_project(rotations.reshape(-1, joints, 3, 3).astype(np.float64))
+        true = features.reshape(-1, joints, 3, 3)
         angle_errors.append(rotation_angle(reconstructed, true).mean())
         baseline_errors.append(rotation_angle(np.broadcast_to(mean_pose, true.shape), true).mean())
     return {

@@ -24,6 +24,7 @@ import h5py
 import numpy as np
 import torch
 
+from ..constants import UPPER_BODY_JOINTS
 from ..features import mirror_features
 
 __all__ = ["FeatureReader", "PhaseWindows", "VQWindows"]
@@ -181,6 +182,8 @@ class VQWindows(_Planned):
     length, stride : int
     mirror, compat_euler : bool
         Append mirrored windows (:func:`~qpg_cli.features.mirror_features`).
+    joints : sequence of str
+        The features' joints, whose left and right the mirror swaps (default BEAT's 15).
     ahead, pin : bool
         Prepare planned batches in a background thread; in pinned memory (for a GPU).
     """
@@ -196,6 +199,7 @@ class VQWindows(_Planned):
         stride: int,
         mirror: bool = False,
         compat_euler: bool = False,
+        joints: Sequence[str] = UPPER_BODY_JOINTS,
         ahead: bool = False,
         pin: bool = False,
     ) -> None:
@@ -204,7 +208,9 @@ class VQWindows(_Planned):
         # the mirror as a column permutation and signs (read off mirror_features itself): one
         # gather and one product per batch, each value still the same one value times ±1
         probe = mirror_features(
-            np.arange(1, reader.width + 1, dtype=np.float32)[None], compat_euler=compat_euler
+            np.arange(1, reader.width + 1, dtype=np.float32)[None],
+            compat_euler=compat_euler,
+            joints=joints,
         )[0]
         self._mirror_columns = (np.abs(probe) - 1).astype(np.int64)
         self._signs = np.sign(probe).astype(np.float32)

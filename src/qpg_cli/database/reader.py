@@ -17,6 +17,7 @@ import numpy as np
 
 from ..bvh import BvhMotion, parse_hierarchy
 from ..errors import DatabaseError, InputError
+from ..layout import BodyLayout, layout_of
 from .schema import _REBUILD
 
 
@@ -134,6 +135,17 @@ class GestureDatabase:
     @property
     def fingerprint(self) -> str:
         return str(self.config.get("fingerprint", ""))
+
+    @cached_property
+    def layout(self) -> BodyLayout:
+        """The body layout the database was built with (:mod:`qpg_cli.layout`): BEAT's unless
+        its config records another (a BEAT2 database's SMPL-X joints)."""
+        return layout_of(self.config)
+
+    @property
+    def upper_body_joints(self) -> tuple[str, ...]:
+        """The joints of the gesture features, in feature order (BEAT's 15, SMPL-X's 13)."""
+        return self.layout.upper_body
 
     # /takes ------------------------------------------------------------------------------
     @cached_property
@@ -306,6 +318,31 @@ class GestureDatabase:
                 hint=hint,
             )
         return value
+
+    def speaker_betas(self, speaker: int | None = None) -> np.ndarray | None:
+        """A BEAT2 database's body shape of ``speaker`` (that of their first training take),
+        shape (300,), float32; None: the first speaker's. None for a database without body
+        shapes (BEAT's)."""
+        return self._per_speaker("skeleton/betas", speaker)
+
+    def speaker_rest_joints(self, speaker: int | None = None) -> np.ndarray | None:
+        """A BEAT2 database's SMPL-X rest joints of ``speaker``'s body shape, in metres, shape
+        (55, 3), float64 (the pelvis's rest position is row 0: the npz's ``trans`` is the pelvis
+        minus it); None: the first speaker's. None for a database without them (BEAT's)."""
+        return self._per_speaker("skeleton/rest_joints", speaker)
+
+    def _per_speaker(self, name: str, speaker: int | None) -> np.ndarray | None:
+        if name not in self._h5:
+            return None
+        row = 0 if speaker is None else self.speakers.index(self.check_speaker(speaker))
+        try:
+            return self._h5[name][row]
+        except (OSError, RuntimeError) as exc:
+            raise DatabaseError(
+                f"dataset /{name} cannot be read (truncated or damaged?): {exc}",
+                path=self.path,
+                hint=_REBUILD,
+            ) from None
 
     def speaker_template(self, speaker: int | None = None) -> BvhMotion:
         """The output skeleton of ``speaker`` (:attr:`template` with that speaker's bone

@@ -24,7 +24,7 @@ DIMENSIONS = {
     "P": "searchable codes",
     "N": "continuation starts",
     "K": "codebook entries",
-    "F": "motion features",
+    "F": "motion features (9 per upper-body joint)",
     "U": "distinct text contexts",
     "T": "text embedding dimensions",
     "E": "audio tokenizer entries per group",
@@ -38,7 +38,8 @@ DIMENSIONS = {
 }
 """What the symbols of the shape and value rules stand for (error messages name them). ``F``,
 ``T`` and ``W`` are fixed by this version and ``E`` is read from the stored tokenizer; every other
-symbol is the length, along that axis, of the first table (in schema order) whose rule names it."""
+symbol is the length, along that axis, of the first table (in schema order) whose rule names it.
+``F`` is 9 × the config's ``upper_body_joints`` where it has them (a BEAT2 database), else 135."""
 
 
 @dataclass(frozen=True)
@@ -126,6 +127,17 @@ TABLES: tuple[Table, ...] = (
     # take: the output skeleton of qpg match --speaker
     Table("skeleton/speakers", "int64", ("S",), low=-1, nonempty=True),
     Table("skeleton/offsets", "float64", ("S", "B", 3), finite=True),
+    # a BEAT2 database's per speaker body shape (as the first training take's npz has it) and
+    # SMPL-X rest joints in metres: what an npz output needs (betas, and trans from the pelvis)
+    Table("skeleton/betas", "float32", ("S", 300), finite=True, optional=True, hand_over=False),
+    Table(
+        "skeleton/rest_joints",
+        "float64",
+        ("S", 55, 3),
+        finite=True,
+        optional=True,
+        hand_over=False,
+    ),
     # the searchable takes' motion for playback (qpg match --decode frames|hybrid): each moving
     # joint's rotation channels as read, 60 fps, rows aligned with the phase table; read in
     # 32-row slices, so sampled at open, never loaded whole
@@ -174,6 +186,12 @@ CONFIG_KEYS = {
     "speakers": "int list or null",
     "types": "int list",
     "models_from": "models source",
+    # a BEAT2 database's (qpg_cli.layout); a database without them is a BEAT one
+    "layout": "str",
+    "upper_body_joints": "str list",
+    "hand_joints": "str list",
+    "flat_hand_mean": "bool",
+    "additional": "bool",
 }
 """The keys of the ``config`` JSON the reader uses (all optional) and the kind of their values."""
 

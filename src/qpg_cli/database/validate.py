@@ -14,6 +14,7 @@ from .. import __version__
 from ..bvh import Skeleton, parse_hierarchy
 from ..constants import EMBEDDING_DIM, FEATURE_DIM
 from ..errors import BvhError, DatabaseError
+from ..layout import layout_of
 from ..rotations import EULER_ORDERS
 from ..tokens.windows import window_offsets
 from .schema import (
@@ -81,6 +82,7 @@ _KIND_TEXT = {
     "bool": "true or false",
     "int list": "a list of integers",
     "int list or null": "a list of integers or null",
+    "str list": "a non-empty list of strings",
     "models source": "an object of strings path, fingerprint and models",
 }
 """How messages name each kind of :data:`ATTRIBUTES` and :data:`CONFIG_KEYS`."""
@@ -191,6 +193,7 @@ class _Validator:
                 self.fail(
                     f"config key {key!r} is {_describe(parsed[key])}, expected {_KIND_TEXT[kind]}"
                 )
+        self.dims["F"] = layout_of(parsed).feature_dim
 
     def _links(self) -> None:
         """Refuse links to other files: a database is one self-contained file. HDF5 lists every
@@ -471,6 +474,8 @@ def _config_value_ok(value: object, kind: str) -> bool:
         return isinstance(value, bool)
     if kind == "str":
         return isinstance(value, str)
+    if kind == "str list":
+        return isinstance(value, list) and bool(value) and all(isinstance(v, str) for v in value)
     if kind == "models source":  # build-db --models-from: where the models came from
         keys = ("path", "fingerprint", "models")
         return isinstance(value, dict) and all(isinstance(value.get(k), str) for k in keys)

@@ -179,6 +179,25 @@ def beat2_frames(path: str | os.PathLike[str]) -> int:
         return _check_layout(reader)
 
 
+def read_beat2_betas(path: str | os.PathLike[str]) -> np.ndarray:
+    """The body shape of a BEAT2 motion file, after every check of :func:`beat2_frames`, without
+    reading the motion (fast).
+
+    Returns
+    -------
+    np.ndarray, shape (N,), float32
+        As stored (300 in the dataset), checked to be finite.
+
+    Raises
+    ------
+    Beat2Error
+        As :func:`read_beat2_npz`.
+    """
+    with NpzReader(path, error=Beat2Error, what=_WHAT) as reader:
+        _check_layout(reader)
+        return _finite(reader, "betas").astype(np.float32, copy=False)
+
+
 def read_beat2_npz(path: str | os.PathLike[str]) -> Beat2Motion:
     """Read and validate a BEAT2 motion file.
 
