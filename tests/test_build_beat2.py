@@ -14,13 +14,14 @@ import pytest
 import soundfile as sf
 from click.testing import CliRunner
 
+from qpg_cli.build import build_database
 from qpg_cli.bvh import BvhMotion, read_bvh
 from qpg_cli.cli import main
 from qpg_cli.corpus_beat2 import discover_beat2
 from qpg_cli.database import open_database
 from qpg_cli.demo_corpus import SPEAKERS, demo_skeleton, demo_takes, plan_take, synthesize_motion
 from qpg_cli.demo_corpus.beat2 import beat2_motion, speaker_betas
-from qpg_cli.errors import DatabaseError
+from qpg_cli.errors import CorpusError, DatabaseError
 from qpg_cli.features import hand_speed, mirror_features
 from qpg_cli.layout import BEAT, BEAT2, SMPLX_UPPER_BODY_JOINTS, layout_of, mirror_name
 from qpg_cli.smplx.beat2_npz import read_beat2_npz
@@ -204,6 +205,20 @@ def test_beat2_build_without_the_model_says_what_it_needs(beat2_demo, tmp_path):
         result, "SMPLX_NEUTRAL_2020.npz", "https://smpl-x.is.tue.mpg.de", "--smplx-model"
     )
     assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_the_model_is_not_used_for_a_beat_folder(model, tmp_path):
+    corpus = tmp_path / "beat"
+    corpus.mkdir()
+    said: list[str] = []
+    with pytest.raises(CorpusError, match="no usable take found"):
+        build_database(
+            corpus, out=tmp_path / "db.h5", smplx_model=model, additional=True, warn=said.append
+        )
+    assert said == [
+        f"{corpus}: not a BEAT2 folder (no smplxflame_30/), so {option} is not used"
+        for option in ("--smplx-model", "--additional")
+    ]
 
 
 def _copy(root: Path, tmp_path: Path) -> Path:
