@@ -37,7 +37,6 @@ from .constants import (
     FEATURE_FPS,
     FRAMES_PER_CODE,
     SAMPLE_RATE,
-    UPPER_BODY_JOINTS,
     frame_count,
 )
 from .database import GestureDatabase, locate_database, open_database
@@ -256,7 +255,7 @@ def _switch_times(
     mode that plays no stored frames (it has no switches)."""
     if not options.decode.plays_frames:
         return None
-    played = options.decode.played_joints(db.motion_joints, decoded=UPPER_BODY_JOINTS)
+    played = options.decode.played_joints(db.motion_joints, decoded=db.upper_body_joints)
     positions = [step.position for step in search.steps]
     frames = playback_switches(db, positions, n_frames=frame_count(duration), joints=played)
     step_frames = CODES_PER_STEP * FRAMES_PER_CODE  # a switch lies within 0.2 s of its step
