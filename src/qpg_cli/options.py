@@ -206,11 +206,6 @@ class MatchOptions:
         """A copy with ``changes`` (checked as a new value is)."""
         return dataclasses.replace(self, **changes)
 
-    @property
-    def flags(self) -> dict[str, bool]:
-        """The three guides by name, as a trace reports them."""
-        return {"audio": self.use_audio, "text": self.use_text, "phase": self.use_phase}
-
     # -- outside names ----------------------------------------------------------------------
     @classmethod
     def fields(cls) -> Iterator[tuple[dataclasses.Field, OptionSpec]]:
@@ -256,13 +251,15 @@ class MatchOptions:
 
 
 def parse_option_text(f: dataclasses.Field, text: str) -> Any:
-    """A field's value from text, as a form or a settings file sends it.
+    """A field's value from text, as a form sends it.
+
+    A number that does not parse is passed on as text, so that making the options refuses it in
+    the words ``qpg match`` uses; ranges are checked there too.
 
     Raises
     ------
     InputError
-        When the text is not a value of the field's kind: a whole number, a number, true or false,
-        or one of the choices. The range is checked when the options are made.
+        For a flag that is not a true or false word, or a text that is not one of the choices.
     """
     spec: OptionSpec = f.metadata["qpg"]
     name = spec.name or f.name
@@ -274,14 +271,12 @@ def parse_option_text(f: dataclasses.Field, text: str) -> Any:
         try:
             return int(value)
         except ValueError:
-            if f.name == "seed":
-                return text  # check_seed says it is not a whole number, in qpg match's words
-            raise InputError(f"{name} must be a whole number, not {text!r}") from None
+            return text  # the options' own check says it is not a whole number, as qpg match does
     if kind == "number":
         try:
             return float(value)  # nan and inf too: the range check refuses them
         except ValueError:
-            return text  # the range check says it is not a number, as for qpg match
+            return text  # the range check says it is not a number, as qpg match does
     if spec.choices and value not in spec.choices:
         raise InputError(f"{name} must be one of {', '.join(spec.choices)}, not {text!r}")
     return value
