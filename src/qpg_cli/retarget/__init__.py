@@ -7,12 +7,14 @@
 * :mod:`~qpg_cli.retarget.transfer`: the motion written on the target's hierarchy.
 * :mod:`~qpg_cli.retarget.inplace`: the hips still, the legs at rest.
 * :mod:`~qpg_cli.retarget.vrma`: VRM Animation (``.vrma``) files.
+* :mod:`~qpg_cli.retarget.avatar`: the page's default avatar, a VRM 1.0 humanoid qpg generates.
 * :mod:`~qpg_cli.retarget.api`: ``qpg retarget``, file to file.
 
 The method and its measured accuracy: docs/retarget.md.
 """
 
 from .api import RetargetReport, is_vrma, retarget_file
+from .avatar import avatar_bytes, write_avatar
 from .inplace import in_place
 from .joint_map import apply_joint_map, read_joint_map
 from .names import BONES, KEY_BONES, TABLES, VRM_BONES, HumanoidMap, check_key_bones, humanoid_map
@@ -28,6 +30,7 @@ __all__ = [
     "RetargetPlan",
     "RetargetReport",
     "apply_joint_map",
+    "avatar_bytes",
     "check_key_bones",
     "humanoid_map",
     "in_place",
@@ -37,5 +40,6 @@ __all__ = [
     "retarget",
     "retarget_file",
     "vrm_rig",
+    "write_avatar",
     "write_vrma",
 ]
