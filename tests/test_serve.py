@@ -342,6 +342,127 @@ def test_page_and_its_assets_come_from_the_package(server):
     assert httpx.get(f"{server.url}/static/../serve.py").status_code == 404
 
 
+def test_page_avatar_modules_are_vendored_in_the_package(server):
+    """three.js and three-vrm come from the package through the page's import map (the one
+    inline script its Content-Security-Policy allows, by hash), with their licences."""
+    import hashlib
+
+    r = httpx.get(f"{server.url}/")
+    html = r.text
+    script = re.search(r'<script type="importmap">(.*?)</script>', html, re.DOTALL).group(1)
+    digest = base64.b64encode(hashlib.sha256(script.encode()).digest()).decode()
+    policy = r.headers["content-security-policy"]
+    assert f"script-src 'self' 'sha256-{digest}';" in policy
+    imports = json.loads(script)["imports"]
+    assert set(imports) == {
+        "three",
+        "three/addons/",
+        "@pixiv/three-vrm",
+        "@pixiv/three-vrm-animation",
+    }
+    modules = [u for k, u in imports.items() if not k.endswith("/")]
+    modules.append(imports["three/addons/"] + "loaders/GLTFLoader.js")
+    modules.append("/static/avatar.js")
+    assert "/static/avatar.js" in html
+    for url in modules:
+        assert url.startswith("/static/")
+        a = httpx.get(f"{server.url}{url}")
+        assert a.status_code == 200 and a.headers["content-type"].startswith("text/javascript"), url
+        # each imports only the import map's modules or files beside it (never a URL)
+        found = re.findall(
+            r"""(?:^|[;}])\s*import\b[^;'"]*?from\s*["']([^"']+)["']""", a.text, re.M
+        )
+        local = ("./", "../", "three/addons/")
+        assert found and all(spec in imports or spec.startswith(local) for spec in found), url
+        assert not re.search(r"""import\(\s*["']""", a.text), url  # no dynamic imports
+    for name in ("three", "three-vrm", "three-vrm-animation"):
+        licence = httpx.get(f"{server.url}/static/vendor/{name}/LICENSE")
+        assert licence.status_code == 200 and "MIT License" in licence.text, name
+    readme = httpx.get(f"{server.url}/static/vendor/README.md").text
+    assert "three@0.180.0" in readme and "@pixiv/three-vrm@3.5.5" in readme
+    for missing in ("vendor", "vendor/../../serve/app.py", "vendor/three/package.json"):
+        assert httpx.get(f"{server.url}/static/{missing}").status_code == 404, missing
+
+
+def test_page_avatar_is_the_vrm_qpg_generates(server):
+    from qpg_cli.retarget.avatar import avatar_bytes
+
+    r = httpx.get(f"{server.url}/v1/avatar.vrm")
+    assert r.status_code == 200 and r.headers["content-type"] == "model/gltf-binary"
+    assert r.content == avatar_bytes()
+
+
+def test_retarget_gives_the_bytes_of_qpg_retarget(server, beat_motion, tmp_path, tmp_dir):
+    """POST /v1/retarget: the page's VRMA and character BVH, as qpg retarget writes them."""
+    from qpg_cli.bvh import write_bvh
+    from qpg_cli.retarget import retarget_file
+    from retarget_helpers import mixamo_apose
+
+    pytest.importorskip("pygltflib")
+    motion, character = tmp_path / "take.bvh", tmp_path / "mixamo.bvh"
+    write_bvh(motion, beat_motion)
+    write_bvh(character, mixamo_apose())
+    url = f"{server.url}/v1/retarget"
+    files = {"motion": ("take.bvh", motion.read_bytes())}
+    r = httpx.post(url, files=files, data={"format": "vrma"}, timeout=TIMEOUT)
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == "model/gltf-binary"
+    assert r.headers["content-disposition"] == 'inline; filename="take.vrma"'
+    cli = subprocess.run(
+        [QPG, "retarget", str(motion), "-o", str(tmp_path / "cli.vrma")],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert cli.returncode == 0, cli.stderr
+    assert r.content == (tmp_path / "cli.vrma").read_bytes()
+
+    files["target"] = ("mixamo.bvh", character.read_bytes())
+    r = httpx.post(url, files=files, data={"in_place": "1"}, timeout=TIMEOUT)
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"].startswith("text/plain")
+    retarget_file(motion, out=tmp_path / "out.bvh", target=character, in_place=True)
+    assert r.content == (tmp_path / "out.bvh").read_bytes()
+
+    # bad input: one line, in the form's words, naming the files as uploaded
+    odd = character.read_text().replace("mixamorig:", "odd_").replace("Hips", "Pelvis")
+    cases = [
+        ({"motion": ("x.bvh", b"not a bvh")}, {"in_place": "1"}, "error: x.bvh: "),
+        (
+            {**files, "joint_map": ("map.txt", b"a b c\n")},
+            {},
+            "error: map.txt: line 1 has 3 words, ",
+        ),
+        (
+            {"motion": files["motion"], "target": ("odd.bvh", odd.encode())},
+            {},
+            "error: odd.bvh: the target's joints for hips, ",
+        ),
+        (files, {"format": "vrma"}, "error: a target gives a BVH character, but format=vrma"),
+        ({"motion": files["motion"]}, {}, "error: nothing to do: "),
+        ({"motion": files["motion"]}, {"format": "fbx"}, "error: format must be bvh or vrma, "),
+        ({"motion": files["motion"]}, {"speed": "2"}, "error: unknown form field 'speed' "),
+        (
+            {"target": files["target"]},
+            {"motion": "BVH"},
+            "error: the form field 'motion' must be a",
+        ),
+        ({"speech": ("a.wav", b"RIFF")}, {}, "error: unknown form field 'speech' "),
+        ({"target": files["target"]}, {}, "error: no motion in the form "),
+    ]
+    for sent, data, line in cases:
+        r = httpx.post(url, files=sent, data=data, timeout=TIMEOUT)
+        assert r.status_code == 400, (line, r.text)
+        error = r.json()["error"]
+        assert error.startswith(line) and "\n" not in error, (line, error)
+        assert str(tmp_dir) not in error  # the server's folders are not shown
+    r = httpx.post(url, content=b"HIERARCHY", timeout=TIMEOUT)
+    assert r.status_code == 400
+    assert "with the BVH as the file field 'motion'" in r.json()["error"]
+    folders = _upload_folders(tmp_dir)
+    assert len(folders) == 1 and not any(folders[0].iterdir())  # every request's folder is gone
+
+
 def test_uploads_are_removed_and_nothing_else_is_written(server, take, tmp_dir):
     httpx.post(f"{server.url}/v1/match", files=_files(take), timeout=TIMEOUT)
     httpx.post(f"{server.url}/v1/match", files={"speech": ("x.wav", b"no")}, timeout=TIMEOUT)

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import asyncio
+import base64
 import contextlib
+import hashlib
 import json
 import os
+import re
 from collections.abc import AsyncIterator
 from dataclasses import asdict
 from importlib import resources
@@ -17,34 +20,69 @@ from fastapi.responses import JSONResponse, Response
 from fastapi_offline import FastAPIOffline
 from starlette.exceptions import HTTPException
 
+from .character import add_character_routes
 from .form import _client_name, receive_form
 from .httperror import HttpError, _bad
 from .options import options_schema, parse_options, query_flag
 from .settings import ServeSettings, log
 from .worker import MatchWorker
 
-#: The page and its assets, served from the package (``src/qpg_cli/web``), with their types.
-_ASSETS = {
-    "index.html": "text/html; charset=utf-8",
-    "app.js": "text/javascript; charset=utf-8",
-    "style.css": "text/css; charset=utf-8",
+#: Media types of the page's files, by suffix (``LICENSE``: none).
+_TYPES = {
+    ".html": "text/html; charset=utf-8",
+    ".js": "text/javascript; charset=utf-8",
+    ".css": "text/css; charset=utf-8",
+    ".md": "text/plain; charset=utf-8",
+    "": "text/plain; charset=utf-8",
 }
 
-#: The page loads nothing from elsewhere (no CDN: it works offline); the recording and the
-#: speech it plays are ``blob:`` URLs of the page itself.
-_PAGE_HEADERS = {
-    "Content-Security-Policy": "default-src 'self'; media-src 'self' blob:; "
-    "img-src 'self' data: blob:; connect-src 'self'; object-src 'none'; base-uri 'none'",
-    "X-Content-Type-Options": "nosniff",
-    "Cache-Control": "no-cache",
-}
+
+def _web_files() -> dict[str, str]:
+    """The page and its assets, served from the package (``src/qpg_cli/web``, the vendored
+    modules in ``web/vendor`` included): path below ``web`` -> media type."""
+    found: dict[str, str] = {}
+
+    def walk(folder, prefix: str) -> None:
+        for entry in folder.iterdir():
+            if entry.is_dir():
+                walk(entry, f"{prefix}{entry.name}/")
+            elif Path(entry.name).suffix in _TYPES:
+                found[prefix + entry.name] = _TYPES[Path(entry.name).suffix]
+
+    walk(resources.files("qpg_cli") / "web", "")
+    return found
+
+
+_ASSETS = _web_files()
+
+#: The page's inline import map (which file ``three`` and ``@pixiv/three-vrm`` are): the one
+#: inline script the page's Content-Security-Policy allows, by its hash.
+_IMPORT_MAP = re.compile(r'<script type="importmap">(.*?)</script>', re.DOTALL)
+
+
+def _page_headers() -> dict[str, str]:
+    """The page loads nothing from elsewhere (no CDN: it works offline); the recording, the
+    speech it plays and the avatar a user drops in are ``blob:`` URLs of the page itself."""
+    html = _asset("index.html").decode("utf-8")
+    hashes = "".join(
+        f" 'sha256-{base64.b64encode(hashlib.sha256(m.encode()).digest()).decode()}'"
+        for m in _IMPORT_MAP.findall(html)
+    )
+    return {
+        "Content-Security-Policy": f"default-src 'self'; script-src 'self'{hashes}; "
+        "media-src 'self' blob:; img-src 'self' data: blob:; connect-src 'self' data: blob:; "
+        "object-src 'none'; base-uri 'none'",
+        "X-Content-Type-Options": "nosniff",
+        "Cache-Control": "no-cache",
+    }
+
 
 #: Query parameters of ``POST /v1/match``.
 QUERY_OPTIONS = ("trace", "view")
 
 
 def _asset(name: str) -> bytes:
-    return (resources.files("qpg_cli") / "web" / name).read_bytes()
+    return resources.files("qpg_cli").joinpath("web", *name.split("/")).read_bytes()
 
 
 def _match_body() -> dict:
@@ -154,17 +192,21 @@ def create_app(
         text = f"error: internal error ({type(exc).__name__}; the server's log has the details)"
         return error_response(HttpError(500, text))
 
+    page_headers = _page_headers()
+
     @app.get("/", include_in_schema=False)
     async def page() -> Response:
         return Response(
-            _asset("index.html"), media_type=_ASSETS["index.html"], headers=_PAGE_HEADERS
+            _asset("index.html"), media_type=_ASSETS["index.html"], headers=page_headers
         )
 
-    @app.get("/static/{name}", include_in_schema=False)
+    @app.get("/static/{name:path}", include_in_schema=False)
     async def static(name: str) -> Response:
         if name not in _ASSETS or name == "index.html":
             raise HttpError(404, f"error: /static/{name}: no such file")
-        return Response(_asset(name), media_type=_ASSETS[name], headers=_PAGE_HEADERS)
+        return Response(_asset(name), media_type=_ASSETS[name], headers=page_headers)
+
+    add_character_routes(app, worker, settings)
 
     @app.get("/healthz", summary="The worker is alive.")
     async def healthz() -> dict:

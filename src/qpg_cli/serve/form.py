@@ -39,8 +39,9 @@ class UploadedForm:
 class _FormReader:
     """Callbacks of python-multipart's streaming parser: files to disk, fields to memory."""
 
-    def __init__(self, folder: Path) -> None:
+    def __init__(self, folder: Path, file_fields: tuple[str, ...] = _FILE_FIELDS) -> None:
         self.folder = folder
+        self.file_fields = file_fields
         self.form = UploadedForm()
         self.error: HttpError | None = None
         self.ended = False
@@ -98,7 +99,7 @@ class _FormReader:
         self._seen.add(name)
         self._name = name
         filename = options.get(b"filename")
-        if filename is not None and name in _FILE_FIELDS:
+        if filename is not None and name in self.file_fields:
             shown = safe_name(filename.decode("utf-8", "replace"), name)
             if not filename:  # a form whose file input was left empty: no file was chosen
                 self._name = None
@@ -132,13 +133,13 @@ class _FormReader:
             self._file.close()
             self._file = None
         elif self._buffer is not None and self._name is not None:
-            if self._name == "transcript":
+            if self._name == "transcript" and self._name in self.file_fields:
                 if self._buffer.strip():  # an empty text box: no transcript
                     path = self.folder / "transcript"
                     path.write_bytes(bytes(self._buffer))
                     self.form.files["transcript"] = ("transcript", path)
-            elif self._name == "speech":
-                self._fail(_bad("the form field 'speech' must be a file, not text"))
+            elif self._name in self.file_fields:
+                self._fail(_bad(f"the form field {self._name!r} must be a file, not text"))
             else:
                 try:
                     self.form.fields[self._name] = bytes(self._buffer).decode("utf-8")
@@ -154,8 +155,18 @@ class _FormReader:
             self._file.close()
 
 
-async def receive_form(request: Request, folder: Path, *, max_bytes: int) -> UploadedForm:
+async def receive_form(
+    request: Request,
+    folder: Path,
+    *,
+    max_bytes: int,
+    file_fields: tuple[str, ...] = _FILE_FIELDS,
+    expected: str = "the recording as the file field 'speech'",
+) -> UploadedForm:
     """Stream a ``multipart/form-data`` body: file fields into ``folder``, others to memory.
+
+    ``file_fields`` are the fields saved as files (those of ``POST /v1/match`` by default);
+    ``expected`` says what the form should hold, for the line refusing a body that is no form.
 
     Raises
     ------
@@ -171,7 +182,7 @@ async def receive_form(request: Request, folder: Path, *, max_bytes: int) -> Upl
     if ctype != b"multipart/form-data" or not params.get(b"boundary"):
         raise _bad(
             "the request is not a multipart form",
-            "POST multipart/form-data with the recording as the file field 'speech'",
+            f"POST multipart/form-data with {expected}",
         )
     too_large = HttpError(
         413,
@@ -182,7 +193,7 @@ async def receive_form(request: Request, folder: Path, *, max_bytes: int) -> Upl
     length = request.headers.get("content-length", "")
     if length.isdigit() and int(length) > max_bytes:
         raise too_large
-    reader = _FormReader(folder)
+    reader = _FormReader(folder, file_fields)
     received = 0
     try:
         parser = MultipartParser(params[b"boundary"], reader.callbacks())
