@@ -1,7 +1,10 @@
 // qpg serve's page: send a recording (and its transcript) to POST /v1/match, then play the
 // gestures in step with the speech. The server computes the joint positions per frame (its own
-// forward kinematics, ?view=1), so this file only projects points and draws lines on a canvas.
-// window.qpg exposes the player's state (frame drawn, a checksum of the drawn pose) for tests.
+// forward kinematics, ?view=1), so this file only projects points and draws lines on a canvas
+// (the stick figure). The motion is also fetched as VRM Animation (POST /v1/retarget), which
+// avatar.js plays on a VRM avatar (the other view), and, when a character BVH is chosen, as a
+// BVH on that character. window.qpg exposes the player's state (frame drawn, a checksum of the
+// drawn pose, the view shown) for tests.
 "use strict";
 
 (function () {
@@ -13,6 +16,12 @@
     draws: 0,
     error: "",
     trace: null, // the trace of the motion shown (what "download trace" saves)
+    bvh: "", // the BVH of the motion shown (what "download BVH" saves)
+    vrma: null, // its VRM Animation (an ArrayBuffer), once fetched; avatar.js plays it
+    take: 0, // counts the motions shown: a reply for an older one is dropped
+    view: "stick", // stick | avatar
+    viewChosen: false, // the user pressed a view button: avatar.js then leaves the view alone
+    avatar: null, // avatar.js's state, once it runs
   };
   window.qpg = state;
 
@@ -24,12 +33,13 @@
   let scrubbing = false; // the time slider is being dragged: it sets the clock, not the reverse
 
   // ---------------------------------------------------------------------- errors and status
-  function showError(message) {
-    state.status = "error";
+  function showError(message, { fatal = true } = {}) {
+    // fatal: the match failed; otherwise a part of the result (VRMA, the character) did
+    if (fatal) state.status = "error";
     state.error = message;
     $("error").textContent = message;
     $("error").hidden = false;
-    $("status").textContent = "";
+    if (fatal) $("status").textContent = "";
   }
 
   function clearError() {
@@ -157,6 +167,7 @@
     event.preventDefault();
     clearError();
     const speech = $("speech").files[0] || recorded;
+    const character = $("character").files[0] || null;
     if (!speech) {
       showError("error: no speech recording (choose a file or record one)");
       return;
@@ -185,7 +196,7 @@
         return;
       }
       const result = await response.json();
-      load(result, speech);
+      load(result, speech, character);
       const seconds = ((performance.now() - started) / 1000).toFixed(1);
       $("status").textContent = `${motion.frames} frames at ${motion.fps} fps in ${seconds} s`;
       state.status = "ready";
@@ -197,7 +208,7 @@
   });
 
   // ---------------------------------------------------------------------- the motion
-  function load(result, speech) {
+  function load(result, speech, character) {
     const view = result.view;
     const raw = atob(view.positions);
     const bytes = new DataView(new ArrayBuffer(raw.length));
@@ -235,6 +246,10 @@
     };
     urls.forEach((u) => URL.revokeObjectURL(u));
     const stem = speech.name.replace(/\.[^.]*$/, "") || "speech";
+    state.take += 1;
+    state.bvh = result.bvh;
+    state.vrma = null;
+    document.dispatchEvent(new CustomEvent("qpg:vrma")); // the avatar at rest until it comes
     const bvhUrl = URL.createObjectURL(new Blob([result.bvh], { type: "text/plain" }));
     const traceText = JSON.stringify(result.trace, null, 1) + "\n";
     const traceUrl = URL.createObjectURL(new Blob([traceText], { type: "application/json" }));
@@ -249,7 +264,105 @@
     $("player").hidden = false;
     state.frame = -1;
     draw(true);
+    fetchVrma(state.take, stem);
+    fetchCharacter(state.take, stem, character);
   }
+
+  // ---------------------------------------------------------------------- VRMA, the character
+  async function retarget(fields) {
+    // POST /v1/retarget: qpg retarget on the server; the file, or the error's line
+    const form = new FormData();
+    for (const [name, value] of Object.entries(fields)) {
+      if (value instanceof Blob) form.append(name, value, value.name || `${name}.bvh`);
+      else form.append(name, value);
+    }
+    const response = await fetch("/v1/retarget", { method: "POST", body: form });
+    if (!response.ok) throw new Error(await errorOf(response));
+    return response.arrayBuffer();
+  }
+
+  function motionFile(stem) {
+    return new File([state.bvh], `${stem}.bvh`, { type: "text/plain" });
+  }
+
+  async function fetchVrma(take, stem) {
+    const link = $("download-vrma");
+    link.hidden = true;
+    let bytes;
+    try {
+      bytes = await retarget({ motion: motionFile(stem), format: "vrma" });
+    } catch (exc) {
+      if (take !== state.take) return;
+      showError(exc.message || String(exc), { fatal: false });
+      document.dispatchEvent(new CustomEvent("qpg:vrma"));
+      return;
+    }
+    if (take !== state.take) return; // a newer motion is shown
+    state.vrma = bytes;
+    const url = URL.createObjectURL(new Blob([bytes], { type: "model/gltf-binary" }));
+    urls.push(url);
+    link.href = url;
+    link.download = `${stem}.vrma`;
+    link.hidden = false;
+    document.dispatchEvent(new CustomEvent("qpg:vrma"));
+  }
+
+  async function fetchCharacter(take, stem, character) {
+    const link = $("download-character");
+    link.hidden = true;
+    if (!character) return;
+    let bytes;
+    try {
+      bytes = await retarget({ motion: motionFile(stem), target: character, format: "bvh" });
+    } catch (exc) {
+      if (take === state.take) showError(exc.message || String(exc), { fatal: false });
+      return;
+    }
+    if (take !== state.take) return;
+    const url = URL.createObjectURL(new Blob([bytes], { type: "text/plain" }));
+    urls.push(url);
+    const name = character.name.replace(/\.[^.]*$/, "") || "character";
+    link.href = url;
+    link.download = `${stem}-on-${name}.bvh`;
+    link.textContent = `download BVH on ${character.name}`;
+    link.hidden = false;
+  }
+
+  // ---------------------------------------------------------------------- the two views
+  function showView(view) {
+    state.view = view;
+    const avatar = view === "avatar";
+    $("avatar-panel").hidden = !avatar;
+    $("view").hidden = avatar;
+    $("help-avatar").hidden = !avatar;
+    $("help-stick").hidden = avatar;
+    $("show-avatar").setAttribute("aria-pressed", String(avatar));
+    $("show-stick").setAttribute("aria-pressed", String(!avatar));
+    if (!avatar) draw(true);
+  }
+
+  $("show-avatar").addEventListener("click", () => {
+    state.viewChosen = true;
+    showView("avatar");
+  });
+  $("show-stick").addEventListener("click", () => {
+    state.viewChosen = true;
+    showView("stick");
+  });
+  // avatar.js (a module, run before the load event) did not run: a browser without import maps
+  window.addEventListener("load", () => {
+    if (!state.avatar) {
+      $("avatar-status").textContent =
+        "this browser cannot run the avatar view (its modules did not load)";
+    }
+  });
+  // avatar.js says when its avatar is ready (shown by default), or that it cannot draw one
+  document.addEventListener("qpg:avatar", (event) => {
+    const ok = event.detail && event.detail.ok;
+    $("show-avatar").disabled = !ok;
+    if (ok && !state.viewChosen) showView("avatar");
+    if (!ok && state.view === "avatar") showView("stick");
+  });
 
   // ---------------------------------------------------------------------- drawing
   const canvas = $("view");
