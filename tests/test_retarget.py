@@ -180,6 +180,28 @@ def test_onto_a_mixamo_character_in_an_a_pose(source):
     _assert_speeds_kept(source, out)
 
 
+def test_an_smplx_motion_onto_a_character_with_joints_smplx_lacks(source):
+    """SMPL-X has three spine joints and one neck joint, BEAT four and two: the target's extra
+    bones have no source and stay at rest (their pairing once raised a KeyError)."""
+    from qpg_cli.smplx.skeleton import smplx_skeleton
+    from smplx_helpers import rest_joints
+
+    smplx = smplx_skeleton(rest_joints())
+    values = np.zeros((4, smplx.num_channels), np.float32)
+    for joint in ("spine2", "spine3", "neck", "head", "right_elbow"):  # all but the extra ones
+        values[:, smplx.rotation_columns(joint)] = [30.0, 10.0, 5.0]
+    target = character(beat_skeleton(), fps=30.0)
+    assert {"midChest", "upperNeck"} <= set(humanoid_map(target.skeleton).bones)
+    assert not {"midChest", "upperNeck"} & set(humanoid_map(smplx).bones)
+    out = retarget(BvhMotion(smplx, 1 / 30, values), target)
+    assert format_hierarchy(out.skeleton) == format_hierarchy(target.skeleton)
+    rotations = local_rotations(out)
+    names = out.skeleton.names
+    for joint in ("Spine2", "Neck1"):  # BEAT's joints that SMPL-X has none for
+        assert np.allclose(rotations[:, names.index(joint)], np.eye(3), atol=1e-6)
+    assert not np.allclose(rotations[:, names.index("RightForeArm")], np.eye(3), atol=1e-3)
+
+
 def test_an_arm_pointing_forward_points_forward_on_an_a_pose_character():
     skel = beat_skeleton()
     values = np.zeros((1, skel.num_channels), dtype=np.float32)

@@ -60,8 +60,9 @@ class RetargetPlan:
     @property
     def pairs(self) -> list[tuple[str, int, int]]:
         """(bone, source joint, target joint) of every paired bone, in target joint order."""
-        rows = [(b, self.source.bones[b], j) for b, j in self.target.bones.items()]
-        return sorted((r for r in rows if r[0] in self.source.bones), key=lambda r: r[2])
+        source = self.source.bones
+        rows = [(b, source[b], j) for b, j in self.target.bones.items() if b in source]
+        return sorted(rows, key=lambda r: r[2])
 
 
 def plan_retarget(
