@@ -15,7 +15,7 @@ import soundfile as sf
 from click.testing import CliRunner
 
 from qpg_cli.build import build_database
-from qpg_cli.bvh import BvhMotion, read_bvh
+from qpg_cli.bvh import BvhMotion, read_bvh, write_bvh
 from qpg_cli.cli import main
 from qpg_cli.corpus_beat2 import discover_beat2
 from qpg_cli.database import open_database
@@ -24,8 +24,10 @@ from qpg_cli.demo_corpus.beat2 import beat2_motion, speaker_betas
 from qpg_cli.errors import CorpusError, DatabaseError
 from qpg_cli.features import hand_speed, mirror_features
 from qpg_cli.layout import BEAT, BEAT2, SMPLX_UPPER_BODY_JOINTS, layout_of, mirror_name
+from qpg_cli.match import Matcher
+from qpg_cli.options import MatchOptions
 from qpg_cli.smplx.beat2_npz import read_beat2_npz
-from qpg_cli.smplx.convert import beat2_to_bvh
+from qpg_cli.smplx.convert import beat2_to_bvh, bvh_to_beat2
 from qpg_cli.smplx.joints import JOINT_NAMES
 from qpg_cli.smplx.model import load_smplx_model
 from qpg_cli.smplx.skeleton import smplx_skeleton
@@ -195,6 +197,148 @@ def test_match_writes_bvh_on_the_smplx_skeleton(decode, beat2_db, beat2_demo, tm
         assert np.ptp(elbow, axis=0).max() > 5.0
 
 
+# matching into the dataset's npz (issue 25, "Writing") -----------------------------------------
+
+#: The dataset's seven keys, in its order, with its dtypes and shapes (T: frames), as the real
+#: take 2_scott_0_1_1.npz has them.
+DATASET_LAYOUT = [
+    ("betas", "<f4", (300,)),
+    ("poses", "<f4", ("T", 165)),
+    ("expressions", "<f8", ("T", 100)),
+    ("trans", "<f8", ("T", 3)),
+    ("model", "<U9", ()),
+    ("gender", "<U7", ()),
+    ("mocap_frame_rate", "<i4", ()),
+]
+
+
+def real_npz(request: pytest.FixtureRequest) -> Path | None:
+    """The real take's npz, None where the samples are absent (the rest of a test still runs)."""
+    try:
+        path = request.getfixturevalue("samples") / "beat2" / "2_scott_0_1_1.npz"
+    except pytest.skip.Exception:
+        return None
+    return path if path.is_file() else None
+
+
+def npz_layout(path: Path) -> list[tuple[str, str, tuple]]:
+    """An npz's keys in order, with each array's dtype and shape (its frames as ``"T"``)."""
+    with np.load(path) as z:
+        frames = z["poses"].shape[0]
+        return [
+            (k, z[k].dtype.str, tuple("T" if n == frames else n for n in z[k].shape)) for k in z
+        ]
+
+
+def _test_wav(beat2_demo: Path) -> Path:
+    return beat2_demo / "wave16k" / f"{_stems()[0][0]}.wav"
+
+
+def test_match_writes_the_dataset_s_npz(beat2_db, beat2_demo, tmp_path, request):
+    wav = _test_wav(beat2_demo)
+    out, bvh = tmp_path / "out.npz", tmp_path / "out.bvh"
+    result = invoke("match", wav, "--db", beat2_db, "-o", out)
+    assert result.exit_code == 0, result.output
+    frames = round(SECONDS * 30)
+    assert result.output.startswith(f"wrote {out}: {frames} frames at 30 fps (")
+    assert npz_layout(out) == DATASET_LAYOUT
+    real = real_npz(request)
+    if real is not None:  # the real take's keys, dtypes and shapes (its own length)
+        assert npz_layout(out) == npz_layout(real)
+    take = read_beat2_npz(out)  # valid for qpg's own reader
+    assert take.num_frames == frames
+    with np.load(out) as z:
+        poses, trans = z["poses"], z["trans"]
+        assert not np.any(z["expressions"]) and int(z["mocap_frame_rate"]) == 30
+        assert (str(z["model"]), str(z["gender"])) == ("smplx2020", "neutral")
+        with open_database(beat2_db) as db:  # no --speaker: the template's speaker's shape
+            assert db.template_speaker == 1
+            assert np.array_equal(z["betas"], db.speaker_betas(1))
+    still = [JOINT_NAMES.index(j) for j in STILL]  # the pelvis, jaw and eyes at rest
+    assert not np.any(poses.reshape(frames, 55, 3)[:, still])
+    assert not np.any(trans)  # the played-back root is still
+    # the rotations are those of the same match written as BVH at 30 fps
+    assert invoke("match", wav, "--db", beat2_db, "-o", bvh, "--fps", 30).exit_code == 0
+    converted = bvh_to_beat2(read_bvh(bvh), duration=SECONDS)
+    assert np.abs(converted.poses - poses).max() < 1e-5
+    # byte-identical reruns
+    again = tmp_path / "again.npz"
+    assert invoke("match", wav, "--db", beat2_db, "-o", again).exit_code == 0
+    assert again.read_bytes() == out.read_bytes()
+
+
+def test_an_npz_has_round_duration_x_30_frames_for_any_length(beat2_db, beat2_demo, tmp_path):
+    from qpg_cli.audio import load_audio
+
+    speech = load_audio(_test_wav(beat2_demo))
+    with Matcher(beat2_db) as matcher:
+        for seconds, fps in ((0.5, 60), (1.01, 60), (2.345, 24), (3.017, 60), (7.777, 30)):
+            wav = tmp_path / f"{seconds}.wav"
+            sf.write(wav, speech[: int(round(seconds * 16000))], 16000)
+            out = tmp_path / f"{seconds}.npz"
+            result = matcher.match(wav, out=out, options=MatchOptions(fps=fps))
+            assert result.format == "npz" and result.fps == 30
+            assert read_beat2_npz(out).num_frames == round(seconds * 30) == result.n_frames
+
+
+def test_the_npz_is_the_same_file_from_match_many_the_api_and_the_service(
+    beat2_db, beat2_demo, tmp_path
+):
+    from fastapi.testclient import TestClient
+
+    from qpg_cli.match import match_many, match_speech
+    from qpg_cli.serve import create_app
+
+    wav = _test_wav(beat2_demo)
+    cli = tmp_path / "cli.npz"
+    assert invoke("match", wav, "--db", beat2_db, "-o", cli, "--speaker", 1).exit_code == 0
+    result = invoke(
+        "match-many", wav, "--db", beat2_db, "-d", tmp_path / "many", "--format", "npz",
+        "--speaker", 1,
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "many" / f"{wav.stem}.npz").read_bytes() == cli.read_bytes()
+    report = match_many(
+        [wav], out_dir=tmp_path / "api", db=beat2_db, options=MatchOptions(speaker=1), format="npz"
+    )
+    assert report.results[0].result.out == tmp_path / "api" / f"{wav.stem}.npz"
+    assert (tmp_path / "api" / f"{wav.stem}.npz").read_bytes() == cli.read_bytes()
+    api = match_speech(wav, out=tmp_path / "api.npz", db=beat2_db, options=MatchOptions(speaker=1))
+    assert api.out.read_bytes() == cli.read_bytes()
+    with TestClient(create_app(beat2_db, warm_up=False)) as client:
+        r = client.post(
+            "/v1/match?format=npz",
+            files={"speech": ("take.wav", wav.read_bytes())},
+            data={"speaker": "1"},
+        )
+        assert r.status_code == 200, r.text
+        assert r.headers["content-type"] == "application/octet-stream"
+        assert r.headers["content-disposition"] == 'attachment; filename="take.npz"'
+        assert r.content == cli.read_bytes()
+
+
+@pytest.mark.parametrize("character", ["beat", "zeggs"])
+def test_a_beat2_match_onto_a_character_with_joints_smplx_lacks(
+    character, beat2_db, beat2_demo, tmp_path, request
+):
+    """A BEAT or ZEGGS character has joints SMPL-X does not (a fourth spine joint): they stay at
+    rest (the pairing once looked them up on the SMPL-X side and failed)."""
+    if character == "beat":
+        target = tmp_path / "beat.bvh"
+        speaker = SPEAKERS[0]
+        write_bvh(target, BvhMotion(demo_skeleton(speaker), 1 / 30, np.zeros((1, 228), np.float32)))
+    else:
+        target = request.getfixturevalue("samples") / "other" / "zeggs_067_Speech_2_x_1_0_30fps.bvh"
+    out = tmp_path / "out.bvh"
+    result = invoke("match", _test_wav(beat2_demo), "--db", beat2_db, "-o", out, "--target", target)
+    assert result.exit_code == 0, result.output
+    motion = read_bvh(out)
+    assert motion.skeleton.same_topology(read_bvh(target).skeleton)
+    assert motion.num_frames == round(SECONDS * 30)
+    forearm = np.asarray(motion.values)[:, motion.skeleton.rotation_columns("RightForeArm")]
+    assert np.ptp(forearm, axis=0).max() > 1.0  # the arms move
+
+
 # errors ----------------------------------------------------------------------------------------
 
 
@@ -318,3 +462,11 @@ def test_the_real_sample_builds_and_matches_with_a_synthetic_model(samples, mode
     motion = read_bvh(out)
     assert motion.skeleton.names[:2] == ["root", "pelvis"] and len(motion.skeleton.names) == 56
     assert motion.num_frames == round(sf.info(wav).duration * 60)
+    # the dataset's npz: the real file's keys, dtypes and shapes, as long as the speech (the
+    # wav is 0.6 s longer than the take's motion)
+    result = invoke("match", wav, "--db", db, "-o", tmp_path / "out.npz", "--speaker", 2)
+    assert result.exit_code == 0, result.output
+    assert npz_layout(tmp_path / "out.npz") == npz_layout(npz) == DATASET_LAYOUT
+    ours = read_beat2_npz(tmp_path / "out.npz")
+    assert ours.num_frames == round(sf.info(wav).duration * 30)
+    assert np.array_equal(ours.betas, read_beat2_npz(npz).betas)  # the speaker's shape

@@ -25,6 +25,7 @@ from qpg_cli.constants import ENGINES, FEATURE_FPS, FPS_RANGE, UPPER_BODY_JOINTS
 from qpg_cli.database import open_database
 from qpg_cli.errors import MAX_SEED, InputError
 from qpg_cli.options import DEFAULT_DECODE, DecodeMode, MatchOptions
+from retarget_helpers import mixamo_apose
 
 FIELDS = [f.name for f in dataclasses.fields(MatchOptions)]
 
@@ -39,9 +40,13 @@ FLAGS = {
     "decode": "--decode",
     "engine": "--engine",
     "fps": "--fps",
+    "target": "--target",
+    "joint_map": "--joint-map",
+    "in_place": "--in-place",
 }
 
-#: A value other than the default for each field (the speaker: the demo database's only one).
+#: A value other than the default for each field (the speaker: the demo database's only one;
+#: the files: :func:`character_files` writes them, tests that read them run in their folder).
 OTHER = {
     "seed": 7,
     "use_audio": False,
@@ -51,7 +56,25 @@ OTHER = {
     "decode": DecodeMode.VQVAE,
     "engine": "reference",
     "fps": 30.0,
+    "target": Path("character.bvh"),
+    "joint_map": Path("character.map"),
+    "in_place": True,
 }
+
+#: Fields that only go with others (the joint map names the target's joints).
+NEEDS = {"joint_map": ("target",)}
+#: The frame rate of the character :func:`character_files` writes: the output's with --target.
+CHARACTER_FPS = 30.0
+
+
+def alone(field: str) -> dict[str, object]:
+    """:func:`other`'s value of ``field``, with the fields it needs (and nothing else)."""
+    return {name: other(name) for name in (*NEEDS.get(field, ()), field)}
+
+
+def traced(value: object) -> object:
+    """A value as a trace (JSON) reports it."""
+    return str(value) if isinstance(value, Path) else value
 
 
 def other(field: str) -> object:
@@ -64,6 +87,20 @@ def as_flags(field: str) -> list[str]:
     """The command line that asks for :func:`other`'s value of ``field``."""
     value = other(field)
     return [FLAGS[field]] if isinstance(value, bool) else [FLAGS[field], str(value)]
+
+
+def character_files(folder: Path) -> Path:
+    """Write :data:`OTHER`'s target and joint map into ``folder``: a Mixamo-named character in
+    an A-pose at 30 fps, and a joint map that pairs its joints as the built-in table does."""
+    from qpg_cli.bvh import write_bvh
+    from qpg_cli.retarget import TABLES
+
+    character = mixamo_apose()
+    write_bvh(folder / OTHER["target"], character)
+    names = set(character.skeleton.names)
+    lines = [f"{joint} {bone}" for bone, joint in TABLES["mixamo"].items() if joint in names]
+    (folder / OTHER["joint_map"]).write_text("\n".join(lines) + "\n")
+    return folder
 
 
 def form_name(field: str) -> str:
@@ -128,14 +165,16 @@ def test_a_flag_reaches_the_options_of_the_match(command, field, monkeypatch, tm
         (tmp_path / name).write_bytes(b"x")
     monkeypatch.setattr(qpg_cli.match, api, stand_in)
     out = ["-o", tmp_path / "o.bvh"] if command == "match" else ["-d", tmp_path / "out"]
-    result = invoke(command, tmp_path / "a.wav", *out, "--db", tmp_path / "db.h5", *as_flags(field))
+    flags = [flag for name in alone(field) for flag in as_flags(name)]
+    result = invoke(command, tmp_path / "a.wav", *out, "--db", tmp_path / "db.h5", *flags)
     assert result.exit_code == 2 and "stop here" in result.output, result.output
-    assert seen == [MatchOptions(**{field: other(field)})]
+    assert seen == [MatchOptions(**alone(field))]
 
 
 @pytest.fixture(scope="module")
 def clip(demo_corpus: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Three seconds of the demo test take with its words beside it (``clip.tsv``)."""
+    """Three seconds of the demo test take with its words beside it (``clip.tsv``), and the
+    character files of :data:`OTHER` in its folder."""
     from qpg_cli.audio import load_audio
     from qpg_cli.transcript import read_transcript
 
@@ -145,6 +184,7 @@ def clip(demo_corpus: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     words = read_transcript(wav.with_suffix(".TextGrid")).clip(3.0)[0].words
     assert words
     (folder / "clip.tsv").write_text("".join(f"{w.start}\t{w.end}\t{w.text}\n" for w in words))
+    character_files(folder)
     return folder / "clip.wav"
 
 
@@ -154,11 +194,15 @@ def test_the_demo_database_holds_the_speaker_asked_for(demo_db):
 
 
 @pytest.mark.parametrize("command", ["match", "match-many"])
-def test_every_flag_at_once_reaches_a_real_match_and_its_trace(demo_db, clip, command, tmp_path):
+def test_every_flag_at_once_reaches_a_real_match_and_its_trace(
+    demo_db, clip, command, tmp_path, monkeypatch
+):
     """All fields changed in one run of the command: the trace reports each (its keys are the
-    fields' names), and the BVH has the frame rate asked for."""
+    fields' names), and the BVH has the frame rate asked for (the character's: both 30)."""
     from qpg_cli.bvh import read_bvh
 
+    monkeypatch.chdir(clip.parent)  # where the character's files are
+    assert OTHER["fps"] == CHARACTER_FPS
     flags = [flag for field in FIELDS for flag in as_flags(field)]
     if command == "match":
         bvh, trace = tmp_path / "o.bvh", tmp_path / "o.json"
@@ -169,7 +213,7 @@ def test_every_flag_at_once_reaches_a_real_match_and_its_trace(demo_db, clip, co
     result = invoke(command, clip, *where, "--db", demo_db, *flags)
     assert result.exit_code == 0, result.output
     data = json.loads(trace.read_text())
-    assert {field: data[field] for field in FIELDS} == OTHER
+    assert {field: data[field] for field in FIELDS} == {f: traced(v) for f, v in OTHER.items()}
     assert data["ties"] == "first"  # the vqvae decode's search
     assert read_bvh(bvh).frame_time == pytest.approx(1 / OTHER["fps"], abs=1e-6)  # 6 decimals
 
@@ -184,14 +228,19 @@ def matcher(demo_db: Path):
 
 
 @pytest.mark.parametrize("field", FIELDS)
-def test_matcher_match_takes_every_field(matcher, clip, field):
-    options = qpg_cli.MatchOptions(**{field: other(field)})
+def test_matcher_match_takes_every_field(matcher, clip, field, monkeypatch):
+    monkeypatch.chdir(clip.parent)  # where the character's files are
+    options = qpg_cli.MatchOptions(**alone(field))
     result = matcher.match(clip, clip.with_suffix(".tsv"), out=None, options=options, trace=True)
     assert result.options == options and result.out is None
-    assert {f: result.trace[f] for f in FIELDS} == {
-        f: getattr(options, f) for f in FIELDS
+    # the output's frame rate: the character's with a target
+    fps = CHARACTER_FPS if options.target is not None else options.fps
+    assert result.fps == fps and result.n_frames == round(result.duration * fps)
+    # the character's options are traced when given (a trace without them is as it was)
+    default = MatchOptions()
+    assert {f: result.trace.get(f, traced(getattr(default, f))) for f in FIELDS} == {
+        f: traced(getattr(options, f)) if f != "fps" else fps for f in FIELDS
     }  # the changed field, and every other at its default
-    assert result.n_frames == round(result.duration * options.fps)
     assert (result.words is None) == (not options.use_text)
 
 
@@ -211,11 +260,18 @@ def match_body(demo_db: Path) -> dict:
 
 @pytest.mark.parametrize("field", FIELDS)
 def test_the_service_parses_every_field_as_the_cli_names_it(field):
-    from qpg_cli.serve.options import FORM_FIELDS, parse_options
+    from qpg_cli.serve.options import FILE_FIELDS, FORM_FIELDS, parse_options
 
     name = form_name(field)
     assert FORM_FIELDS[name].name == field
-    assert parse_options({name: as_form_text(field)}) == MatchOptions(**{field: other(field)})
+    fields, files = {}, {}  # the options that are files are uploads (their paths, saved)
+    for f in alone(field):
+        if isinstance(other(f), Path):
+            assert form_name(f) in FILE_FIELDS
+            files[form_name(f)] = other(f)
+        else:
+            fields[form_name(f)] = as_form_text(f)
+    assert parse_options(fields, files) == MatchOptions(**alone(field))
 
 
 @pytest.mark.parametrize("field", FIELDS)
@@ -229,8 +285,10 @@ def test_the_openapi_body_documents_every_field(match_body, field):
     assert schema.get("enum") == (list(spec.choices) or None)
     assert (schema.get("minimum"), schema.get("maximum")) == (spec.minimum, spec.maximum)
     value = other(field)
-    kinds = ((bool, "boolean"), (int, "integer"), (float, "number"), (str, "string"))
+    kinds = ((bool, "boolean"), (int, "integer"), (float, "number"), (str | Path, "string"))
     assert schema["type"] == next(kind for t, kind in kinds if isinstance(value, t))
+    # a file is an upload field
+    assert (schema.get("format") == "binary") == isinstance(value, Path) == spec.path
 
 
 def test_the_openapi_body_says_what_it_used_to_leave_out(match_body):
@@ -258,6 +316,9 @@ def test_options_are_frozen_hashable_and_equal_by_value():
         MatchOptions(decode=DecodeMode.HYBRID)
     )
     assert MatchOptions(decode="vqvae").decode is DecodeMode.VQVAE
+    # a file by name or as a Path: the same options
+    assert MatchOptions(target="c.bvh") == MatchOptions(target=Path("c.bvh"))
+    assert isinstance(MatchOptions(target="c.bvh").target, Path)
     assert isinstance(MatchOptions(fps=24).fps, float)
     assert options.replace(seed=4) == MatchOptions(seed=4) and options.seed == 3
 
@@ -278,6 +339,10 @@ def test_options_are_frozen_hashable_and_equal_by_value():
         ("speaker", True, "speaker True is not a whole number"),
         ("speaker", "2", "speaker '2' is not a whole number"),
         ("use_audio", "yes", "use_audio must be True or False, not 'yes'"),
+        ("in_place", 1, "in_place must be True or False, not 1"),
+        ("target", 5, "target must be a file path, not 5"),
+        ("target", "", "target must be a file path, not ''"),
+        ("joint_map", "m.txt", "joint_map is given without target"),
     ],
 )
 def test_a_value_the_option_does_not_take_is_one_line_when_made(field, value, words):
@@ -299,9 +364,10 @@ def test_an_unknown_outside_name_lists_the_options():
         MatchOptions(),
         MatchOptions(seed=MAX_SEED, use_audio=False, decode="hybrid", fps=1000),
         MatchOptions(use_text=False, use_phase=False, speaker=2, engine="reference", fps=1),
+        MatchOptions(target="a b/c.bvh", in_place=True),
         MatchOptions(**OTHER),
     ],
-    ids=["defaults", "extremes", "others", "all-changed"],
+    ids=["defaults", "extremes", "others", "character", "all-changed"],
 )
 def test_outside_values_round_trip(options):
     outside = options.to_outside()

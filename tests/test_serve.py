@@ -199,12 +199,74 @@ def test_bad_input_gets_the_line_qpg_match_prints(server, take, demo_db, tmp_pat
         assert r.status_code == 400, (kwargs, r.text)
         assert r.json()["error"].startswith(start), r.json()
         assert "\n" not in r.json()["error"]
+    r = httpx.post(f"{server.url}/v1/match?colour=x", files=speech, timeout=TIMEOUT)
+    assert r.status_code == 400
+    assert r.json()["error"].startswith("error: unknown query parameter 'colour'")
     r = httpx.post(f"{server.url}/v1/match?format=x", files=speech, timeout=TIMEOUT)
     assert r.status_code == 400
-    assert r.json()["error"].startswith("error: unknown query parameter 'format'")
+    assert r.json()["error"] == "error: unknown output format 'x' (use bvh, npz, vrma)"
     # and it keeps serving
     r = httpx.post(f"{server.url}/v1/match", files=_files(take), timeout=TIMEOUT)
     assert r.status_code == 200 and r.content.startswith(b"HIERARCHY")
+
+
+def test_formats_and_a_target_upload_give_the_bytes_of_qpg_match(server, take, demo_db, tmp_path):
+    """``?format=vrma``: the VRM Animation qpg match writes, as model/gltf-binary; a ``target``
+    upload (and ``in_place``): the BVH qpg match --target --in-place writes. (``?format=npz``
+    from a BEAT2 database: tests/test_build_beat2.py.)"""
+    from click.testing import CliRunner
+
+    from qpg_cli.bvh import write_bvh
+    from qpg_cli.cli import main
+    from retarget_helpers import mixamo_apose
+
+    wav = take.with_suffix(".wav")
+    speech = {"speech": (take.name + ".wav", wav.read_bytes())}
+    character = tmp_path / "mixamo.bvh"
+    write_bvh(character, mixamo_apose())
+
+    def cli(out: Path, *args: object) -> bytes:
+        result = CliRunner().invoke(
+            main, ["match", str(wav), "--db", str(demo_db), "-o", str(out), *map(str, args)]
+        )  # in this process: quick
+        assert result.exit_code == 0, result.output
+        return out.read_bytes()
+
+    r = httpx.post(f"{server.url}/v1/match?format=vrma", files=speech, timeout=TIMEOUT)
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == "model/gltf-binary"
+    assert r.headers["content-disposition"] == f'attachment; filename="{take.name}.vrma"'
+    assert r.content == cli(tmp_path / "cli.vrma")
+    files = {**speech, "target": ("mixamo.bvh", character.read_bytes())}
+    r = httpx.post(f"{server.url}/v1/match", files=files, data={"in_place": "1"}, timeout=TIMEOUT)
+    assert r.status_code == 200, r.text
+    assert r.content == cli(tmp_path / "cli.bvh", "--target", character, "--in-place")
+    r = httpx.post(f"{server.url}/v1/match?trace=1", files=files, timeout=TIMEOUT)
+    assert r.status_code == 200 and r.json()["trace"]["target"] == "mixamo.bvh"  # as uploaded
+    assert r.json()["trace"]["fps"] == 30.0  # the character's
+    refused = [  # one line each, 400, in qpg match's words
+        ("?format=npz", speech, {}, "error: format=npz: a BEAT2 npz holds SMPL-X motion"),
+        ("?format=vrma", files, {}, "error: format=vrma: --target gives a BVH character"),
+        ("?format=vrma&trace=1", speech, {}, "error: format=vrma is binary"),
+        ("", speech, {"target": "mixamo.bvh"}, "error: the form field 'target' must be a file"),
+        ("", {**speech, "target": ("odd.bvh", b"HIERARCHY\n")}, {}, "error: odd.bvh: "),
+    ]
+    for query, sent, data, start in refused:
+        r = httpx.post(f"{server.url}/v1/match{query}", files=sent, data=data, timeout=TIMEOUT)
+        assert r.status_code == 400, (query, r.text)
+        assert r.json()["error"].startswith(start) and "\n" not in r.json()["error"], r.json()
+        assert str(tmp_path) not in r.json()["error"] and "qpg-serve-" not in r.json()["error"]
+    # documented: the format parameter, the target as an upload, the binary responses
+    spec = httpx.get(f"{server.url}/openapi.json").json()["paths"]["/v1/match"]["post"]
+    (format_parameter,) = [p for p in spec["parameters"] if p["name"] == "format"]
+    assert format_parameter["in"] == "query"
+    assert format_parameter["schema"]["enum"] == ["bvh", "npz", "vrma"]
+    body = spec["requestBody"]["content"]["multipart/form-data"]["schema"]["properties"]
+    assert body["target"]["format"] == body["joint_map"]["format"] == "binary"
+    assert body["in_place"] == {**body["in_place"], "type": "boolean", "default": False}
+    assert {"application/octet-stream", "model/gltf-binary"} <= set(
+        spec["responses"]["200"]["content"]
+    )
 
 
 def test_too_large_or_too_long_gets_413(server, take, tmp_path):

@@ -30,6 +30,7 @@ from .constants import (
     SYSTEMS,
 )
 from .errors import InputError, OutputError, QpgError
+from .formats import FORMAT_NAMES
 from .options import MatchOptions, option_kind
 
 log = logging.getLogger("qpg")
@@ -254,8 +255,12 @@ def _match_options(command):
     for f, spec in MatchOptions.fields():
         name = MatchOptions.outside_name(f)
         flag = "--" + name.replace("_", "-")
-        if spec.invert:
+        if spec.invert or option_kind(f) == "boolean":
             options.append(click.option(flag, name, is_flag=True, help=spec.help))
+        elif spec.path:
+            options.append(
+                click.option(flag, name, type=click.Path(path_type=Path), help=spec.help)
+            )
         elif spec.choices:
             options.append(
                 click.option(
@@ -280,10 +285,37 @@ def _match_options(command):
     return command
 
 
+def _format_option(help: str, *, default: str | None):
+    return click.option(
+        "--format",
+        "format_name",
+        type=click.Choice(FORMAT_NAMES),
+        default=default,
+        show_default=default is not None,
+        help=help,
+    )
+
+
+def _character_inputs(options: MatchOptions) -> dict[str, Path | None]:
+    """The files a match reads for its character, by flag (inputs no output may overwrite)."""
+    return {"--target": options.target, "--joint-map": options.joint_map}
+
+
 @main.command()
 @click.argument("speech", type=click.Path(path_type=Path))
 @click.argument("transcript", required=False, type=click.Path(path_type=Path))
-@click.option("-o", "--out", required=True, type=click.Path(path_type=Path), help="BVH to write.")
+@click.option(
+    "-o",
+    "--out",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="Output: .bvh, .npz (BEAT2, from a BEAT2 database) or .vrma (VRM Animation).",
+)
+@_format_option(
+    "The output's format [-o's suffix; any other name: bvh]; with -o -, what goes to "
+    "standard output.",
+    default=None,
+)
 @_match_options
 @click.option("--trace", type=click.Path(path_type=Path), help="JSON saying why each step won.")
 @click.option("--render", "render_to", type=click.Path(path_type=Path), help="Also render a video.")
@@ -291,38 +323,68 @@ def match(
     speech: Path,
     transcript: Path | None,
     out: Path,
+    format_name: str | None,
     db: Path | None,
     trace: Path | None,
     render_to: Path | None,
     **flags: object,
 ) -> None:
-    """Generate gestures for SPEECH (and its TRANSCRIPT) as a BVH file.
+    """Generate gestures for SPEECH (and its TRANSCRIPT) as a BVH, BEAT2 npz or VRM Animation
+    file, by -o's suffix.
 
-    With -o - the BVH goes to standard output, the summary lines to standard error.
+    With -o - the output goes to standard output (a BVH, or the bytes --format asks for), the
+    summary lines to standard error.
     """
     import tempfile
 
     from .atomic import check_writable
     from .database import locate_database
+    from .formats import format_named, format_of
     from .match import match_speech
     from .outputs import STDOUT, check_outputs
 
     options = MatchOptions.from_outside(flags)  # refused here, before any file is opened
     to_stdout = str(out) == STDOUT
+    fmt = format_of(out)
+    if format_name is not None and to_stdout:
+        fmt = format_named(format_name)
+    elif format_name is not None and format_named(format_name) is not fmt:
+        raise InputError(
+            f"-o {out} is a {fmt.what} name, but --format asks for {format_name}",
+            hint=f"name the output *{format_named(format_name).suffix}, or leave out --format",
+        )
+    if to_stdout and fmt.binary and _stdout_is_terminal():
+        raise OutputError(
+            f"a {fmt.what} is binary, and standard output is a terminal",
+            path="standard output",
+            hint=f"send it to a file or a pipe (> out{fmt.suffix}), or give -o out{fmt.suffix}",
+        )
+    if render_to is not None and fmt.name != "bvh":
+        raise InputError(
+            f"--render draws a BVH, but -o asks for a {fmt.what}",
+            hint="write a .bvh to render, or leave out --render",
+        )
+    if options.target is not None and _fps_given():
+        log.warning("--fps is not used with --target: the output has the target's frame rate")
     check_outputs(  # -o - is standard output, the only output that may be "-"
         {"-o": out, "--trace": trace, "--render": render_to},
-        {"SPEECH": speech, "TRANSCRIPT": transcript, "--db": locate_database(db)},
+        {
+            "SPEECH": speech,
+            "TRANSCRIPT": transcript,
+            "--db": locate_database(db),
+            **_character_inputs(options),
+        },
         stdout="-o",  # refused when the shell opened an input there (>> in.wav)
     )
     if render_to is not None:
         check_writable(render_to)
-    bvh = out
-    if to_stdout:  # stdout gets the finished BVH, copied from a private folder: never a partial one
+    written = out
+    if to_stdout:  # stdout gets the finished file, copied from a private folder: never a partial
         scratch = tempfile.TemporaryDirectory(prefix="qpg-match-")
-        bvh = Path(click.get_current_context().with_resource(scratch)) / "out.bvh"
-    result = match_speech(speech, transcript, out=bvh, db=db, options=options, trace=trace)
+        written = Path(click.get_current_context().with_resource(scratch)) / f"out{fmt.suffix}"
+    result = match_speech(speech, transcript, out=written, db=db, options=options, trace=trace)
     if to_stdout:
-        _copy_to_stdout(bvh, what="the BVH")
+        _copy_to_stdout(written, what=f"the {fmt.what}")
     won = [s.winner for s in result.search.steps]
     counts = ", ".join(f"{m} {won.count(m)}" for m in sorted(set(won)))
     click.echo(
@@ -336,11 +398,25 @@ def match(
 
         # the words the match read, timed (plain text aligned); None with --no-text
         video = render_video(
-            [bvh], render_to, audio=speech, words=result.words, log=lambda m: log.info(m)
+            [written], render_to, audio=speech, words=result.words, log=lambda m: log.info(m)
         )
         click.echo(
             f"wrote {video.path}: {video.frames} frames, {video.duration:.2f} s", err=to_stdout
         )
+
+
+def _stdout_is_terminal() -> bool:
+    """Whether standard output is a terminal (where binary bytes would garble the screen)."""
+    try:
+        return sys.stdout.isatty()
+    except (AttributeError, ValueError):  # None, or closed
+        return False
+
+
+def _fps_given() -> bool:
+    """Whether the command line gave --fps (not its default)."""
+    source = click.get_current_context().get_parameter_source("fps")
+    return source is not None and source is not click.core.ParameterSource.DEFAULT
 
 
 def _copy_to_stdout(path: Path, *, what: str) -> None:
@@ -371,13 +447,22 @@ def _copy_to_stdout(path: Path, *, what: str) -> None:
 @main.command("match-many")
 @click.argument("speech", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option(
-    "-d", "--out-dir", required=True, type=click.Path(path_type=Path), help="Folder for the BVHs."
+    "-d",
+    "--out-dir",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="Folder for the outputs.",
+)
+@_format_option(
+    "OUT_DIR/<stem>.bvh, .npz (BEAT2, from a BEAT2 database) or .vrma (VRM Animation).",
+    default=FORMAT_NAMES[0],
 )
 @_match_options
 @click.option("--traces", is_flag=True, help="Also write OUT_DIR/<stem>.trace.json for each.")
 def match_many(
     speech: tuple[Path, ...],
     out_dir: Path,
+    format_name: str,
     db: Path | None,
     traces: bool,
     **flags: object,
@@ -385,14 +470,16 @@ def match_many(
     """Generate gestures for every SPEECH file, loading the database and models once.
 
     Each recording's transcript is the file beside it with the same stem and the first of the
-    suffixes .TextGrid, .tsv, .json, .txt that exists (none: audio only). OUT_DIR/<stem>.bvh is
-    exactly what `qpg match` writes for the same arguments. A recording that fails is reported
-    and the others go on; the exit code is then 2.
+    suffixes .TextGrid, .tsv, .json, .txt that exists (none: audio only). OUT_DIR/<stem>.bvh
+    (.npz, .vrma: --format) is exactly what `qpg match` writes for the same arguments. A
+    recording that fails is reported and the others go on; the exit code is then 2.
     """
     from .match import RecordingResult
     from .match import match_many as match_recordings
 
     options = MatchOptions.from_outside(flags)  # once, before OUT_DIR or the database
+    if options.target is not None and _fps_given():
+        log.warning("--fps is not used with --target: the output has the target's frame rate")
 
     def say(outcome) -> None:  # each recording's line as soon as it is done
         if isinstance(outcome, RecordingResult):
@@ -410,6 +497,7 @@ def match_many(
         out_dir=out_dir,
         db=db,
         options=options,
+        format=format_name,
         traces=traces,
         debug=bool(click.get_current_context().obj.get("debug")),  # --debug: tracebacks
         on_done=say,
@@ -689,7 +777,8 @@ def serve(
     """Serve gestures over HTTP, with a page to try and watch them at http://HOST:PORT/.
 
     POST /v1/match takes the form fields speech, transcript and the options of qpg match
-    (seed, fps, no_audio, no_text, no_phase) and returns the BVH; see /docs. SIGTERM or Ctrl-C
+    (seed, fps, no_audio, no_text, no_phase, ...; target as a file) and returns the BVH
+    (?format=npz or vrma: that file's bytes); see /docs. SIGTERM or Ctrl-C
     lets the requests in flight finish (for at most --shutdown-timeout seconds), then exits 0.
     """
     from .serve import serve as run_server

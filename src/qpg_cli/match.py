@@ -1,10 +1,16 @@
-"""``qpg match`` and ``qpg match-many``: from speech (and its transcript) to gestures, as BVH.
+"""``qpg match`` and ``qpg match-many``: from speech (and its transcript) to gestures, as BVH (or
+a BEAT2 npz, or VRM Animation: :mod:`qpg_cli.formats`), on the corpus's skeleton or a character's.
 
 The input's own audio and text drive the search (the reference's "own audio" path ignored the
 audio, docs/method.md §6.7): the audio goes through the database's own tokenizer, the transcript
 through the same sentence model and context rule as the database. Any length in gives exactly that
 length out: the search runs continuously over the whole utterance, the last partial step is padded
 and the output trimmed to ``round(duration · fps)`` frames.
+
+After the decode, in this order: the motion is put on the ``target`` character
+(:func:`~qpg_cli.retarget.retarget`), kept in place (:func:`~qpg_cli.retarget.in_place`), and
+written in the output's format. An output with a frame rate of its own (the target's, an npz's
+30 fps) is decoded at that rate, so that it too has exactly ``round(duration · fps)`` frames.
 
 What a match may do differently is one :class:`~qpg_cli.options.MatchOptions` value; what it made
 is one :class:`MatchResult` (the motion, the words it read, the search's steps, the trace).
@@ -19,6 +25,7 @@ import json
 import logging
 import os
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,21 +37,26 @@ from . import __version__
 from .align import align_transcript
 from .atomic import atomic_outputs, check_writable
 from .audio import load_audio
-from .bvh import BvhMotion, write_bvh
+from .bvh import BvhMotion, read_bvh
 from .constants import (
     CODE_SECONDS,
     CODES_PER_STEP,
     FEATURE_FPS,
+    FPS_RANGE,
     FRAMES_PER_CODE,
     SAMPLE_RATE,
     frame_count,
 )
 from .database import GestureDatabase, locate_database, open_database
 from .decode import decode_motion, load_vqvae
-from .errors import DatabaseError, InputError, QpgError
+from .errors import DatabaseError, InputError, QpgError, RetargetError
+from .features import motion_fps
+from .formats import OutputBody, OutputFormat, check_format, format_named, format_of
 from .options import MatchOptions
 from .outputs import check_outputs
 from .playback import playback_switches
+from .retarget import HumanoidMap, humanoid_map, in_place, plan_retarget, retarget
+from .retarget.api import paired_map
 from .search import (
     Query,
     SearchResult,
@@ -71,11 +83,12 @@ class MatchResult:
     Attributes
     ----------
     motion : BvhMotion
-        The output motion, ``round(duration · fps)`` frames on the output skeleton.
+        The output motion, ``round(duration · fps)`` frames on the output skeleton (the
+        target's with ``options.target``; in place with ``options.in_place``).
     options : MatchOptions
         The options it ran with.
     out : Path or None
-        Where the BVH was written (None: it was not).
+        Where the output was written (None: it was not).
     duration : float
         Seconds of speech.
     n_codes : int
@@ -93,6 +106,11 @@ class MatchResult:
         Where the time went, by stage, and ``total``.
     warnings : tuple of str
         The warnings of the match (also sent to its ``warn``).
+    fps : float
+        The output frame rate: ``options.fps``, or the rate of an output that has its own (the
+        target's, an npz's 30 fps).
+    format : str
+        The format written (:data:`qpg_cli.formats.FORMATS`; ``"bvh"`` when nothing was).
     """
 
     motion: BvhMotion
@@ -106,11 +124,8 @@ class MatchResult:
     trace: dict[str, Any] | None
     seconds: dict[str, float]
     warnings: tuple[str, ...]
-
-    @property
-    def fps(self) -> float:
-        """The output frame rate."""
-        return self.options.fps
+    fps: float
+    format: str
 
     @property
     def n_frames(self) -> int:
@@ -194,6 +209,7 @@ def _trace(
     options: MatchOptions,
     search: SearchResult,
     duration: float,
+    fps: float,
     n_frames: int,
     n_codes: int,
     aligner: str | None,
@@ -231,7 +247,7 @@ def _trace(
         "database": str(db.path),
         "database_fingerprint": db.fingerprint,
         "audio_duration": round(duration, 6),
-        "fps": options.fps,
+        "fps": fps,
         "frames": n_frames,
         "codes": n_codes,
         "seed": options.seed,
@@ -244,8 +260,18 @@ def _trace(
         "use_audio": options.use_audio,
         "use_text": text,
         "use_phase": options.use_phase,
+        # the character's options only when asked for: a trace without them is as it was
+        **{
+            name: value
+            for name, value in options.to_outside().items()
+            if name in _CHARACTER_OPTIONS and value not in (None, False)
+        },
         "steps": steps,
     }
+
+
+#: The options that put the motion on a character, which a trace names only when given.
+_CHARACTER_OPTIONS = ("target", "joint_map", "in_place")
 
 
 def _switch_times(
@@ -269,13 +295,21 @@ def check_match_outputs(
     speech: PathLike,
     transcript: PathLike | None,
     db: PathLike,
+    options: MatchOptions | None = None,
 ) -> None:
-    """Refuse, before any work, a BVH or trace that is the recording, the transcript, the
-    database or each other, or that cannot be written."""
+    """Refuse, before any work, an output or trace that is the recording, the transcript, the
+    database, the target or its joint map, or each other, or that cannot be written."""
     trace_path = None if isinstance(trace, bool) else trace
+    options = options if options is not None else MatchOptions()
     check_outputs(
-        {"BVH": out, "trace": trace_path},
-        {"speech": speech, "transcript": transcript, "database": db},
+        {format_of(out).what: out, "trace": trace_path},
+        {
+            "speech": speech,
+            "transcript": transcript,
+            "database": db,
+            "target": options.target,
+            "joint map": options.joint_map,
+        },
     )
     for path in (out, trace_path):
         if path is not None:
@@ -292,7 +326,8 @@ def match_speech(
     trace: PathLike | bool | None = None,
     warn: Warn | None = None,
 ) -> MatchResult:
-    """Generate gestures for a speech recording and write them as BVH.
+    """Generate gestures for a speech recording and write them as BVH, a BEAT2 npz or VRM
+    Animation.
 
     Parameters
     ----------
@@ -302,17 +337,19 @@ def match_speech(
         TextGrid, TSV or gentle JSON with word times, or plain text (aligned to the speech).
         Without it the text branch is off.
     out : path or None
-        The BVH to write (atomically; checked before any work: writable, a regular file or a
-        new name, and neither an input nor ``trace``, also through links or ``..``). None: the
-        motion is only returned.
+        The file to write (atomically; checked before any work: writable, a regular file or a
+        new name, and neither an input nor ``trace``, also through links or ``..``), in the
+        format of its suffix (:func:`qpg_cli.formats.format_of`): ``.npz`` a BEAT2 npz (from a
+        BEAT2 database), ``.vrma`` VRM Animation, anything else BVH. None: the motion is only
+        returned.
     db : path, optional
         The database; else ``$QPG_DB``, else the only ``*.h5`` in ``./db/``.
     options : MatchOptions, optional
-        Seed, ablations, speaker, decode mode, engine, frame rate; None: the defaults. The same
-        inputs and options give a byte-identical BVH.
+        Seed, ablations, speaker, decode mode, engine, frame rate, target character, in place;
+        None: the defaults. The same inputs and options give byte-identical output.
     trace : path or bool, optional
         A JSON file to write the trace to (per step, what was chosen and why), written with the
-        BVH or not at all; True: the trace only in the result.
+        output or not at all; True: the trace only in the result.
     warn : callable, optional
         Called with each warning (a transcript's odd intervals, words past the audio's end);
         else they are logged.
@@ -328,7 +365,7 @@ def match_speech(
     options = options if options is not None else MatchOptions()
     db = locate_database(db)
     # before the database is opened: an output that is an input is refused without reading it
-    check_match_outputs(out, trace, speech=speech, transcript=transcript, db=db)
+    check_match_outputs(out, trace, speech=speech, transcript=transcript, db=db, options=options)
     with Matcher(db) as matcher:
         return matcher._match(
             speech,
@@ -366,6 +403,8 @@ class Matcher:
         self._tokenizer: AudioTokenizer | None = None
         self._embedder: SentenceEmbedder | None = None
         self._model = None  # the VQ-VAE decoder (numpy), loaded at the first decode
+        # the targets read, by their files (name and state): a batch reads its target once
+        self._characters: OrderedDict[tuple, Character] = OrderedDict()
         self._closed = False
 
     def close(self) -> None:
@@ -398,8 +437,53 @@ class Matcher:
         """
         self._check_open()
         options = (options if options is not None else MatchOptions()).checked(self.database)
-        check_match_outputs(out, trace, speech=speech, transcript=transcript, db=self.database.path)
+        check_match_outputs(
+            out,
+            trace,
+            speech=speech,
+            transcript=transcript,
+            db=self.database.path,
+            options=options,
+        )
         return self._match(speech, transcript, out=out, options=options, trace=trace, warn=warn)
+
+    def prepare(
+        self, options: MatchOptions, *, fmt: OutputFormat, out: PathLike | None = None
+    ) -> Character | None:
+        """Refuse, before any work, an output that ``fmt`` cannot hold
+        (:func:`~qpg_cli.formats.check_format`), and read and pair ``options.target``.
+
+        Returns
+        -------
+        Character or None
+            The target (read once per file and kept for the next matches), None without one.
+
+        Raises
+        ------
+        InputError
+            For a format the database or the target rules out; a target that cannot be read,
+            whose key joints cannot be paired (:class:`~qpg_cli.errors.RetargetError`, one line
+            listing them), or whose frame rate is outside 1 to 1000 fps.
+        """
+        self._check_open()
+        database = self.database
+        check_format(
+            fmt, out=out, layout=database.layout.name, database=database.path, target=options.target
+        )
+        if options.target is None:
+            return None
+        key = (_file_state(options.target), _file_state(options.joint_map))
+        character = self._characters.get(key)
+        if character is None:
+            character = load_character(options.target, joint_map=options.joint_map)
+            self._characters[key] = character
+            while len(self._characters) > _CHARACTERS_KEPT:
+                self._characters.popitem(last=False)
+        self._characters.move_to_end(key)
+        # paired with the skeleton this match writes (the speaker's), before any work
+        source = humanoid_map(database.speaker_template(options.speaker).skeleton)
+        plan_retarget(source, character.hmap, source_path=database.path, target_path=character.path)
+        return character
 
     def _check_open(self) -> None:
         if self._closed:  # else h5py's KeyError from deep inside, after the audio was read
@@ -425,6 +509,10 @@ class Matcher:
         self._check_open()
         warn = warn or (lambda msg: log.warning(msg))
         database = self.database
+        fmt = format_of(out)
+        character = self.prepare(options, fmt=fmt, out=out)
+        # an output with a frame rate of its own is decoded at it: round(duration · fps) frames
+        fps = character.fps if character is not None else fmt.fps or options.fps
         t0 = time.perf_counter()
         seconds: dict[str, float] = {}
         wav = load_audio(speech, sr=SAMPLE_RATE)
@@ -470,17 +558,27 @@ class Matcher:
             database,
             search.codes,
             duration=duration,
-            fps=options.fps,
+            fps=fps,
             model=self._model,
             template=database.speaker_template(speaker),
             mode=options.decode,
             positions=np.array([step.position for step in search.steps], dtype=np.int64),
         )
+        if character is not None:
+            motion = retarget(
+                motion, character.motion, target_map=character.hmap, target_path=character.path
+            )
+        if options.in_place:
+            hmap = None if character is None else character.hmap
+            motion = in_place(motion, hmap=hmap, path=options.target)
+        body = OutputBody(duration=duration)
+        if fmt.name == "npz":  # the speaker's body shape (the template's without a speaker)
+            body = OutputBody(duration=duration, betas=database.speaker_betas(self._shape(speaker)))
         trace_json = None
-        with atomic_outputs() as outputs:  # the BVH and the trace, or neither (a failed trace)
+        with atomic_outputs() as outputs:  # the output and the trace, or neither (a failed trace)
             if out is not None:
                 with outputs.path(out) as tmp:
-                    write_bvh(tmp, motion)
+                    fmt.write(tmp, motion, body)
             seconds["decode"] = time.perf_counter() - t1
             if trace is not None and trace is not False:
                 trace_json = _trace(
@@ -488,6 +586,7 @@ class Matcher:
                     options=options,
                     search=search,
                     duration=duration,
+                    fps=fps,
                     n_frames=motion.num_frames,
                     n_codes=query.n_codes,
                     aligner=aligner,
@@ -511,7 +610,82 @@ class Matcher:
             trace=trace_json,
             seconds=seconds,
             warnings=tuple(warnings),
+            fps=fps,
+            format=fmt.name if out is not None else "bvh",
         )
+
+    def _shape(self, speaker: int | None) -> int | None:
+        """Whose body shape an npz stores: ``speaker``'s, else the speaker whose skeleton the
+        template is (the database's first training take's)."""
+        return speaker if speaker is not None else self.database.template_speaker
+
+
+# ----------------------------------------------------------------------------------------------
+# The character (--target)
+
+#: Targets a :class:`Matcher` keeps read (the service gets a new upload with each request).
+_CHARACTERS_KEPT = 4
+
+
+@dataclass(frozen=True)
+class Character:
+    """A target character read for matching onto (``--target``).
+
+    Attributes
+    ----------
+    path : Path
+        Its BVH.
+    motion : BvhMotion
+        Its skeleton and frame time, without its motion rows (never used).
+    hmap : HumanoidMap
+        Which of its joints is which humanoid bone (a built-in table, or the joint map).
+    fps : float
+        Its frame rate, the output's.
+    """
+
+    path: Path
+    motion: BvhMotion
+    hmap: HumanoidMap
+    fps: float
+
+
+def load_character(target: PathLike, *, joint_map: PathLike | None = None) -> Character:
+    """Read a target character's BVH and pair its joints (``joint_map`` or a built-in table).
+
+    Raises
+    ------
+    InputError
+        A BVH or joint map that cannot be read; :class:`~qpg_cli.errors.RetargetError` for key
+        joints that cannot be paired, or a frame rate outside 1 to 1000 fps.
+    """
+    path = Path(target)
+    read = read_bvh(path)
+    motion = BvhMotion(
+        read.skeleton, read.frame_time, read.values[:0], frame_time_text=read.frame_time_text
+    )
+    fps = motion_fps(motion)
+    low, high = FPS_RANGE
+    if not low <= fps <= high:
+        raise RetargetError(
+            f"has a frame rate of {fps:g} fps (Frame Time {motion.frame_time:g}); the output "
+            f"takes the target's rate, which must be {low:g} to {high:g} fps",
+            path=path,
+            hint="give the target a Frame Time in that range",
+        )
+    hmap = paired_map(motion, joint_map, role="target", path=path)
+    return Character(path, motion, hmap, fps)
+
+
+def _file_state(path: PathLike | None) -> tuple | None:
+    """A file's name and state (resolved name, inode, size, change time): a changed file is read
+    again."""
+    if path is None:
+        return None
+    try:
+        st = os.stat(path)
+    except OSError:
+        return (os.path.realpath(path),)  # reading it says why it cannot be
+    return (os.path.realpath(path), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -571,6 +745,7 @@ def match_many(
     out_dir: PathLike,
     db: PathLike | None = None,
     options: MatchOptions | None = None,
+    format: str | OutputFormat = "bvh",
     traces: bool = False,
     debug: bool = False,
     on_done: Callable[[RecordingResult | RecordingFailure], None] | None = None,
@@ -579,8 +754,8 @@ def match_many(
     """Generate gestures for many recordings, with the database and models loaded once.
 
     Each recording's transcript is :func:`transcript_beside` it (none: audio only; with
-    ``options.use_text`` False none is looked for). ``out_dir/<stem>.bvh`` is exactly what
-    :func:`match_speech` writes for the same arguments.
+    ``options.use_text`` False none is looked for). ``out_dir/<stem>.bvh`` (``.npz``, ``.vrma``:
+    ``format``) is exactly what :func:`match_speech` writes for the same arguments.
 
     Parameters
     ----------
@@ -592,6 +767,9 @@ def match_many(
         of them if missing.
     db, options, warn
         As for :func:`match_speech`.
+    format : str or OutputFormat
+        The outputs' format (:data:`qpg_cli.formats.FORMATS`): ``"bvh"``, ``"npz"`` (a BEAT2
+        database's) or ``"vrma"``; ``out_dir/<stem>`` gets its suffix.
     traces : bool
         Also write each recording's trace, ``out_dir/<stem>.trace.json``.
     debug : bool
@@ -609,10 +787,12 @@ def match_many(
     ------
     QpgError
         Before any recording is matched: for two recordings with one stem, an output that is an
-        input (a recording, a transcript, the database) or cannot be written, a database that
-        cannot be opened, and a speaker it does not hold.
+        input (a recording, a transcript, the database, the target) or cannot be written, a
+        database that cannot be opened, a speaker it does not hold, a format it cannot write,
+        and a target that cannot be read or paired.
     """
     options = options if options is not None else MatchOptions()
+    fmt = format if isinstance(format, OutputFormat) else format_named(format)
     if isinstance(speech, str | os.PathLike):  # one path, not its characters
         speech = [speech]
     recordings = [Path(p) for p in speech]
@@ -621,23 +801,26 @@ def match_many(
     for path in recordings:
         if path.stem in stems:
             raise InputError(
-                f"{stems[path.stem]} and {path} would both write {out_dir / path.stem}.bvh",
+                f"{stems[path.stem]} and {path} would both write {out_dir / path.stem}{fmt.suffix}",
                 hint="give recordings with distinct names, or run them in separate folders",
             )
         stems[path.stem] = path
     transcripts = {p: transcript_beside(p) if options.use_text else None for p in recordings}
     # traces are <stem>.trace.json: a <stem>.json beside a recording is its gentle transcript
-    suffixes = (".bvh", TRACE_SUFFIX) if traces else (".bvh",)
+    suffixes = (fmt.suffix, TRACE_SUFFIX) if traces else (fmt.suffix,)
     outputs = [out_dir / f"{stem}{ext}" for stem in stems for ext in suffixes]
-    # before any work, once for the batch: no output may be a recording, a transcript or the
-    # database, and each must be writable (out_dir is made by the first)
-    check_outputs(outputs, [*recordings, *transcripts.values(), locate_database(db)])
+    # before any work, once for the batch: no output may be a recording, a transcript, the
+    # database or the target, and each must be writable (out_dir is made by the first)
+    inputs = [*recordings, *transcripts.values(), locate_database(db)]
+    check_outputs(outputs, [*inputs, options.target, options.joint_map])
     for output in outputs:
         check_writable(output)
     results: list[RecordingResult] = []
     failures: list[RecordingFailure] = []
     with Matcher(db) as matcher:
         options = options.checked(matcher.database)  # an unknown speaker: before any recording
+        if recordings:  # the format and the target, once for the batch
+            matcher.prepare(options, fmt=fmt, out=out_dir / f"{recordings[0].stem}{fmt.suffix}")
         for path in recordings:
             words = transcripts[path]
             outcome: RecordingResult | RecordingFailure
@@ -645,7 +828,7 @@ def match_many(
                 result = matcher._match(
                     path,
                     words,
-                    out=out_dir / f"{path.stem}.bvh",
+                    out=out_dir / f"{path.stem}{fmt.suffix}",
                     options=options,
                     trace=out_dir / f"{path.stem}{TRACE_SUFFIX}" if traces else None,
                     warn=warn,

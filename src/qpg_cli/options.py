@@ -15,8 +15,10 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import os
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from .constants import DEFAULT_ENGINE, ENGINES, FEATURE_FPS, FPS_RANGE
@@ -92,6 +94,9 @@ class OptionSpec:
         The values a text field takes.
     minimum, maximum : float, optional
         The range of a number.
+    path : bool
+        A file the match reads: a path on the command line and in Python, a file upload field
+        in the service (OpenAPI: binary), an input that no output may overwrite.
     """
 
     help: str
@@ -100,6 +105,7 @@ class OptionSpec:
     choices: tuple[str, ...] = ()
     minimum: float | None = None
     maximum: float | None = None
+    path: bool = False
 
 
 def _spec(help: str, **kwargs: Any) -> dict[str, OptionSpec]:
@@ -137,7 +143,17 @@ class MatchOptions:
     engine : {"fast", "reference"}
         The search engine: the fast one, or the plain loop that checks it (same result).
     fps : float
-        The output frame rate (1 to 1000).
+        The output frame rate (1 to 1000). An output with a frame rate of its own takes that
+        one instead: a ``target``'s, a BEAT2 npz's 30 fps (:mod:`qpg_cli.formats`).
+    target : path, optional
+        A character's BVH: the motion is written on its hierarchy, bone lengths, rest pose,
+        joint names, channel orders and frame rate (:mod:`qpg_cli.retarget`; BVH output only).
+    joint_map : path, optional
+        Which of the target's joints is which humanoid bone, for a skeleton no built-in name
+        table pairs (docs/retarget.md); only with ``target``.
+    in_place : bool
+        Keep the hips still (no translation, no turn about the vertical) and the legs at rest,
+        with or without ``target``.
     """
 
     seed: int = field(
@@ -170,14 +186,38 @@ class MatchOptions:
     )
     fps: float = field(
         default=float(FEATURE_FPS),
-        metadata=_spec("Output frame rate.", minimum=FPS_RANGE[0], maximum=FPS_RANGE[1]),
+        metadata=_spec(
+            "Output frame rate (with --target: the target's; a .npz: 30).",
+            minimum=FPS_RANGE[0],
+            maximum=FPS_RANGE[1],
+        ),
+    )
+    target: Path | None = field(
+        default=None,
+        metadata=_spec(
+            "Write the motion on this character's BVH skeleton (its names, rest pose, channel "
+            "orders and frame rate; docs/retarget.md).",
+            path=True,
+        ),
+    )
+    joint_map: Path | None = field(
+        default=None,
+        metadata=_spec(
+            "Which --target joint is which humanoid bone, one '<joint> <bone>' line each, for a "
+            "skeleton no built-in table names.",
+            path=True,
+        ),
+    )
+    in_place: bool = field(
+        default=False,
+        metadata=_spec("Keep the hips still and the legs at rest (with or without --target)."),
     )
 
     def __post_init__(self) -> None:
         # normalised in place (frozen: object.__setattr__), so that equal options compare equal
         set_ = object.__setattr__
         set_(self, "seed", check_seed(self.seed))
-        for name in ("use_audio", "use_text", "use_phase"):
+        for name in ("use_audio", "use_text", "use_phase", "in_place"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"{name} must be True or False, not {getattr(self, name)!r}")
         if self.engine not in ENGINES:
@@ -193,6 +233,18 @@ class MatchOptions:
             raise InputError(
                 f"speaker {speaker!r} is not a whole number",
                 hint="give --speaker a speaker id (qpg info lists them), or leave it out",
+            )
+        for f, spec in self.fields():
+            value = getattr(self, f.name)
+            if spec.path and value is not None:
+                text = os.fspath(value) if isinstance(value, str | os.PathLike) else None
+                if not isinstance(text, str) or not text:
+                    raise InputError(f"{f.name} must be a file path, not {value!r}")
+                set_(self, f.name, Path(text))
+        if self.joint_map is not None and self.target is None:
+            raise InputError(
+                "joint_map is given without target: the joint map names the target's joints",
+                hint="give --target CHARACTER.bvh too, or leave out --joint-map",
             )
 
     def checked(self, database: GestureDatabase) -> MatchOptions:
@@ -252,7 +304,12 @@ class MatchOptions:
         for f, spec in self.fields():
             value = getattr(self, f.name)
             out[self.outside_name(f)] = (not value) if spec.invert else value
-        return {k: str(v) if isinstance(v, enum.Enum) else v for k, v in out.items()}
+        return {k: str(v) if isinstance(v, enum.Enum | Path) else v for k, v in out.items()}
+
+    @classmethod
+    def path_fields(cls) -> tuple[str, ...]:
+        """The outside names of the fields that are files the match reads (``target``)."""
+        return tuple(cls.outside_name(f) for f, spec in cls.fields() if spec.path)
 
 
 def parse_option_text(f: dataclasses.Field, text: str) -> Any:
@@ -267,6 +324,8 @@ def parse_option_text(f: dataclasses.Field, text: str) -> Any:
     spec: OptionSpec = f.metadata["qpg"]
     name = spec.name or f.name
     value = text.strip()
+    if spec.path:
+        return value  # MatchOptions makes it a Path (and refuses an empty one)
     kind = option_kind(f)
     if kind == "boolean":
         return parse_flag(name, text)
@@ -315,6 +374,8 @@ def option_schema(f: dataclasses.Field) -> dict[str, Any]:
     """A field's OpenAPI (JSON schema) property, under its outside name's description."""
     spec: OptionSpec = f.metadata["qpg"]
     schema: dict[str, Any] = {"type": option_kind(f), "description": spec.help}
+    if spec.path:
+        schema["format"] = "binary"  # a file upload field
     default = f.default
     if default is not None:
         default = (not default) if spec.invert else default

@@ -288,6 +288,14 @@ class GestureDatabase:
         rest = g["rest"][()].astype(np.float32)[None, :]
         return BvhMotion(skeleton, float(g.attrs["frame_time"]), rest)
 
+    @cached_property
+    def template_speaker(self) -> int | None:
+        """The speaker whose skeleton :attr:`template` is (the speaker of its source take, the
+        build's first training take); None where the database does not say."""
+        source = self._h5["skeleton"].attrs.get("source")
+        source = source.decode() if isinstance(source, bytes) else source
+        return next((take.speaker for take in self.takes if take.stem == source), None)
+
     # speakers ------------------------------------------------------------------------------
     @cached_property
     def speakers(self) -> list[int]:

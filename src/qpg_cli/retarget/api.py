@@ -10,6 +10,7 @@ from ..atomic import check_writable
 from ..bvh import BvhMotion, read_bvh, write_bvh
 from ..errors import InputError
 from ..features import motion_fps
+from ..formats import format_of
 from ..outputs import check_outputs
 from .inplace import in_place as keep_in_place
 from .joint_map import apply_joint_map, read_joint_map
@@ -50,12 +51,20 @@ class RetargetReport:
 
 def is_vrma(path: PathLike) -> bool:
     """Whether an output name asks for VRM Animation (a ``.vrma`` suffix, any case)."""
-    return Path(path).suffix.lower() == ".vrma"
+    return format_of(path).name == "vrma"
 
 
-def _map(
+def paired_map(
     motion: BvhMotion, joint_map: PathLike | None, *, role: str, path: PathLike
 ) -> HumanoidMap:
+    """Which of ``motion``'s joints is which humanoid bone: by ``joint_map``, else the best
+    built-in name table, with the key bones checked (``role`` and ``path`` name it in errors).
+
+    Raises
+    ------
+    RetargetError
+        Key bones that cannot be paired (one line listing them), a bad joint map.
+    """
     if joint_map is None:
         hmap = humanoid_map(motion.skeleton)
     else:
@@ -116,7 +125,7 @@ def retarget_file(
     source = read_bvh(motion)
     if target is not None:
         character = read_bvh(target)
-        hmap = _map(character, joint_map, role="target", path=target)
+        hmap = paired_map(character, joint_map, role="target", path=target)
         smap = humanoid_map(source.skeleton)
         result = retarget(
             source,
@@ -129,7 +138,7 @@ def retarget_file(
         paired = sum(b in smap.bones for b in hmap.bones)
     else:
         result = source
-        hmap = _map(source, joint_map, role="source", path=motion)
+        hmap = paired_map(source, joint_map, role="source", path=motion)
         paired = len(hmap.bones)
     if in_place:
         result = keep_in_place(result, hmap=hmap, path=target or motion)

@@ -19,7 +19,14 @@ from starlette.exceptions import HTTPException
 
 from .form import _client_name, receive_form
 from .httperror import HttpError, _bad
-from .options import options_schema, parse_options, query_flag
+from .options import (
+    OPTION_FILES,
+    format_schema,
+    options_schema,
+    parse_options,
+    query_flag,
+    query_format,
+)
 from .settings import ServeSettings, log
 from .worker import MatchWorker
 
@@ -39,8 +46,9 @@ _PAGE_HEADERS = {
     "Cache-Control": "no-cache",
 }
 
-#: Query parameters of ``POST /v1/match``.
-QUERY_OPTIONS = ("trace", "view")
+#: Query parameters of ``POST /v1/match``: the two flags, and the response's format.
+QUERY_FLAGS = ("trace", "view")
+QUERY_OPTIONS = (*QUERY_FLAGS, "format")
 
 
 def _asset(name: str) -> bytes:
@@ -49,7 +57,8 @@ def _asset(name: str) -> bytes:
 
 def _match_body() -> dict:
     """The request body of ``POST /v1/match`` as OpenAPI describes it (read as a stream): the
-    files, and the option fields made from :class:`~qpg_cli.options.MatchOptions`."""
+    files, and the option fields made from :class:`~qpg_cli.options.MatchOptions` (those that
+    are files, such as ``target``, as file uploads)."""
     return {
         "required": True,
         "content": {
@@ -192,16 +201,26 @@ def create_app(
 
     @app.post(
         "/v1/match",
-        summary="Gestures for a recording (and its transcript), as BVH.",
+        summary="Gestures for a recording (and its transcript), as BVH, BEAT2 npz or VRMA.",
         description="A multipart form: the file `speech`, optionally `transcript` (a file or the "
-        "text) and the options of `qpg match` named as fields (`no_audio=1`). Returns the BVH as "
-        "text/plain, byte-identical to qpg match's for the same inputs and options; with "
+        "text) and the options of `qpg match` named as fields (`no_audio=1`; `target` and "
+        "`joint_map` as file uploads). Returns the BVH as text/plain, byte-identical to qpg "
+        "match's for the same inputs and options; with `?format=npz` a BEAT2 npz "
+        "(application/octet-stream, from a BEAT2 database) and with `?format=vrma` VRM "
+        "Animation (model/gltf-binary), the bytes of qpg match -o out.npz / out.vrma; with "
         "`?trace=1` and/or `?view=1`, JSON `{bvh, trace, view, warnings}` (`view`: joint "
         "positions per frame for the page). Bad input: 400 with `{error}`, the line qpg match "
         "prints; too large or too long: 413; queue full: 503 with Retry-After.",
-        openapi_extra={"requestBody": _match_body()},
+        openapi_extra={"requestBody": _match_body(), "parameters": [format_schema()]},
         responses={
-            200: {"content": {"text/plain": {}, "application/json": {}}},
+            200: {
+                "content": {
+                    "text/plain": {},
+                    "application/json": {},
+                    "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+                    "model/gltf-binary": {"schema": {"type": "string", "format": "binary"}},
+                }
+            },
             400: {"description": "Bad input: `{error}`, one line."},
             413: {"description": "Body or recording too large."},
             503: {"description": "Queue full (Retry-After), or the worker is starting."},
@@ -215,12 +234,20 @@ def create_app(
                 f"unknown query parameter {', '.join(repr(u) for u in unknown)}",
                 f"the query parameters are {', '.join(QUERY_OPTIONS)}",
             )
-        trace, view = (query_flag(name, query.get(name, "0")) for name in QUERY_OPTIONS)
+        trace, view = (query_flag(name, query.get(name, "0")) for name in QUERY_FLAGS)
+        fmt = query_format(query.get("format", "bvh"))
+        if fmt.binary and (trace or view):
+            raise _bad(
+                f"format={fmt.name} is binary, and trace=1 or view=1 asks for JSON holding a BVH",
+                f"ask for the {fmt.name} and the trace in two requests: the same inputs give "
+                "the same motion",
+            )
         worker.admit()
         try:
             with worker.request_folder() as folder:
                 form = await receive_form(request, folder, max_bytes=settings.max_bytes)
-                options = parse_options(form.fields)  # an unknown field is named first
+                uploads = {k: path for k, (_, path) in form.files.items() if k in OPTION_FILES}
+                options = parse_options(form.fields, uploads)  # an unknown field is named first
                 if "speech" not in form.files:
                     raise _bad(
                         "no speech recording in the form",
@@ -239,7 +266,7 @@ def create_app(
                         "with a larger --max-seconds)",
                     )
                 result = await worker.run(
-                    lambda: worker.match(folder, form, options, trace=trace, view=view)
+                    lambda: worker.match(folder, form, options, fmt=fmt, trace=trace, view=view)
                 )
         except asyncio.CancelledError:
             # uvicorn cancels what is still open when the server's --shutdown-timeout has passed
@@ -260,11 +287,14 @@ def create_app(
         finally:
             worker.leave()
         stem = Path(shown).stem or "speech"
-        headers = {"Content-Disposition": f'inline; filename="{stem}.bvh"'}
+        shown_as = "attachment" if fmt.binary else "inline"
+        headers = {"Content-Disposition": f'{shown_as}; filename="{stem}{fmt.suffix}"'}
         if result["warnings"]:
             headers["X-Qpg-Warnings"] = json.dumps(result["warnings"])
+        if fmt.binary:
+            return Response(result["data"], media_type=fmt.media_type, headers=headers)
         if not (trace or view):
-            return Response(result["bvh"], media_type="text/plain; charset=utf-8", headers=headers)
+            return Response(result["bvh"], media_type=fmt.media_type, headers=headers)
         body = {"bvh": result["bvh"].decode("utf-8"), "warnings": result["warnings"]}
         for key in ("trace", "view"):
             if key in result:

@@ -11,12 +11,11 @@ from fastapi import Request
 from starlette.requests import ClientDisconnect
 
 from .httperror import HttpError, _bad
+from .options import FILE_FIELDS
 from .settings import log
 
 #: Largest text form field (a pasted transcript) kept in memory, bytes.
 MAX_FIELD_BYTES = 1 << 20
-
-_FILE_FIELDS = ("speech", "transcript")
 
 _NAME_CHARS = re.compile(r"[^A-Za-z0-9._-]+")
 
@@ -98,7 +97,7 @@ class _FormReader:
         self._seen.add(name)
         self._name = name
         filename = options.get(b"filename")
-        if filename is not None and name in _FILE_FIELDS:
+        if filename is not None and name in FILE_FIELDS:
             shown = safe_name(filename.decode("utf-8", "replace"), name)
             if not filename:  # a form whose file input was left empty: no file was chosen
                 self._name = None

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError, QpgError
+from ..formats import DEFAULT_FORMAT, OutputFormat
 from ..options import DecodeMode, MatchOptions
 from .form import UploadedForm
 from .httperror import HttpError
@@ -153,28 +154,38 @@ class MatchWorker:
         form: UploadedForm,
         options: MatchOptions,
         *,
+        fmt: OutputFormat = DEFAULT_FORMAT,
         trace: bool,
         view: bool,
     ) -> dict:
-        """Match an uploaded form (on the match thread); the BVH bytes and what was asked for.
+        """Match an uploaded form (on the match thread); the BVH bytes (``bvh``) or, for a
+        binary format, the file's bytes (``data``), and what was asked for.
 
-        Nothing is written but the uploads: the BVH, the trace and the view come from the
+        Nothing is written but the uploads and, for a binary format, the file in ``folder``
+        that qpg match writes (read back): the BVH, the trace and the view come from the
         match's result."""
         from ..bvh import bvh_bytes
 
         shown = {path: name for name, path in form.files.values()}
         speech = form.files["speech"][1]
         transcript = form.files["transcript"][1] if "transcript" in form.files else None
+        out = folder / f"match{fmt.suffix}" if fmt.binary else None
+        if out is not None:  # an error about the output names what the client asked for
+            shown[out] = f"format={fmt.name}"
         warnings: list[str] = []
         try:
             matched = self._matcher.match(
-                speech, transcript, out=None, options=options, trace=trace, warn=warnings.append
+                speech, transcript, out=out, options=options, trace=trace, warn=warnings.append
             )
-            result: dict[str, Any] = {"bvh": bvh_bytes(matched.motion), "warnings": warnings}
+            result: dict[str, Any] = {"warnings": warnings}
+            if out is not None:
+                result["data"] = out.read_bytes()
+            else:
+                result["bvh"] = bvh_bytes(matched.motion)
             if trace:
-                result["trace"] = matched.trace
+                result["trace"] = _shown_trace(matched.trace, shown)
             if view:
-                result["view"] = skeleton_view(matched.motion, fps=options.fps, words=matched.words)
+                result["view"] = skeleton_view(matched.motion, fps=matched.fps, words=matched.words)
         except InputError as exc:  # the request's files
             raise HttpError(400, f"error: {_shown_error(exc, shown, folder)}") from None
         except QpgError as exc:  # the server's own (its database, its folder): not the client's
@@ -185,6 +196,15 @@ class MatchWorker:
 
 def _quiet(message: str) -> None:
     pass
+
+
+def _shown_trace(trace: dict, shown: dict[Path, str]) -> dict:
+    """The trace with its uploaded option files (``target``) named as they were uploaded."""
+    out = dict(trace)
+    for name in MatchOptions.path_fields():
+        if name in out:
+            out[name] = shown.get(Path(out[name]), out[name])
+    return out
 
 
 def _shown_error(exc: QpgError, shown: dict[Path, str], folder: Path) -> str:
