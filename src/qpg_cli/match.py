@@ -447,7 +447,7 @@ class Matcher:
         )
         return self._match(speech, transcript, out=out, options=options, trace=trace, warn=warn)
 
-    def prepare(
+    def _prepare(
         self, options: MatchOptions, *, fmt: OutputFormat, out: PathLike | None = None
     ) -> Character | None:
         """Refuse, before any work, an output that ``fmt`` cannot hold
@@ -510,7 +510,7 @@ class Matcher:
         warn = warn or (lambda msg: log.warning(msg))
         database = self.database
         fmt = format_of(out)
-        character = self.prepare(options, fmt=fmt, out=out)
+        character = self._prepare(options, fmt=fmt, out=out)
         # an output with a frame rate of its own is decoded at it: round(duration · fps) frames
         fps = character.fps if character is not None else fmt.fps or options.fps
         t0 = time.perf_counter()
@@ -820,7 +820,7 @@ def match_many(
     with Matcher(db) as matcher:
         options = options.checked(matcher.database)  # an unknown speaker: before any recording
         if recordings:  # the format and the target, once for the batch
-            matcher.prepare(options, fmt=fmt, out=out_dir / f"{recordings[0].stem}{fmt.suffix}")
+            matcher._prepare(options, fmt=fmt, out=out_dir / f"{recordings[0].stem}{fmt.suffix}")
         for path in recordings:
             words = transcripts[path]
             outcome: RecordingResult | RecordingFailure
