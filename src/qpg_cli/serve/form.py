@@ -11,12 +11,11 @@ from fastapi import Request
 from starlette.requests import ClientDisconnect
 
 from .httperror import HttpError, _bad
+from .options import FILE_FIELDS
 from .settings import log
 
 #: Largest text form field (a pasted transcript) kept in memory, bytes.
 MAX_FIELD_BYTES = 1 << 20
-
-_FILE_FIELDS = ("speech", "transcript")
 
 _NAME_CHARS = re.compile(r"[^A-Za-z0-9._-]+")
 
@@ -39,7 +38,7 @@ class UploadedForm:
 class _FormReader:
     """Callbacks of python-multipart's streaming parser: files to disk, fields to memory."""
 
-    def __init__(self, folder: Path, file_fields: tuple[str, ...] = _FILE_FIELDS) -> None:
+    def __init__(self, folder: Path, file_fields: tuple[str, ...] = FILE_FIELDS) -> None:
         self.folder = folder
         self.file_fields = file_fields
         self.form = UploadedForm()
@@ -160,7 +159,7 @@ async def receive_form(
     folder: Path,
     *,
     max_bytes: int,
-    file_fields: tuple[str, ...] = _FILE_FIELDS,
+    file_fields: tuple[str, ...] = FILE_FIELDS,
     expected: str = "the recording as the file field 'speech'",
 ) -> UploadedForm:
     """Stream a ``multipart/form-data`` body: file fields into ``folder``, others to memory.
