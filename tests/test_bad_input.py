@@ -21,31 +21,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 import soundfile as sf
-from click.testing import CliRunner
 
+from cli_helpers import assert_one_error_line, invoke
 from qpg_cli.audio import load_audio
 from qpg_cli.beat_skeleton import beat_skeleton
 from qpg_cli.bvh import BvhMotion, write_bvh
-from qpg_cli.cli import main
 from qpg_cli.errors import AudioError, InputError, TranscriptError
 from qpg_cli.transcript import read_transcript
 
 QPG = [sys.executable, "-c", "from qpg_cli.cli import main; main()"]
-
-
-def invoke(*args: object):
-    return CliRunner().invoke(main, [str(a) for a in args])
-
-
-def assert_one_error_line(result, *expected: str) -> str:
-    """Exit code 2 and exactly one line, ``error: ...``, holding every expected text."""
-    assert result.exit_code == 2, result.output
-    assert "Traceback" not in result.output
-    lines = result.output.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), result.output
-    for text in expected:
-        assert text in lines[0], lines[0]
-    return lines[0]
 
 
 def _speech(path: Path, seconds: float, rng: np.random.Generator) -> Path:

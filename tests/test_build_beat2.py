@@ -12,11 +12,10 @@ import h5py
 import numpy as np
 import pytest
 import soundfile as sf
-from click.testing import CliRunner
 
+from cli_helpers import assert_one_error_line, invoke
 from qpg_cli.build import build_database
 from qpg_cli.bvh import BvhMotion, read_bvh, write_bvh
-from qpg_cli.cli import main
 from qpg_cli.corpus_beat2 import discover_beat2
 from qpg_cli.database import open_database
 from qpg_cli.demo_corpus import SPEAKERS, demo_skeleton, demo_takes, plan_take, synthesize_motion
@@ -35,20 +34,6 @@ from smplx_helpers import rest_joints, write_model
 
 SECONDS = 20.0
 STILL = ("pelvis", "jaw", "left_eye_smplhf", "right_eye_smplhf")
-
-
-def invoke(*args: object):
-    return CliRunner().invoke(main, [str(a) for a in args])
-
-
-def assert_one_error_line(result, *expected: str) -> str:
-    assert result.exit_code == 2, result.output
-    assert "Traceback" not in result.output
-    lines = result.output.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), result.output
-    for text in expected:
-        assert text in lines[0], lines[0]
-    return lines[0]
 
 
 @pytest.fixture(scope="module")

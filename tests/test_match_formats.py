@@ -15,6 +15,7 @@ from click.testing import CliRunner
 
 import qpg_cli.cli
 import qpg_cli.match
+from cli_helpers import assert_one_error_line, invoke
 from qpg_cli.bvh import format_hierarchy, read_bvh, write_bvh
 from qpg_cli.cli import main
 from qpg_cli.errors import InputError
@@ -28,20 +29,6 @@ from retarget_helpers import mixamo_apose, renamed_beat, rest_positions, with_tu
 
 ZEGGS = "other/zeggs_067_Speech_2_x_1_0_30fps.bvh"
 SECONDS = 2.5
-
-
-def invoke(*args: object):
-    return CliRunner().invoke(main, [str(a) for a in args])
-
-
-def one_error_line(result, *expected: str) -> str:
-    assert result.exit_code == 2, result.output
-    assert "Traceback" not in result.output
-    lines = result.output.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), result.output
-    for text in expected:
-        assert text in lines[0], lines[0]
-    return lines[0]
 
 
 @pytest.fixture(scope="module")
@@ -94,12 +81,12 @@ def test_the_suffix_chooses_the_format_and_any_other_name_is_a_bvh():
 
 def test_an_npz_from_a_beat_database_is_one_line(demo_db, clip, tmp_path, no_work):
     out = tmp_path / "out.npz"
-    one_error_line(
+    assert_one_error_line(
         invoke("match", clip, "--db", demo_db, "-o", out),
         f"{out}: a BEAT2 npz holds SMPL-X motion",
         "is a BEAT database, not a BEAT2 one",
     )
-    one_error_line(
+    assert_one_error_line(
         invoke("match-many", clip, "--db", demo_db, "-d", tmp_path / "out", "--format", "npz"),
         "a BEAT2 npz holds SMPL-X motion",
     )
@@ -134,7 +121,7 @@ def test_what_cannot_be_written_is_one_line_and_nothing_is_written(
     (tmp_path / "m.txt").write_text("Hips hips\n")
     before = {p: p.read_bytes() for p in [*tmp_path.iterdir(), mixamo]}
     args = [a.format(tmp=tmp_path, mixamo=mixamo) for a in args]
-    one_error_line(invoke("match", clip, "--db", demo_db, *args), expected)
+    assert_one_error_line(invoke("match", clip, "--db", demo_db, *args), expected)
     assert {p: p.read_bytes() for p in [*tmp_path.iterdir(), mixamo]} == before
 
 
@@ -146,7 +133,7 @@ def test_a_batch_with_a_target_it_cannot_use_fails_before_any_recording(
     result = invoke(
         "match-many", clip, "--db", demo_db, "-d", out_dir, "--target", tmp_path / "odd.bvh"
     )
-    one_error_line(result, "odd.bvh: the target's joints for hips")
+    assert_one_error_line(result, "odd.bvh: the target's joints for hips")
     assert not out_dir.exists()
 
 
@@ -299,7 +286,7 @@ def test_standard_output_takes_the_format_asked_for(demo_db, clip, tmp_path, nam
 def test_binary_bytes_are_not_sent_to_a_terminal(demo_db, clip, monkeypatch, no_work):
     monkeypatch.setattr(qpg_cli.cli, "_stdout_is_terminal", lambda: True)
     result = invoke("match", clip, "--db", demo_db, "-o", "-", "--format", "vrma")
-    one_error_line(result, "standard output: a VRM Animation is binary", "> out.vrma")
+    assert_one_error_line(result, "standard output: a VRM Animation is binary", "> out.vrma")
 
 
 def test_match_many_writes_the_format_asked_for_as_match_does(demo_db, clip, mixamo, tmp_path):

@@ -25,7 +25,7 @@ from ..atomic import atomic_path
 from ..beat_skeleton import beat_skeleton
 from .names import humanoid_map
 from .rest import rest_positions
-from .vrma import CENTIMETRES, gltf_writer, vrm_rig
+from .vrma import CENTIMETRES, gltf_writer, joint_nodes, vrm_rig
 
 EXTENSION = "VRMC_vrm"
 
@@ -290,18 +290,7 @@ def avatar_bytes() -> bytes:
     inverse_bind[:, 3, :3] = -metres  # column-major: the translation is the last column
     ibm = add(inverse_bind.reshape(len(skel.joints), 16), "<f4", gl.FLOAT, gl.MAT4)
 
-    children: dict[int, list[int]] = {j: [] for j in range(len(skel.joints))}
-    for j, joint in enumerate(skel.joints):
-        if joint.parent >= 0:
-            children[joint.parent].append(j)
-    nodes = [
-        gl.Node(
-            name=joint.name,
-            translation=[float(v) * CENTIMETRES for v in joint.offset],
-            children=children[j],
-        )
-        for j, joint in enumerate(skel.joints)
-    ]
+    nodes = joint_nodes(gl, skel, scale=CENTIMETRES)
     body = len(nodes)
     nodes.append(gl.Node(name="body", mesh=0, skin=0))
     blob = b"".join(blobs)

@@ -203,6 +203,26 @@ def continuous_quaternions(q: np.ndarray) -> np.ndarray:
     return q
 
 
+def joint_nodes(gl, skeleton: Skeleton, *, scale: float) -> list:
+    """One glTF node per joint (index = joint index), at its offset times ``scale`` (metres per
+    unit), with its children: the hierarchy of a ``.vrma`` and of the default avatar.
+
+    ``gl`` is pygltflib (:func:`gltf_writer`).
+    """
+    children: dict[int, list[int]] = {j: [] for j in range(len(skeleton.joints))}
+    for j, joint in enumerate(skeleton.joints):
+        if joint.parent >= 0:
+            children[joint.parent].append(j)
+    return [
+        gl.Node(
+            name=joint.name,
+            translation=[float(v) * scale for v in joint.offset],
+            children=children[j],
+        )
+        for j, joint in enumerate(skeleton.joints)
+    ]
+
+
 def gltf_writer():
     """The ``pygltflib`` module (an optional dependency: ``qpg[vrm]``), or a
     :class:`~qpg_cli.errors.QpgError` saying how to install it."""
@@ -300,18 +320,7 @@ def write_vrma(
         )
     )
 
-    children: dict[int, list[int]] = {j: [] for j in range(len(skel.joints))}
-    for j, joint in enumerate(skel.joints):
-        if joint.parent >= 0:
-            children[joint.parent].append(j)
-    nodes = [
-        gl.Node(
-            name=joint.name,
-            translation=[float(v) * metres_per_unit for v in joint.offset],
-            children=children[j],
-        )
-        for j, joint in enumerate(skel.joints)
-    ]
+    nodes = joint_nodes(gl, skel, scale=metres_per_unit)
     blob = b"".join(blobs)
     gltf = gl.GLTF2(
         asset=gl.Asset(version="2.0", generator=f"qpg {__version__}"),
