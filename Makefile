@@ -56,10 +56,14 @@ demo: install out/demo.bvh
 
 # --- evaluation: the paper's objective table (README "Evaluation") ----------------------------
 # make eval CORPUS=path/to/beat SPEAKERS=2 [SPLIT=test] [PRESET=cpu] [SPLIT_RULE=beat] -j2
+# make eval CORPUS=path/to/beat_english_v2.0.0 SPEAKERS=2 SMPLX_MODEL=SMPLX_NEUTRAL_2020.npz -j2
+#                           (BEAT2: split by its train_test_split.csv unless SPLIT_RULE is given)
 # make demo-eval -j2        (the demo corpus at its defaults, db/demo.h5, results in out/demo/)
 SPLIT ?= test
 PRESET ?= cpu
-SPLIT_RULE ?= beat
+# unset: build-db's default (beat; a BEAT2 folder: its csv)
+SPLIT_RULE ?=
+SMPLX_MODEL ?=
 # SYSTEMS=a,b,... runs those; unset, every system qpg eval-plan knows (constants.SYSTEMS)
 SYSTEMS ?=
 EVAL_SEED ?= 0
@@ -71,8 +75,8 @@ EVAL_DIR ?= out/$(EVAL_NAME)
 
 eval: install
 	@test -n "$(CORPUS)" || { echo "error: make eval needs CORPUS=path/to/beat (e.g. make eval CORPUS=beat SPEAKERS=2)" >&2; exit 2; }
-	@test -f $(EVAL_DB) || $(QPG) build-db $(CORPUS) $(if $(SPEAKERS),--speakers $(SPEAKERS)) --split $(SPLIT_RULE) --preset $(PRESET) --resume -o $(EVAL_DB)
-	$(QPG) eval-plan $(EVAL_DB) $(CORPUS) --split $(SPLIT) $(if $(SYSTEMS),--systems $(SYSTEMS)) --seed $(EVAL_SEED) -d $(EVAL_DIR)
+	@test -f $(EVAL_DB) || $(QPG) build-db $(CORPUS) $(if $(SPEAKERS),--speakers $(SPEAKERS)) $(if $(SPLIT_RULE),--split $(SPLIT_RULE)) $(if $(SMPLX_MODEL),--smplx-model $(SMPLX_MODEL)) --preset $(PRESET) --resume -o $(EVAL_DB)
+	$(QPG) eval-plan $(EVAL_DB) $(CORPUS) --split $(SPLIT) $(if $(SYSTEMS),--systems $(SYSTEMS)) --seed $(EVAL_SEED) $(if $(SMPLX_MODEL),--smplx-model $(SMPLX_MODEL)) -d $(EVAL_DIR)
 	$(MAKE) --no-print-directory -f $(EVAL_DIR)/eval.mk QPG=$(abspath $(QPG)) SCORE_OPTS='$(SCORE_OPTS)'
 	@cat $(EVAL_DIR)/results.txt
 

@@ -55,6 +55,19 @@ def test_plan_lists_the_test_takes_and_writes_a_makefile(evaluated, demo_db: Pat
     assert (plan.path.stat().st_mtime_ns, plan.makefile.stat().st_mtime_ns) == before
 
 
+def test_a_beat_plan_is_written_as_before_beat2(evaluated):
+    """BEAT2's keys (each take's npz and body, the plan's bodies) are not in a BEAT plan, so a
+    BEAT plan's file is the one earlier versions wrote."""
+    plan, _ = evaluated
+    data = json.loads(plan.path.read_text())
+    assert "bodies" not in data and plan.bodies == ()
+    keys = {"stem", "index", "bvh", "wav", "transcript", "start_frame", "n_frames"}
+    assert all(set(t) == keys for t in (*data["takes"], *data["train"]))
+    assert (
+        "layout" not in json.loads((Path(plan.out_dir) / "results.json").read_text())["reference"]
+    )
+
+
 def test_every_system_has_the_reference_length_and_skeleton(evaluated):
     plan, _ = evaluated
     gt = read_bvh(plan.output("gt", STEM))

@@ -505,8 +505,19 @@ def render(
 @click.option(
     "-d", "--out-dir", type=click.Path(path_type=Path), help="Output folder [out/<db stem>]."
 )
+@click.option(
+    "--smplx-model",
+    type=click.Path(path_type=Path),
+    help="BEAT2: the SMPL-X model file, for takes whose body shape DB does not store.",
+)
 def eval_plan(
-    db: Path, corpus: Path, split: str, systems: str, seed: int, out_dir: Path | None
+    db: Path,
+    corpus: Path,
+    split: str,
+    systems: str,
+    seed: int,
+    out_dir: Path | None,
+    smplx_model: Path | None,
 ) -> None:
     """Plan an evaluation: OUT/plan.json and OUT/eval.mk (one make target per system and take).
 
@@ -521,6 +532,7 @@ def eval_plan(
         systems=[s.strip() for s in systems.split(",") if s.strip()],
         seed=seed,
         out_dir=out_dir,
+        smplx_model=smplx_model,
         warn=lambda m: log.warning(m),
     )
     plan_path, makefile = write_plan(plan)
@@ -569,6 +581,11 @@ def _score_option(name: str, **kwargs):
     type=click.Path(path_type=Path),
     help="FGD extractor file, reused when it matches [<results folder>/fgd_extractor.h5].",
 )
+@click.option(
+    "--smplx-model",
+    type=click.Path(path_type=Path),
+    help="SMPL-X model file: the skeleton of BEAT2 npz files [the --plan database's shapes].",
+)
 @_score_option("--fps", help="Frame rate of every metric.")
 @_score_option(
     "--bones",
@@ -601,12 +618,14 @@ def score(
     audio_dir: Path | None,
     plan: Path | None,
     extractor: Path | None,
+    smplx_model: Path | None,
     **options,
 ) -> None:
-    """Score folders of BVH (one per system) against GT_DIR: FGD, Hellinger, BeatAlign, ...
+    """Score folders of BVH or BEAT2 npz (one per system) against GT_DIR: FGD, Hellinger, ...
 
-    Every GT_DIR/<take>.bvh needs a <take>.bvh of the same skeleton in each PRED_DIR. Writes
-    results.json, results.md, results.txt and speed_<system>.png into the results folder.
+    Every GT_DIR/<take>.bvh (or .npz) needs a <take>.bvh or .npz of the same skeleton in each
+    PRED_DIR. Writes results.json, results.md, results.txt and speed_<system>.png into the
+    results folder.
     """
     from .evaluate import ScoreParams, format_table, score_and_write
 
@@ -620,6 +639,7 @@ def score(
         plan=plan,
         extractor=extractor,
         params=ScoreParams(**options),
+        smplx_model=smplx_model,
     )
     for line in format_table(result):
         click.echo(line)

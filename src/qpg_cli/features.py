@@ -285,6 +285,45 @@ def joint_positions(
     return pos[:, [remap[j] for j in wanted]]
 
 
+def body_frame(motion: BvhMotion, *, joints: Sequence[str]) -> BvhMotion:
+    """The motion seen from the body of ``joints``: every joint above all of them at rest.
+
+    The joints above all of ``joints`` that are not among them (their common ancestors) get
+    rotation channels of 0, the rest pose. BEAT's Hips is the root, which hip-centric positions
+    (:func:`joint_positions`) hold at rest anyway: a BEAT motion is returned as it is. On SMPL-X
+    the ``root`` and the ``pelvis`` are above the spine, and the pelvis's rotation is the
+    body's global orientation, which the gesture features leave out as they leave out BEAT's
+    Hips: without it the body faces its rest direction, as a BEAT body does.
+
+    Parameters
+    ----------
+    motion : BvhMotion
+    joints : sequence of str
+        Joints of the skeleton (e.g. a layout's upper body); names it lacks are ignored.
+
+    Returns
+    -------
+    BvhMotion
+    """
+    skel = motion.skeleton
+    parents = skel.parents
+    present = [skel.index(n) for n in joints if n in skel.names]
+    common: set[int] | None = None
+    for j in present:
+        chain = set()
+        while j >= 0:
+            chain.add(j)
+            j = int(parents[j])
+        common = chain if common is None else common & chain
+    above = sorted((common or set()) - set(present))
+    columns = [c for j in above if parents[j] >= 0 for c in skel.rotation_columns(skel.names[j])]
+    if not columns:
+        return motion
+    values = np.array(motion.values, copy=True)
+    values[:, columns] = 0
+    return motion.with_values(values)
+
+
 def root_positions(motion: BvhMotion) -> np.ndarray:
     """The root's world position per frame, (T, 3), float64: its position channels where it has
     them (absolute, as BVH root channels are), its OFFSET on the other axes."""

@@ -11,7 +11,7 @@ Standard library only, like :mod:`qpg_cli.constants`.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
 from .constants import UPPER_BODY_JOINTS
@@ -120,3 +120,17 @@ def layout_of(config: Mapping[str, object]) -> BodyLayout:
         tuple(str(j) for j in hands),
         known.still if known is not None else (),
     )
+
+
+def layout_of_skeleton(names: Iterable[str]) -> BodyLayout:
+    """The layout of a skeleton by its joint names: BEAT's when it has BEAT's upper body, else
+    BEAT2's when it has SMPL-X's, else BEAT's (whose missing joints the caller then names).
+
+    For files that carry no database config: the motion that ``qpg score`` and ``qpg render``
+    read.
+    """
+    present = set(names)
+    for layout in (BEAT, BEAT2):
+        if present.issuperset(layout.upper_body) and present.issuperset(layout.hands):
+            return layout
+    return BEAT

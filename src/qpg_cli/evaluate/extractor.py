@@ -21,8 +21,8 @@ import numpy as np
 
 from .. import __version__
 from ..atomic import atomic_path, check_writable
+from ..constants import UPPER_BODY_JOINTS
 from ..errors import DatabaseError, InputError
-from ..features import UPPER_BODY_JOINTS
 from ..metrics import clip_windows, joint_mean_speed, pose_stats
 from ..models.motion_ae import MotionAE, embed_windows, train_motion_ae
 from ..models.training import torch_threads
@@ -37,10 +37,11 @@ EXTRACTOR_FORMAT = "qpg-fgd-extractor"
 EXTRACTOR_VERSION = 1
 
 
-def extractor_params(params: ScoreParams) -> dict:
-    """What the FGD extractor depends on: a stored extractor is reused only if equal."""
+def extractor_params(params: ScoreParams, *, joints: Sequence[str]) -> dict:
+    """What the FGD extractor of positions of ``joints`` depends on: a stored extractor is
+    reused only if equal."""
     return {
-        "joints": list(UPPER_BODY_JOINTS),
+        "joints": list(joints),
         "fps": params.fps,
         "clip_length": params.clip_length,
         "train_stride": params.fgd_train_stride or params.clip_stride,
@@ -98,6 +99,7 @@ def train_extractor(
     params: ScoreParams,
     fingerprint: str,
     source: str,
+    joints: Sequence[str] = UPPER_BODY_JOINTS,
 ) -> FgdExtractor:
     """Train the FGD autoencoder on ground-truth motion (GENEA 2022 recipe, fixed seed).
 
@@ -108,12 +110,14 @@ def train_extractor(
     params : ScoreParams
     fingerprint, source : str
         Recorded with the extractor (see :class:`FgdExtractor`).
+    joints : sequence of str
+        The J joints, in order (default BEAT's 15 upper-body joints).
 
     Returns
     -------
     FgdExtractor
     """
-    p = extractor_params(params)
+    p = extractor_params(params, joints=joints)
     mean, std = pose_stats(positions, min_std=params.min_std)
     clips = clip_windows(
         positions, length=params.clip_length, stride=p["train_stride"], mean=mean, std=std
@@ -214,13 +218,14 @@ def get_extractor(
     params: ScoreParams,
     plan: EvalPlan | None,
     reference: dict[str, Motion],
+    joints: Sequence[str],
 ) -> FgdExtractor:
     """The extractor stored at ``path`` if it fits, else one trained now (and stored there).
 
     With a plan it is trained on the database's training takes; without one, on the reference
-    motion itself (and says so).
+    motion itself (and says so). ``joints`` are the scored joints (the reference's layout).
     """
-    wanted = extractor_params(params)
+    wanted = extractor_params(params, joints=joints)
     if plan is not None:
         fingerprint = plan.fingerprint
         source = f"the {len(plan.train)} training takes of {Path(plan.database).name}"
@@ -240,12 +245,14 @@ def get_extractor(
                 path=plan.path,
             )
         log.info("reading the %d training takes for the FGD extractor", len(plan.train))
-        train = train_positions(plan, fps=params.fps)
+        train = train_positions(plan, fps=params.fps, joints=joints)
     else:
         log.warning("no training set given: the FGD extractor is trained on the reference")
         train = [m.positions for m in reference.values()]
     log.info("training the FGD extractor (%d epochs)", params.fgd_epochs)
-    ex = train_extractor(train, params=params, fingerprint=fingerprint, source=source)
+    ex = train_extractor(
+        train, params=params, fingerprint=fingerprint, source=source, joints=joints
+    )
     if path is not None:
         save_extractor(path, ex)
     return ex

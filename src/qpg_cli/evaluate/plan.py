@@ -5,6 +5,12 @@ is the motion the database was built from. It is written as ``OUT/plan.json`` an
 ``OUT/eval.mk``, a makefile with one target per system and take; both are rewritten only when
 their content changes, so their time stamps (and make's view of what is up to date) survive a
 rerun.
+
+A BEAT2 database's corpus is a BEAT2 root (:mod:`qpg_cli.corpus_beat2`): its takes are found
+and split as the build found them (the csv, or the rule it was built with), and each take's
+SMPL-X skeleton (its rest joints, part of the fingerprint) comes from the database's stored body
+shapes, or from the model file where a take's shape is not stored; the plan keeps each distinct
+skeleton once (:attr:`EvalPlan.bodies`).
 """
 
 from __future__ import annotations
@@ -13,16 +19,24 @@ import json
 import os
 import shlex
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .. import __version__
 from ..atomic import atomic_text, check_writable
-from ..constants import DEFAULT_EVAL_SPLIT, FEATURE_FPS, SPLITS, SYSTEMS
-from ..corpus import corpus_fingerprint, discover_takes, split_takes
+from ..constants import DEFAULT_EVAL_SPLIT, FEATURE_FPS, SPLIT_RULES, SPLITS, SYSTEMS
+from ..corpus import Take, corpus_fingerprint, discover_takes, split_takes
+from ..corpus_beat2 import SPLIT_FILE, discover_beat2
 from ..database import open_database
 from ..errors import CorpusError, InputError, check_seed
 from ..outputs import check_outputs
+
+if TYPE_CHECKING:
+    from ..database import GestureDatabase
+
+#: A BEAT2 take's SMPL-X rest joints, (55, 3) in metres, as nested tuples (as ``Take`` has them).
+Body = tuple[tuple[float, ...], ...]
 
 PLAN_FORMAT = "qpg-eval-plan"
 PLAN_VERSION = 1
@@ -38,27 +52,51 @@ class PlanTake:
         File stem, the output name (``<system>/<stem>.bvh``).
     index : int
         Index of the take in the database's ``/takes``.
-    bvh, wav : str
-        The corpus files.
+    bvh : str or None
+        The corpus motion of a BEAT take (None for a BEAT2 take).
+    wav : str
+        The corpus audio.
     transcript : str or None
         The corpus transcript, if any.
     start_frame : int
         First 60 fps frame of the part used (non-zero for the halves of a split take).
     n_frames : int
         60 fps frames used (cropped to the audio, as in the database).
+    npz : str or None
+        The corpus motion of a BEAT2 take (SMPL-X npz).
+    body : int or None
+        A BEAT2 take's skeleton: its index in :attr:`EvalPlan.bodies`.
     """
 
     stem: str
     index: int
-    bvh: str
+    bvh: str | None
     wav: str
     transcript: str | None
     start_frame: int
     n_frames: int
+    npz: str | None = None
+    body: int | None = None
 
     @property
     def seconds(self) -> float:
         return self.n_frames / FEATURE_FPS
+
+    @property
+    def motion_file(self) -> str:
+        """The corpus motion: the BVH, or a BEAT2 take's npz."""
+        motion = self.bvh if self.bvh is not None else self.npz
+        if motion is None:
+            raise ValueError(f"take {self.stem} has no motion file")
+        return motion
+
+    def to_json(self) -> dict:
+        """The take as ``plan.json`` holds it (a BEAT take without the BEAT2 keys, as before)."""
+        data = asdict(self)
+        for key in ("npz", "body"):
+            if data[key] is None:
+                del data[key]
+        return data
 
 
 @dataclass(frozen=True)
@@ -78,6 +116,8 @@ class EvalPlan:
     fingerprint: str
     takes: tuple[PlanTake, ...]
     train: tuple[PlanTake, ...]
+    #: The SMPL-X rest joints of the BEAT2 takes, each distinct one once (none for BEAT).
+    bodies: tuple[Body, ...] = ()
 
     @property
     def path(self) -> Path:
@@ -115,9 +155,14 @@ class EvalPlan:
             "seed": self.seed,
             "out_dir": self.out_dir,
             "fingerprint": self.fingerprint,
-            "takes": [asdict(t) for t in self.takes],
-            "train": [asdict(t) for t in self.train],
+            "takes": [t.to_json() for t in self.takes],
+            "train": [t.to_json() for t in self.train],
+            **({"bodies": [[list(row) for row in b] for b in self.bodies]} if self.bodies else {}),
         }
+
+    def rest_joints(self, take: PlanTake) -> Body | None:
+        """The SMPL-X rest joints of a BEAT2 take (None for a BEAT take)."""
+        return None if take.body is None else self.bodies[take.body]
 
 
 def _check_systems(systems: Iterable[str]) -> tuple[str, ...]:
@@ -146,13 +191,14 @@ def plan_evaluation(
     systems: Sequence[str] = SYSTEMS,
     seed: int = 0,
     out_dir: str | os.PathLike[str] | None = None,
+    smplx_model: str | os.PathLike[str] | None = None,
     warn: Callable[[str], None] | None = None,
 ) -> EvalPlan:
     """Plan the evaluation of a database on one split of its corpus.
 
     The corpus is discovered and split with the database's own settings (split rule, speakers,
-    types) and must give the database's fingerprint, so that the reference motion is the motion
-    the database was built from.
+    types; for BEAT2 the csv and ``additional``) and must give the database's fingerprint, so
+    that the reference motion is the motion the database was built from.
 
     Parameters
     ----------
@@ -168,6 +214,9 @@ def plan_evaluation(
         Seed of ``qpg match`` and of the random baseline.
     out_dir : path, optional
         Default ``out/<database stem>``.
+    smplx_model : path, optional
+        A BEAT2 database's SMPL-X model file, for takes whose body shape the database does not
+        store (it stores each training speaker's); not needed otherwise.
 
     Returns
     -------
@@ -177,6 +226,8 @@ def plan_evaluation(
     ------
     CorpusError
         If the corpus does not match the database, or the split has no takes.
+    InputError
+        For a BEAT2 take whose body shape the database does not store, without ``smplx_model``.
     """
     systems = _check_systems(systems)
     check_seed(seed)
@@ -187,6 +238,12 @@ def plan_evaluation(
         config = database.config
         records = database.takes
         fingerprint = database.fingerprint
+        beat2 = database.layout.name == "beat2"
+        takes, splits = (
+            _beat2_splits(corpus, config, database, smplx_model=smplx_model, warn=warn)
+            if beat2
+            else (None, None)
+        )
     if not any(r.split == split for r in records):
         counts = ", ".join(f"{s} {sum(r.split == s for r in records)}" for s in SPLITS)
         raise CorpusError(
@@ -194,11 +251,12 @@ def plan_evaluation(
             path=db_path,
             hint="choose another --split, or rebuild with a split rule that holds takes out",
         )
-    rule = str(config.get("split", "beat"))
-    speakers = config.get("speakers")
-    types = config.get("types", [0])
-    takes = discover_takes(corpus, speakers=speakers, types=types, warn=warn)
-    splits = split_takes(takes, rule=rule, warn=warn)
+    if splits is None:
+        rule = str(config.get("split", "beat"))
+        speakers = config.get("speakers")
+        types = config.get("types", [0])
+        takes = discover_takes(corpus, speakers=speakers, types=types, warn=warn)
+        splits = split_takes(takes, rule=rule, warn=warn)
     ordered = [(s, t) for s in SPLITS for t in splits.get(s, [])]
     found = corpus_fingerprint([t for _, t in ordered])
     if found != fingerprint or len(ordered) != len(records):
@@ -210,6 +268,7 @@ def plan_evaluation(
         )
     chosen: list[PlanTake] = []
     train: list[PlanTake] = []
+    bodies: dict[Body, int] = {}
     for i, ((s, take), rec) in enumerate(zip(ordered, records, strict=True)):
         if (rec.stem, rec.split) != (take.stem, s):
             raise CorpusError(
@@ -221,11 +280,15 @@ def plan_evaluation(
         item = PlanTake(
             stem=take.stem,
             index=i,
-            bvh=str(take.bvh),
+            bvh=None if take.bvh is None else str(take.bvh),
             wav=str(take.wav),
             transcript=None if take.transcript is None else str(take.transcript),
             start_frame=start,
             n_frames=rec.n_frames,
+            npz=None if take.npz is None else str(take.npz),
+            body=None
+            if take.rest_joints is None
+            else bodies.setdefault(take.rest_joints, len(bodies)),
         )
         if s == split:
             chosen.append(item)
@@ -244,7 +307,66 @@ def plan_evaluation(
         fingerprint=fingerprint,
         takes=tuple(chosen),
         train=tuple(train),
+        bodies=tuple(bodies),
     )
+
+
+def _beat2_splits(
+    corpus: str | os.PathLike[str],
+    config: dict,
+    database: GestureDatabase,
+    *,
+    smplx_model: str | os.PathLike[str] | None,
+    warn: Callable[[str], None] | None,
+) -> tuple[list[Take], dict[str, list[Take]]]:
+    """A BEAT2 database's corpus found and split as its build did, each take with its skeleton.
+
+    The split is the corpus's ``train_test_split.csv`` when the database records a file of that
+    name (the build's default), else the rule or split file it records.
+    """
+    takes, csv_split = discover_beat2(
+        corpus,
+        speakers=config.get("speakers"),
+        types=config.get("types"),
+        additional=bool(config.get("additional", False)),
+        warn=warn,
+    )
+    takes = _with_bodies(takes, database, smplx_model=smplx_model)
+    rule = str(config.get("split", ""))
+    if rule in SPLIT_RULES or Path(rule).name != SPLIT_FILE:
+        return takes, split_takes(takes, rule=rule, warn=warn)
+    parts = (*SPLITS, "unused")
+    return takes, {part: [t for t in takes if csv_split[t.stem] == part] for part in parts}
+
+
+def _with_bodies(
+    takes: list[Take], database: GestureDatabase, *, smplx_model: str | os.PathLike[str] | None
+) -> list[Take]:
+    """The BEAT2 takes with their rest joints: from the model file when one is given, else the
+    database's stored rest joints of the take's body shape (the build's numbers exactly)."""
+    # Imported here: numpy, the npz reader and the model, which a BEAT plan does not need.
+    from ..build.takes import with_rest_joints
+    from ..smplx.beat2_npz import read_beat2_betas
+    from ..smplx.model import load_smplx_model
+    from .bodies import Bodies
+
+    if smplx_model is not None:
+        return with_rest_joints(takes, load_smplx_model(smplx_model))
+    bodies = Bodies.of_database(database)
+    out = []
+    for take in takes:
+        rest = bodies.rest_joints(read_beat2_betas(take.npz))
+        if rest is None:
+            raise InputError(
+                f"take {take.stem}: the database does not store its body shape (it keeps each "
+                "training speaker's), so its skeleton needs the SMPL-X model file",
+                path=take.npz,
+                hint="give --smplx-model SMPLX_NEUTRAL_2020.npz, the file the database was built "
+                "with",
+            )
+        rows = tuple(tuple(float(v) for v in row) for row in rest)
+        out.append(replace(take, rest_joints=rows))
+    return out
 
 
 def read_plan(path: str | os.PathLike[str]) -> EvalPlan:
@@ -271,7 +393,7 @@ def read_plan(path: str | os.PathLike[str]) -> EvalPlan:
             hint="run qpg eval-plan again",
         )
     try:
-        return EvalPlan(
+        plan = EvalPlan(
             database=str(data["database"]),
             corpus=str(data["corpus"]),
             split=str(data["split"]),
@@ -281,11 +403,19 @@ def read_plan(path: str | os.PathLike[str]) -> EvalPlan:
             fingerprint=str(data["fingerprint"]),
             takes=tuple(PlanTake(**t) for t in data["takes"]),
             train=tuple(PlanTake(**t) for t in data["train"]),
+            bodies=tuple(
+                tuple(tuple(float(v) for v in row) for row in b) for b in data.get("bodies", [])
+            ),
         )
+        for take in (*plan.takes, *plan.train):
+            if take.body is not None and not 0 <= take.body < len(plan.bodies):
+                raise ValueError(f"take {take.stem} names body {take.body}")
+            _ = take.motion_file  # a take without motion is no take
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(
             f"is a damaged plan ({exc})", path=path, hint="run qpg eval-plan"
         ) from None
+    return plan
 
 
 def _write_if_changed(path: Path, text: str) -> bool:
@@ -309,7 +439,7 @@ def take_prerequisites(plan: EvalPlan, system: str, take: PlanTake) -> list[str]
     nothing else.
     """
     if system == "gt":
-        files = [take.bvh, take.wav]
+        files = [take.motion_file, take.wav]
         if take.transcript is not None:
             files.append(take.transcript)
         return [*files, plan.database]
@@ -320,7 +450,7 @@ def _plan_inputs(plan: EvalPlan) -> list[tuple[str, str | None]]:
     """The database and the corpus files of every take a plan reads."""
     files = [("database", plan.database)]
     for take in (*plan.takes, *plan.train):
-        files += [("corpus", take.bvh), ("corpus", take.wav), ("corpus", take.transcript)]
+        files += [("corpus", take.motion_file), ("corpus", take.wav), ("corpus", take.transcript)]
     return files
 
 

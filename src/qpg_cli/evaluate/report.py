@@ -16,6 +16,7 @@ import numpy as np
 
 from ..atomic import atomic_path, atomic_text, check_writable
 from ..outputs import check_outputs
+from .motion import MOTION_SUFFIXES
 from .params import ScoreParams
 from .plan import EvalPlan, read_plan
 from .scoring import (
@@ -214,6 +215,11 @@ def _safe_name(name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
 
 
+def _motion(folder: str | os.PathLike[str]) -> list[Path]:
+    """The scored files of a folder (BVH and BEAT2 npz)."""
+    return sorted(p for suffix in MOTION_SUFFIXES for p in Path(folder).glob(f"*{suffix}"))
+
+
 def _check_score_files(
     out_dir: Path,
     names: Sequence[str],
@@ -223,16 +229,18 @@ def _check_score_files(
     audio_dir: str | os.PathLike[str] | None,
     plan: str | os.PathLike[str] | None = None,
     extractor: str | os.PathLike[str] | None = None,
+    smplx_model: str | os.PathLike[str] | None = None,
 ) -> None:
     """Refuse results, plots or an extractor that would overwrite a scored file or each other."""
     outputs: list = [("-o", out_dir / n) for n in _RESULT_FILES]
     outputs += [("-o", out_dir / f"speed_{_safe_name(n)}.png") for n in names]
     outputs.append(("--extractor", extractor))  # also read, when it matches: not an input here
     audio = Path(audio_dir if audio_dir is not None else gt_dir)
-    inputs: list = [("GT_DIR", p) for p in sorted(Path(gt_dir).glob("*.bvh"))]
-    inputs += [("PRED_DIR", p) for d in pred_dirs for p in sorted(Path(d).glob("*.bvh"))]
+    inputs: list = [("GT_DIR", p) for p in _motion(gt_dir)]
+    inputs += [("PRED_DIR", p) for d in pred_dirs for p in _motion(d)]
     inputs += [("--audio-dir", p) for p in sorted(audio.glob("*.wav"))]
     inputs.append(("--plan", plan))
+    inputs.append(("--smplx-model", smplx_model))
     check_outputs(outputs, inputs)
 
 
@@ -329,6 +337,7 @@ def score_and_write(
     plan: EvalPlan | str | os.PathLike[str] | None = None,
     extractor: str | os.PathLike[str] | None = None,
     params: ScoreParams | None = None,
+    smplx_model: str | os.PathLike[str] | None = None,
 ) -> tuple[ScoreResult, list[Path]]:
     """``qpg score``: :func:`~qpg_cli.evaluate.scoring.score_folders`, then
     :func:`write_results`.
@@ -355,9 +364,16 @@ def score_and_write(
         audio_dir=audio_dir,
         plan=plan_file,
         extractor=extractor,
+        smplx_model=smplx_model,
     )
     check_writable(out / "results.json")
     result = score_folders(
-        gt_dir, pred_dirs, audio_dir=audio_dir, plan=plan, extractor=extractor, params=params
+        gt_dir,
+        pred_dirs,
+        audio_dir=audio_dir,
+        plan=plan,
+        extractor=extractor,
+        params=params,
+        smplx_model=smplx_model,
     )
     return result, write_results(result, out)

@@ -1,4 +1,8 @@
-"""Scoring folders of BVH against a reference folder (``qpg score``): every metric per system.
+"""Scoring folders of motion against a reference folder (``qpg score``): every metric per system.
+
+The folders hold BVH or BEAT2 npz files (:func:`~qpg_cli.evaluate.motion.read_motion`); the
+joints scored are those of the reference's layout (BEAT's 15, or SMPL-X's 13 upper-body joints
+and its fingers for the hands).
 
 Per system: Hellinger distance of the joint-speed histograms, FGD on feature space (the
 extractor's features) and on raw data space (the z-scored windows), BeatAlign with its
@@ -23,6 +27,7 @@ from .. import __version__
 from ..audio import load_audio
 from ..constants import SAMPLE_RATE
 from ..errors import InputError
+from ..layout import BEAT
 from ..metrics import (
     audio_onsets,
     beat_align,
@@ -39,8 +44,9 @@ from ..metrics import (
     rotation_speed_histogram,
     speed_histogram,
 )
+from .bodies import Bodies
 from .extractor import FgdExtractor, get_extractor
-from .motion import Motion, bvh_files, load_reference, load_system
+from .motion import MOTION_SUFFIXES, Motion, load_reference, load_system, motion_files
 from .params import ScoreParams
 from .plan import EvalPlan
 
@@ -291,6 +297,13 @@ def _audio_onsets(
     return out
 
 
+def _listing(folder: Path) -> list[Path]:
+    """The motion files of a folder by name alone (none when it is not a folder)."""
+    if not folder.is_dir():
+        return []
+    return [p for p in folder.iterdir() if p.suffix in MOTION_SUFFIXES]
+
+
 def system_names(pred_dirs: Sequence[Path], names: Sequence[str] | None = None) -> list[str]:
     """The systems' names: given, else the folder names (a repeated one is the whole path)."""
     names = list(names) if names is not None else [p.name or str(p) for p in pred_dirs]
@@ -313,14 +326,21 @@ def score_folders(
     extractor: str | os.PathLike[str] | None = None,
     params: ScoreParams | None = None,
     names: Sequence[str] | None = None,
+    smplx_model: str | os.PathLike[str] | None = None,
 ) -> ScoreResult:
-    """Score folders of BVH against a reference folder (``qpg score``).
+    """Score folders of BVH or BEAT2 npz against a reference folder (``qpg score``).
 
-    Every ``<stem>.bvh`` of ``gt_dir`` is a reference take; each prediction folder must hold a
-    BVH of the same name and skeleton (joint names and hierarchy of the 15 upper-body joints) for
+    Every ``<stem>.bvh`` or ``<stem>.npz`` of ``gt_dir`` is a reference take; each prediction
+    folder must hold a file of the same stem and skeleton (joint names and hierarchy of the
+    scored upper-body joints: BEAT's 15, or SMPL-X's 13 when the reference is SMPL-X motion) for
     each. Positions come from forward kinematics at ``params.fps`` (other frame rates are
     resampled); each prediction is trimmed to its reference's length (and the reference to the
     prediction's, if that is shorter, which is reported), so both sides use the same windows.
+
+    An npz is read onto the SMPL-X skeleton of its body shape: the rest joints come from
+    ``smplx_model`` when given, else from the plan's BEAT2 database (which stores each training
+    speaker's shape); a prediction scored on the reference's bones (the default) needs neither,
+    it is read on its reference take's skeleton.
 
     Parameters
     ----------
@@ -340,6 +360,8 @@ def score_folders(
     params : ScoreParams, optional
     names : sequence of str, optional
         System names instead of the folder names.
+    smplx_model : path, optional
+        The SMPL-X model file (``SMPLX_NEUTRAL_2020.npz``), for npz files (see above).
 
     Returns
     -------
@@ -359,7 +381,8 @@ def score_folders(
     ------
     InputError
         For a missing or empty folder, a prediction folder missing takes (named), a file of
-        another skeleton (saying how it differs), or motion too short for one FGD clip.
+        another skeleton (saying how it differs), motion too short for one FGD clip, or an npz
+        whose skeleton is not known (saying what to give).
     """
     params = params or ScoreParams()
     gt_dir = Path(gt_dir)
@@ -369,11 +392,18 @@ def score_folders(
     names = system_names(pred_dirs, names)
     warnings: list[str] = []
 
-    ref_files = bvh_files(gt_dir, what="reference folder")
-    reference = load_reference(ref_files, fps=params.fps)
+    ref_files = motion_files(gt_dir, what="reference folder")
+    bodies = None
+    if smplx_model is not None or any(
+        p.suffix == ".npz" for folder in (gt_dir, *pred_dirs) for p in _listing(folder)
+    ):  # the model, or the database's shapes, are read only for npz files
+        bodies = Bodies.open(
+            smplx_model=smplx_model, database=plan.database if plan is not None else None
+        )
+    reference, layout = load_reference(ref_files, fps=params.fps, bodies=bodies)
     stems = list(reference)
     systems = {
-        name: load_system(d, reference, ref_files, params)
+        name: load_system(d, reference, ref_files, params, layout=layout, bodies=bodies)
         for name, d in zip(names, pred_dirs, strict=True)
     }
     if audio_dir is None and any(gt_dir.glob("*.wav")):
@@ -385,6 +415,7 @@ def score_folders(
         params=params,
         plan=plan,
         reference=reference,
+        joints=layout.upper_body,
     )
     cache: dict[tuple[int, ...], _Reference] = {}
     results: dict[str, dict] = {}
@@ -484,6 +515,16 @@ def score_folders(
         "audio_onsets": int(sum(len(v) for v in onsets.values())),
         "moving_channels": _moving_count([reference[s] for s in stems]),
         "jerk_p99": ref_all.jerk,
+        # the joints scored, where they are not BEAT's (whose results stay as they were)
+        **(
+            {}
+            if layout == BEAT
+            else {
+                "layout": layout.name,
+                "joints": list(layout.upper_body),
+                "hand_joints": list(layout.hands),
+            }
+        ),
     }
     ex_info = {
         "file": None if extractor is None else str(extractor),

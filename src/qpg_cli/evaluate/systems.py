@@ -1,7 +1,8 @@
 """Running the systems of a plan (``qpg eval-take``): one system on one take, or all that are stale.
 
 ``gt`` is the take's own motion, audio and words, cut to the part the database uses: the
-reference of the scores and the input of every other system. ``full``, ``no-phase``,
+reference of the scores and the input of every other system (a BEAT2 take's motion as BVH on
+its SMPL-X skeleton, at its 30 fps). ``full``, ``no-phase``,
 ``no-text`` and ``no-audio`` are ``qpg match`` with the paper's ablations, decoded as ``qpg
 match`` decodes by default; ``full-vqvae`` and ``full-hybrid`` are ``full`` with the other
 ``--decode`` modes. ``random`` is random one-step continuations of the database, decoded as
@@ -25,7 +26,7 @@ import numpy as np
 
 from ..atomic import atomic_path, atomic_text, check_writable
 from ..audio import load_audio
-from ..bvh import read_bvh, write_bvh
+from ..bvh import write_bvh
 from ..constants import (
     CODE_SECONDS,
     CODES_PER_STEP,
@@ -39,7 +40,7 @@ from ..errors import DatabaseError, InputError
 from ..options import DEFAULT_DECODE, DecodeMode, MatchOptions
 from ..outputs import check_outputs
 from ..transcript import Transcript, read_transcript, words_within, write_textgrid
-from .motion import crop_rows
+from .motion import read_take
 from .plan import EvalPlan, PlanTake, read_plan, take_prerequisites, write_plan
 
 if TYPE_CHECKING:
@@ -93,7 +94,7 @@ def _take_files(plan: EvalPlan, system: str, take: PlanTake) -> tuple[list[Path]
     out = plan.output(system, take.stem)
     if system == "gt":  # the BVH, the cut audio and one transcript; the other one is removed
         outputs = [out, *(out.parent / f"{take.stem}{e}" for e in (".wav", ".TextGrid", ".txt"))]
-        inputs = [("corpus", take.bvh), ("corpus", take.wav), ("corpus", take.transcript)]
+        inputs = [("corpus", take.motion_file), ("corpus", take.wav), ("corpus", take.transcript)]
     else:
         outputs = [out, out.with_suffix(".json")]
         gt = plan.output("gt", take.stem)
@@ -132,7 +133,7 @@ def _write_float_wav(path: Path, samples: np.ndarray, *, sr: int) -> None:
 
 def _run_gt(plan: EvalPlan, take: PlanTake, out: Path) -> None:
     """The reference: the corpus motion, audio and words of the part the database used."""
-    motion = crop_rows(read_bvh(take.bvh), take, path=take.bvh)
+    motion = read_take(take, rest_joints=plan.rest_joints(take))
     wav = load_audio(take.wav, sr=SAMPLE_RATE)
     first = int(round(take.start_frame * SAMPLE_RATE / FEATURE_FPS))
     n = int(round(take.n_frames * SAMPLE_RATE / FEATURE_FPS))

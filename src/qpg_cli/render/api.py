@@ -23,7 +23,7 @@ import soundfile as sf
 from ..atomic import atomic_path, check_writable
 from ..audio import audio_info, load_audio
 from ..errors import BvhError, InputError, OutputError
-from ..features import HAND_JOINTS
+from ..layout import layout_of_skeleton
 from ..outputs import check_outputs
 from .canvas import VideoCanvas, mpl_classes, sheet_figure
 from .ffmpeg import ffmpeg_exe, ffmpeg_pipe, gif_args, mp4_args, palette_args
@@ -372,13 +372,14 @@ def render_sheet(
 
     The clip is cut into ``poses`` equal parts and each part shows its stillest frame (lowest
     summed wrist speed: where a gesture holds), in a front view at one common scale. Below, the
-    speed of both wrists (``RightHand``, ``LeftHand``; cm/s) over time, with each key pose marked
-    and the words, when given, along the top.
+    speed of both wrists (BEAT's ``RightHand``, ``LeftHand``, or SMPL-X's ``right_wrist``,
+    ``left_wrist``; cm/s) over time, with each key pose marked and the words, when given, along
+    the top.
 
     Parameters
     ----------
     motion_path : path
-        A BVH file with ``RightHand`` and ``LeftHand`` joints.
+        A BVH file with those wrist joints.
     out_png : path
         ``.png`` file.
     poses : int
@@ -419,12 +420,14 @@ def render_sheet(
 
     stick = stick_build(motion_load(path, log=say), label=path.name, path=path)
     try:
-        wrists = [stick.point(name) for name in HAND_JOINTS]  # right, left
+        hands = layout_of_skeleton(stick.names).hands
+        wrists = [stick.point(name) for name in hands]  # right, left
     except ValueError:
         raise BvhError(
-            "has no RightHand/LeftHand joints, so the hand speed cannot be plotted",
+            "has no RightHand/LeftHand (or SMPL-X right_wrist/left_wrist) joints, so the hand "
+            "speed cannot be plotted",
             path=path,
-            hint="use a BEAT-style skeleton",
+            hint="use a BEAT-style or SMPL-X skeleton",
         ) from None
     speed = frame_speed(stick.positions[:, wrists], fps=stick.fps)
     picks = key_pose_frames(speed, poses=poses)

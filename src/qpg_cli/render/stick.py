@@ -1,10 +1,12 @@
 """A BVH motion as a stick figure: hip-centric points per frame, the bones to draw and their style.
 
 The whole skeleton is computed by forward kinematics (:mod:`qpg_cli.kinematics`) hip-centric, as
-the gesture features see it: the root's translation and rotation are removed, so the body faces
-the skeleton's rest direction (+Z in BEAT, Y up, its right towards -X). The 15 upper-body joints
-of the gesture features are drawn strong (right side red, left side blue), the head as a circle,
-everything else (fingers, legs) thin.
+the gesture features see it: the root's translation and rotation are removed (on SMPL-X also
+the pelvis's rotation, the global orientation: :func:`~qpg_cli.features.body_frame`), so the
+body faces the skeleton's rest direction (+Z in BEAT and SMPL-X, Y up, its right towards -X).
+The upper-body joints of the gesture features (BEAT's 15, or SMPL-X's 13: the skeleton's
+:func:`~qpg_cli.layout.layout_of_skeleton`) are drawn strong (right side red, left side blue),
+the head as a circle, everything else (fingers, legs) thin.
 """
 
 from __future__ import annotations
@@ -17,8 +19,9 @@ import numpy as np
 
 from ..bvh import BvhMotion, read_bvh
 from ..errors import BvhError
-from ..features import UPPER_BODY_JOINTS, local_rotations, motion_fps
+from ..features import body_frame, local_rotations, motion_fps
 from ..kinematics import end_site_positions, forward_kinematics, forward_kinematics_rotations
+from ..layout import layout_of_skeleton
 
 LogFn = Callable[[str], None]
 
@@ -58,10 +61,11 @@ class Stick:
 
 
 def _side(name: str) -> int:
-    """-1 for the character's right, +1 for its left, 0 for the middle."""
-    if name.startswith("Right"):
+    """-1 for the character's right, +1 for its left, 0 for the middle (BEAT's ``Right…`` and
+    ``Left…``, SMPL-X's ``right_…`` and ``left_…``)."""
+    if name.startswith(("Right", "right_")):
         return -1
-    if name.startswith("Left"):
+    if name.startswith(("Left", "left_")):
         return 1
     return 0
 
@@ -116,29 +120,32 @@ def stick_build(motion: BvhMotion, *, label: str, path: Path) -> Stick:
     """The stick figure of ``motion``, labelled ``label`` (``path``: its file)."""
     skel = motion.skeleton
     names = list(skel.names)
+    layout = layout_of_skeleton(names)
     n_joints = len(names)
     point_parents = [int(q) for q in skel.parents]
     for j, jt in enumerate(skel.joints):
         if jt.end_site is not None:
             names.append(f"{jt.name}/end")
             point_parents.append(j)
-    positions = _skeleton_points(motion)
+    positions = _skeleton_points(body_frame(motion, joints=layout.upper_body))
 
     def ancestors(point: int) -> Iterator[int]:
         while point_parents[point] >= 0:
             point = point_parents[point]
             yield point
 
-    # Bones below Head (HeadEnd and its End Site in BEAT) are replaced by the head circle.
+    # Bones below the head (BEAT's HeadEnd and its End Site, SMPL-X's jaw and eyes) are replaced
+    # by the head circle.
     head = None
     head_size = 0.0
-    if "Head" in names:
-        h = names.index("Head")
+    head_name = next((n for n in ("Head", "head") if n in layout.upper_body and n in names), None)
+    if head_name is not None:
+        h = names.index(head_name)
         skull = [q for q in range(len(names)) if h in ancestors(q)]
         if skull:
             dist = np.linalg.norm(positions[0, skull] - positions[0, h], axis=-1)
             head, head_size = (h, skull[int(np.argmax(dist))]), float(dist.max())
-    upper = set(UPPER_BODY_JOINTS)
+    upper = set(layout.upper_body)
     by_style: dict[tuple[int, int], list[tuple[int, int]]] = {}
     for child, parent in enumerate(point_parents):
         if parent < 0 or (head is not None and head[0] in ancestors(child)):
