@@ -11,6 +11,7 @@ from qpg_cli.rotations import (
     elementary_matrix,
     euler_to_matrix,
     matrix_to_euler,
+    rotation_lerp,
     rotation_project,
 )
 
@@ -145,3 +146,37 @@ def test_rotation_project_keeps_rotations_and_fixes_reflections() -> None:
     assert np.linalg.det(proj) == pytest.approx(1.0)
     np.testing.assert_allclose(proj @ proj.T, np.eye(3), atol=1e-12)
     assert np.all(np.isfinite(rotation_project(np.zeros((2, 3, 3)))))
+
+
+def _svd_lerp(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
+    wm = np.asarray(w)[..., None, None]
+    return rotation_project((1.0 - wm) * a + wm * b)
+
+
+@pytest.mark.parametrize("step", [1e-6, 0.05, 0.5, 1.5, 2.5])
+def test_rotation_lerp_is_the_svd_projection_of_the_mix(rng: np.random.Generator, step) -> None:
+    """The closed form gives the nearest rotation of (1 − w) a + w b, as the SVD does, for
+    neighbours near and far (up to 2.5 rad apart, where the SVD takes over past c < 0.25)."""
+    a = Rotation.random(400, random_state=1).as_matrix()
+    turn = Rotation.from_rotvec(rng.normal(size=(400, 3)) * step).as_matrix()
+    b = a @ turn
+    w = np.concatenate([[0.0, 1.0, 0.5], rng.uniform(size=397)])
+    got = rotation_lerp(a, b, w)
+    np.testing.assert_allclose(got, _svd_lerp(a, b, w), atol=1e-13)
+    eye = np.broadcast_to(np.eye(3), got.shape)
+    np.testing.assert_allclose(got @ np.swapaxes(got, -1, -2), eye, atol=1e-14)
+    np.testing.assert_array_equal(got[0], a[0])  # w = 0: a itself
+    np.testing.assert_allclose(got[1], b[1], atol=1e-14)
+
+
+def test_rotation_lerp_near_half_a_turn_is_the_svd_projection() -> None:
+    a = np.broadcast_to(np.eye(3), (3, 3, 3))
+    b = Rotation.from_rotvec([[0.0, 0.0, np.pi - 1e-3]] * 3).as_matrix()
+    w = np.array([0.3, 0.5, 0.7])  # the closed form, then the SVD twice
+    np.testing.assert_allclose(rotation_lerp(a, b, w), _svd_lerp(a, b, w), atol=1e-13)
+    # leading axes are kept, and w broadcasts over them
+    stack = rotation_lerp(np.stack([b, b]), np.stack([b, b]), 0.25)
+    assert stack.shape == (2, 3, 3, 3)
+    np.testing.assert_allclose(stack, np.stack([b, b]), atol=1e-14)
+    with pytest.raises(ValueError, match="one shape"):
+        rotation_lerp(np.eye(3)[None], np.eye(3), 0.5)

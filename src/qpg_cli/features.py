@@ -33,6 +33,7 @@ from .rotations import (
     elementary_matrix,
     euler_to_matrix,
     matrix_to_euler,
+    rotation_lerp,
     rotation_project,
 )
 
@@ -187,8 +188,9 @@ def resample_rotations(rotations: np.ndarray, *, src_fps: float, dst_fps: float)
     ``i / dst_fps`` for every such time inside the source duration ``[0, T / src_fps)``, i.e.
     ``T' = ceil(T · dst_fps / src_fps)`` frames (exactly ``2T`` for 30 -> 60 fps), interpolated
     linearly between the two nearest source frames in matrix space and projected back onto the
-    rotations (:func:`~qpg_cli.rotations.rotation_project`). Times past the last source frame
-    hold it.
+    rotations: the nearest rotation of the mix, in closed form
+    (:func:`~qpg_cli.rotations.rotation_lerp`; docs/history.md §11). Times past the last source
+    frame hold it.
 
     Parameters
     ----------
@@ -207,8 +209,8 @@ def resample_rotations(rotations: np.ndarray, *, src_fps: float, dst_fps: float)
     out = rot[i0]
     mixed = w > 0
     if np.any(mixed):
-        wm = w[mixed][:, None, None, None]
-        out[mixed] = rotation_project((1.0 - wm) * rot[i0[mixed]] + wm * rot[i1[mixed]])
+        wm = np.broadcast_to(w[mixed][:, None], (int(mixed.sum()), rot.shape[1]))
+        out[mixed] = rotation_lerp(rot[i0[mixed]], rot[i1[mixed]], wm)
     return out
 
 
