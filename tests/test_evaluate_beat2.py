@@ -354,6 +354,8 @@ def test_body_frame_holds_the_pelvis_and_leaves_beat_motion_as_it_is(evaluated, 
     assert np.any(gt.values[:, pelvis] != 0) and np.all(held.values[:, pelvis] == 0)
     others = np.setdiff1d(np.arange(gt.values.shape[1]), pelvis)
     assert np.array_equal(held.values[:, others], gt.values[:, others])
+    # a skeleton that is not the layout's (one joint missing) is left as it is
+    assert body_frame(gt, joints=(*BEAT2.upper_body, "no_such_joint")) is gt
 
 
 def test_stick_figure_and_sheet_of_smplx_motion(evaluated, tmp_path):

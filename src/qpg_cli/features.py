@@ -301,7 +301,8 @@ def body_frame(motion: BvhMotion, *, joints: Sequence[str]) -> BvhMotion:
     ----------
     motion : BvhMotion
     joints : sequence of str
-        Joints of the skeleton (e.g. a layout's upper body); names it lacks are ignored.
+        A layout's upper body. A skeleton that lacks one of them is not that layout's: its
+        motion is returned as it is.
 
     Returns
     -------
@@ -309,7 +310,9 @@ def body_frame(motion: BvhMotion, *, joints: Sequence[str]) -> BvhMotion:
     """
     skel = motion.skeleton
     parents = skel.parents
-    present = [skel.index(n) for n in joints if n in skel.names]
+    if not set(joints) <= set(skel.names):
+        return motion
+    present = [skel.index(n) for n in joints]
     common: set[int] | None = None
     for j in present:
         chain = set()
