@@ -4,7 +4,8 @@
 Usage: .venv/bin/python bench/bench_build.py [--quick] [--takes 3] [--seconds 60]
        [--presets tiny,cpu,paper] [--epoch-hours 1]
        .venv/bin/python bench/bench_build.py --hours 0.25,0.5,1,2 [--presets cpu]
-       [--work DIR] [--src DIR] [--repeat 1] [--epochs N]
+       [--work DIR] [--src DIR] [--repeat 1] [--epochs N] [--layout beat2 [--smplx-model M]]
+       [--target-hours H]
        .venv/bin/python bench/bench_build.py --per-speaker DB CORPUS
 
 Writes a demo corpus (2 speakers × ``--takes`` takes of ``--seconds``) to a temporary folder, then:
@@ -38,7 +39,12 @@ minute).
    seconds and peak resident memory (``VmHWM`` of the build process, reset before each step
    through ``/proc/self/clear_refs``; the feature worker processes' own peak apart). Then per
    preset the growth of the peak per hour of corpus (least squares over the sizes) and the
-   extrapolation to 76 h (all of BEAT) and to a 4-h speaker. ``--src DIR`` puts another source
+   extrapolation to 76 h (all of BEAT) and to a 4-h speaker, and stage by stage to
+   ``--target-hours`` (default 76; 60 with ``--layout beat2``), in minutes, with the load
+   average of the rows it is fitted on. ``--layout beat2`` builds the demo corpus in BEAT2's
+   layout instead (SMPL-X npz at 30 fps, the csv's split; BEAT2 English is about 60 h), with
+   ``--smplx-model`` (default: the tests' synthetic model file, written into the work folder;
+   the real model's numbers change no timing). ``--src DIR`` puts another source
    tree first on the child's path (e.g. a checkout of an earlier commit), so that two versions
    can be measured side by side in one run; ``--repeat N`` builds each row N times (best wall
    time, highest peak); ``--epochs N`` overrides the preset's epochs (the memory does not depend
@@ -366,11 +372,11 @@ def timed(name, fn):
 for name, fn in list(stages._STAGE_FUNCTIONS.items()):
     stages._STAGE_FUNCTIONS[name] = timed(name, fn)
 api.write_final = timed("final", api.write_final)
-corpus, out, preset, epochs = sys.argv[1:5]
+corpus, out, preset, epochs, model = sys.argv[1:6]
 started = status("VmRSS")
 t0 = time.perf_counter()
 api.build_database(corpus, out=out, preset=preset, epochs=int(epochs) if epochs else None,
-                   progress=False, warn=lambda m: None)
+                   smplx_model=model or None, progress=False, warn=lambda m: None)
 total = time.perf_counter() - t0
 # (ru_maxrss follows the resets: the build's peak is its steps' highest)
 print(json.dumps({
@@ -387,15 +393,18 @@ def takes_per_speaker(hours: float) -> int:
     return max(3, math.ceil(hours * 3600 / TAKE_SECONDS / BUILD_SPEAKERS))
 
 
-def build_corpus(work: Path, hours: list[float]) -> Path:
-    """The largest corpus, written once into ``work/full`` (kept between runs)."""
-    full = work / "full"
+def build_corpus(work: Path, hours: list[float], *, layout: str = "beat") -> Path:
+    """The largest corpus, written once into ``work/full`` (``work/full-beat2`` in BEAT2's
+    layout; kept between runs)."""
+    full = work / ("full" if layout == "beat" else f"full-{layout}")
     takes = takes_per_speaker(max(hours))
     written = [int(p.name.rsplit("-", 1)[1]) for p in full.glob(".complete-*")]
     if not any(n >= takes for n in written):  # a larger corpus written earlier also serves
         done = full / f".complete-{takes}"
         t0 = time.perf_counter()
-        write_demo_corpus(full, speakers=BUILD_SPEAKERS, takes=takes, seconds=TAKE_SECONDS)
+        write_demo_corpus(
+            full, speakers=BUILD_SPEAKERS, takes=takes, seconds=TAKE_SECONDS, layout=layout
+        )
         for old in full.glob(".complete-*"):
             old.unlink()
         done.touch()
@@ -403,33 +412,64 @@ def build_corpus(work: Path, hours: list[float]) -> Path:
     return full
 
 
-def subset(full: Path, work: Path, hours: float) -> tuple[Path, int]:
-    """Links to the takes ``write_demo_corpus(takes=k)`` writes for ``hours``: (folder, takes)."""
+def _take_number(path: Path) -> int:
+    return int(path.name.split(".")[0].split("_")[3])
+
+
+def subset(full: Path, work: Path, hours: float, *, layout: str = "beat") -> tuple[Path, int]:
+    """Links to the takes ``write_demo_corpus(takes=k)`` writes for ``hours``: (folder, takes).
+
+    In BEAT2's layout the three folders are linked take by take and the csv keeps their rows.
+    """
     k = takes_per_speaker(hours)
-    folder = work / f"h{hours:g}"
+    folder = work / (f"h{hours:g}" if layout == "beat" else f"{layout}-h{hours:g}")
     numbers = {number for number, _ in demo_takes(k)}
     count = 0
-    for speaker_dir in sorted(p for p in full.iterdir() if p.is_dir()):
-        (folder / speaker_dir.name).mkdir(parents=True, exist_ok=True)
-        for path in sorted(speaker_dir.iterdir()):
-            number = int(path.stem.split("_")[3])
-            if number not in numbers:
+    for sub in sorted(p for p in full.iterdir() if p.is_dir()):
+        (folder / sub.name).mkdir(parents=True, exist_ok=True)
+        for path in sorted(sub.iterdir()):
+            if _take_number(path) not in numbers:
                 continue
-            link = folder / speaker_dir.name / path.name
+            link = folder / sub.name / path.name
             if not link.exists():
                 link.symlink_to(path)
-            count += path.suffix == ".bvh"
+            count += path.suffix in (".bvh", ".npz")
+    if layout == "beat2":
+        from qpg_cli.corpus_beat2 import SPLIT_FILE
+
+        head, *rows = (full / SPLIT_FILE).read_text().splitlines()
+        kept = [row for row in rows if int(row.split(",")[0].split("_")[3]) in numbers]
+        (folder / SPLIT_FILE).write_text("\n".join([head, *kept]) + "\n")
     return folder, count
 
 
-def run_build(corpus: Path, out: Path, preset: str, src: str | None, epochs: int | None) -> dict:
+def synthetic_model(work: Path) -> Path:
+    """The tests' synthetic SMPL-X model file (the real one is licensed), in ``work``."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from smplx_helpers import write_model
+
+    path = work / "SMPLX_NEUTRAL_2020.npz"
+    if not path.is_file():
+        write_model(path)
+    return path
+
+
+def run_build(
+    corpus: Path,
+    out: Path,
+    preset: str,
+    src: str | None,
+    epochs: int | None,
+    smplx_model: Path | None = None,
+) -> dict:
     env = dict(os.environ)
     if src:
         env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
     for leftover in (out, out.with_name(out.name + ".lock")):
         leftover.unlink(missing_ok=True)
+    model = "" if smplx_model is None else str(smplx_model)
     row = json_child(
-        [sys.executable, "-c", CHILD, str(corpus), str(out), preset, str(epochs or "")],
+        [sys.executable, "-c", CHILD, str(corpus), str(out), preset, str(epochs or ""), model],
         what=f"build of {corpus}",
         env=env,
     )
@@ -453,15 +493,26 @@ def bench_whole_builds(
     src: str | None,
     repeat: int,
     epochs: int | None,
+    layout: str = "beat",
+    smplx_model: Path | None = None,
+    target_hours: float | None = None,
 ) -> None:
-    full = build_corpus(work, hours)
+    full = build_corpus(work, hours, layout=layout)
+    if layout == "beat2" and smplx_model is None:
+        smplx_model = synthetic_model(work)
+    if target_hours is None:
+        target_hours = 60.0 if layout == "beat2" else 76.0
     gb = 1e9
     label = f" (source {src})" if src else ""
+    if layout != "beat":
+        label += f", {layout} layout (model {smplx_model})"
     if epochs is not None:  # memory does not depend on the epochs: a quicker look at big sizes
         label += (
             f", --epochs {epochs} (the PAE {max(1, epochs // 2)}): wall times are not a build's"
         )
     print(f"whole builds, {BUILD_SPEAKERS} speakers of 60-s demo takes{label}:")
+    stage_rows: dict[str, list[dict]] = {}
+    loads: list[float] = []
     head = " ".join(f"{step:>14}" for step in STEPS)
     print(
         f"{'preset':>6} {'hours':>5} {'takes':>5} {head} {'total':>7} {'peak GB':>7} "
@@ -471,14 +522,18 @@ def bench_whole_builds(
     for preset in presets:
         sizes, peaks, walls = [], [], []
         for h in sorted(hours):
-            corpus, n_takes = subset(full, work, h)
+            corpus, n_takes = subset(full, work, h, layout=layout)
             load_before = os.getloadavg()[0]
             rows = [
-                run_build(corpus, work / f"{preset}-{h:g}.h5", preset, src, epochs)
+                run_build(corpus, work / f"{preset}-{h:g}.h5", preset, src, epochs, smplx_model)
                 for _ in range(repeat)
             ]
             load_after = os.getloadavg()[0]
+            loads += [load_before, load_after]
             best = min(rows, key=lambda r: r["seconds"])
+            # fitted on the hours the takes hold (a small size rounds up to 3 takes a speaker)
+            held = n_takes * TAKE_SECONDS / 3600
+            stage_rows.setdefault(preset, []).append({"hours": held, **best})
             peak = max(r["peak"] for r in rows)
             cells = " ".join(
                 f"{best['steps'][step]['seconds']:6.0f} {best['steps'][step]['peak'] / gb:7.2f}"
@@ -511,6 +566,57 @@ def bench_whole_builds(
                 f"{preset:>6} between the two largest sizes: {last:.3f} GB per hour -> 76 h: "
                 f"{peaks[-1] + (76 - sizes[-1]) * last:.1f} GB"
             )
+        print_extrapolation(
+            preset, stage_rows[preset], target_hours=target_hours, loads=loads, gb=gb
+        )
+
+
+def print_extrapolation(
+    preset: str, rows: list[dict], *, target_hours: float, loads: list[float], gb: float
+) -> None:
+    """Each stage's wall time and peak memory fitted over the sizes (linear, least squares;
+    one size: proportional) and extrapolated to ``target_hours``."""
+    sizes = [row["hours"] for row in rows]
+    if len(set(sizes)) < len(sizes):  # equal sizes fit no line: scale the largest instead
+        rows = [max(rows, key=lambda row: row["hours"])]
+        sizes = [rows[0]["hours"]]
+    print(
+        f"{preset:>6} extrapolated stage by stage to {target_hours:g} h from "
+        f"{', '.join(f'{h:g}' for h in sizes)} h (load average {min(loads):.1f}-{max(loads):.1f}"
+        "; linear in the corpus: an over-estimate past a training budget, where epochs fall"
+        + ("; one size: times proportional, memory flat" if len(sizes) == 1 else "")
+        + "):"
+    )
+    total, total_peak = 0.0, 0.0
+    for step in STEPS:
+        seconds = [row["steps"][step]["seconds"] for row in rows if step in row["steps"]]
+        if len(seconds) != len(rows):
+            continue
+        if len(rows) == 1:
+            at = seconds[0] * target_hours / sizes[0]
+        else:
+            base, per_hour = fit_line(sizes, seconds)
+            at = base + per_hour * target_hours
+        peaks = [row["steps"][step]["peak"] / gb for row in rows]
+        peak = _grown(sizes, peaks, target_hours)
+        total += at
+        total_peak = max(total_peak, peak)
+        print(
+            f"{'':>6} {step:>8}: {at / 60:7.1f} min   peak {peak:5.2f} GB (measured "
+            f"{', '.join(f'{p:.2f}' for p in peaks)})"
+        )
+    peaks = [row["peak"] / gb for row in rows]
+    print(
+        f"{'':>6} {'total':>8}: {total / 60:7.1f} min   peak {total_peak:5.2f} GB (the highest "
+        f"stage's; measured {', '.join(f'{p:.2f}' for p in peaks)})"
+    )
+
+
+def _grown(sizes: list[float], peaks: list[float], hours: float) -> float:
+    """A peak memory at ``hours``: the least-squares line, never below the largest size's (a
+    peak that falls with the corpus is noise)."""
+    base, per_hour = fit_line(sizes, peaks)
+    return max(base + per_hour * hours, peaks[int(np.argmax(sizes))])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -605,6 +711,18 @@ def main() -> int:
     parser.add_argument("--repeat", type=int, default=1, help="builds per whole-build row [1]")
     parser.add_argument("--epochs", type=int, help="whole builds: override the preset's epochs")
     parser.add_argument(
+        "--layout",
+        choices=("beat", "beat2"),
+        default="beat",
+        help="whole builds: the demo corpus as BEAT (BVH) or BEAT2 (SMPL-X npz) [beat]",
+    )
+    parser.add_argument(
+        "--smplx-model", type=Path, help="--layout beat2: the model file [a synthetic one]"
+    )
+    parser.add_argument(
+        "--target-hours", type=float, help="whole builds: extrapolate to [76; beat2: 60]"
+    )
+    parser.add_argument(
         "--per-speaker",
         nargs=2,
         type=Path,
@@ -630,26 +748,20 @@ def main() -> int:
             f"torch {torch.__version__}"
         )
         hours = [float(h) for h in args.hours.split(",")]
+        options = {
+            "src": args.src,
+            "repeat": args.repeat,
+            "epochs": args.epochs,
+            "layout": args.layout,
+            "smplx_model": args.smplx_model,
+            "target_hours": args.target_hours,
+        }
         if args.work is not None:
             args.work.mkdir(parents=True, exist_ok=True)
-            bench_whole_builds(
-                hours,
-                presets,
-                work=args.work,
-                src=args.src,
-                repeat=args.repeat,
-                epochs=args.epochs,
-            )
+            bench_whole_builds(hours, presets, work=args.work, **options)
         else:
             with tempfile.TemporaryDirectory(prefix="qpg-bench-build-") as work:
-                bench_whole_builds(
-                    hours,
-                    presets,
-                    work=Path(work),
-                    src=args.src,
-                    repeat=args.repeat,
-                    epochs=args.epochs,
-                )
+                bench_whole_builds(hours, presets, work=Path(work), **options)
         print(f"load average at the end {os.getloadavg()[0]:.2f}")
         return 0
     takes = args.takes or (2 if args.quick else 3)
