@@ -33,6 +33,7 @@ from .rotations import (
     elementary_matrix,
     euler_to_matrix,
     matrix_to_euler,
+    rotation_lerp,
     rotation_project,
 )
 
@@ -187,8 +188,9 @@ def resample_rotations(rotations: np.ndarray, *, src_fps: float, dst_fps: float)
     ``i / dst_fps`` for every such time inside the source duration ``[0, T / src_fps)``, i.e.
     ``T' = ceil(T · dst_fps / src_fps)`` frames (exactly ``2T`` for 30 -> 60 fps), interpolated
     linearly between the two nearest source frames in matrix space and projected back onto the
-    rotations (:func:`~qpg_cli.rotations.rotation_project`). Times past the last source frame
-    hold it.
+    rotations: the nearest rotation of the mix, in closed form
+    (:func:`~qpg_cli.rotations.rotation_lerp`; docs/history.md §11). Times past the last source
+    frame hold it.
 
     Parameters
     ----------
@@ -207,8 +209,8 @@ def resample_rotations(rotations: np.ndarray, *, src_fps: float, dst_fps: float)
     out = rot[i0]
     mixed = w > 0
     if np.any(mixed):
-        wm = w[mixed][:, None, None, None]
-        out[mixed] = rotation_project((1.0 - wm) * rot[i0[mixed]] + wm * rot[i1[mixed]])
+        wm = np.broadcast_to(w[mixed][:, None], (int(mixed.sum()), rot.shape[1]))
+        out[mixed] = rotation_lerp(rot[i0[mixed]], rot[i1[mixed]], wm)
     return out
 
 
@@ -283,6 +285,48 @@ def joint_positions(
         root_positions=root_pos,
     )
     return pos[:, [remap[j] for j in wanted]]
+
+
+def body_frame(motion: BvhMotion, *, joints: Sequence[str]) -> BvhMotion:
+    """The motion seen from the body of ``joints``: every joint above all of them at rest.
+
+    The joints above all of ``joints`` that are not among them (their common ancestors) get
+    rotation channels of 0, the rest pose. BEAT's Hips is the root, which hip-centric positions
+    (:func:`joint_positions`) hold at rest anyway: a BEAT motion is returned as it is. On SMPL-X
+    the ``root`` and the ``pelvis`` are above the spine, and the pelvis's rotation is the
+    body's global orientation, which the gesture features leave out as they leave out BEAT's
+    Hips: without it the body faces its rest direction, as a BEAT body does.
+
+    Parameters
+    ----------
+    motion : BvhMotion
+    joints : sequence of str
+        A layout's upper body. A skeleton that lacks one of them is not that layout's: its
+        motion is returned as it is.
+
+    Returns
+    -------
+    BvhMotion
+    """
+    skel = motion.skeleton
+    parents = skel.parents
+    if not set(joints) <= set(skel.names):
+        return motion
+    present = [skel.index(n) for n in joints]
+    common: set[int] | None = None
+    for j in present:
+        chain = set()
+        while j >= 0:
+            chain.add(j)
+            j = int(parents[j])
+        common = chain if common is None else common & chain
+    above = sorted((common or set()) - set(present))
+    columns = [c for j in above if parents[j] >= 0 for c in skel.rotation_columns(skel.names[j])]
+    if not columns:
+        return motion
+    values = np.array(motion.values, copy=True)
+    values[:, columns] = 0
+    return motion.with_values(values)
 
 
 def root_positions(motion: BvhMotion) -> np.ndarray:
