@@ -568,9 +568,11 @@ def test_a_client_leaving_mid_upload_is_one_line_in_the_log(server):
         sock.shutdown(socket.SHUT_WR)
         sock.settimeout(60)
         sock.recv(1000)  # the server closes the connection
-    lines = _new_lines(server, start, "the client left during the upload", 2)
+    lines = _new_lines(server, start, "the client left during the upload", 1)
     left = [line for line in lines if "the client left during the upload" in line]
-    assert len(left) == 2, "\n".join(lines)
+    # the first client always leaves mid-body; the second sent a whole form, which the server may
+    # answer (and close) before it reads the missing bytes: one line each at most, never a traceback
+    assert 1 <= len(left) <= 2, "\n".join(lines)
     assert "of 100000 bytes received" in left[0]
     assert not any("Traceback" in line or "Exception in ASGI" in line for line in lines), lines
     # and the server goes on, their places in the queue (of none) given back
