@@ -14,11 +14,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
+from cli_helpers import assert_one_error_line, invoke
 from qpg_cli import evaluate as ev
 from qpg_cli.bvh import read_bvh, write_bvh
-from qpg_cli.cli import main
 from qpg_cli.errors import InputError
 from qpg_cli.evaluate.motion import hand_joints
 from qpg_cli.features import body_frame, joint_positions
@@ -40,20 +39,6 @@ SYSTEMS = ("full", "random")
 SECONDS = 8.0
 # the demo's five takes of speaker 1: its csv's val take is made a second test take
 TEST_STEMS = ("1_alba_0_1_1", "1_alba_0_57_57")
-
-
-def invoke(*args: object):
-    return CliRunner().invoke(main, [str(a) for a in args])
-
-
-def assert_one_error_line(result, *expected: str) -> str:
-    assert result.exit_code == 2, result.output
-    assert "Traceback" not in result.output
-    lines = result.output.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), result.output
-    for text in expected:
-        assert text in lines[0], lines[0]
-    return lines[0]
 
 
 @pytest.fixture(scope="module")
